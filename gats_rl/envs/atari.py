@@ -1,0 +1,467 @@
+"""Atari games with the DQN preprocessing of Mnih et al. (2015), as a batched TorchRL env.
+
+Why not ``GymEnv`` + TorchRL transforms: on a 2-core CPU that chain runs Pong at
+about 1,000 steps/s against about 2,200 for ALE's own native preprocessing (see
+``docs/benchmarks.md``), and every experiment here is bounded by env speed. So the
+per-frame work (frame skip, max-pool of the last two frames, grayscale, 84x84
+resize, frame stack) happens in native code, and this class only moves the
+resulting uint8 stacks into tensordicts. The result is a plain ``EnvBase`` with a
+batch dimension, so TorchRL's collectors, transforms and replay buffers apply.
+
+Two backends do the per-frame work:
+
+* ``"vector"``: ale-py's ``ALEVectorInterface`` (C++, one thread per env). The
+  fastest, but it has no game mode or difficulty setting.
+* ``"ale"``: one ``ALEInterface`` per env, frames pooled and resized with numpy/cv2.
+  Slower, but supports every mode and difficulty the ROM offers.
+
+``backend="auto"`` picks ``"vector"`` unless a mode or difficulty is asked for.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from functools import lru_cache
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
+from torchrl.envs import EnvBase
+
+from gats_rl.envs.goldfish import _done_spec
+
+__all__ = ["AtariEnv", "make_atari_env", "atari_game_info", "available_games", "REDUCED_ACTION_SETS"]
+
+#: Reduced action sets by game, as ALE action names. Pong's is the paper's stay/up/down.
+REDUCED_ACTION_SETS: dict[str, tuple[str, ...]] = {
+    "pong": ("NOOP", "RIGHT", "LEFT"),
+    "breakout": ("NOOP", "FIRE", "RIGHT", "LEFT"),
+    "freeway": ("NOOP", "UP", "DOWN"),
+}
+
+_FRAME = 84
+_STACK = 4
+
+
+def _snake_case(game: str) -> str:
+    """'ALE/CrazyClimber-v5', 'CrazyClimber', 'crazy_climber' -> 'crazy_climber'."""
+    name = game.strip()
+    if name.startswith("ALE/"):
+        name = name[4:]
+    name = re.sub(r"-v\d+$", "", name)
+    name = re.sub(r"NoFrameskip$", "", name)
+    if "_" not in name and any(c.isupper() for c in name):
+        name = re.sub(r"(?<!^)(?=[A-Z])", "_", name)
+    return name.lower()
+
+
+@lru_cache(maxsize=None)
+def available_games() -> tuple[str, ...]:
+    """ALE ROM ids (snake_case) shipped with the installed ale-py."""
+    from ale_py import roms
+
+    return tuple(sorted(roms.get_all_rom_ids()))
+
+
+def _resolve_game(game: str) -> str:
+    rom = _snake_case(game)
+    if rom not in available_games():
+        close = [g for g in available_games() if g.startswith(rom[:3])]
+        hint = f" Did you mean one of {close}?" if close else ""
+        raise ValueError(
+            f"unknown Atari game {game!r} (looked for ROM {rom!r}).{hint} "
+            f"Available games: {', '.join(available_games())}"
+        )
+    return rom
+
+
+def _new_ale(seed: int | None = None):
+    import ale_py
+
+    ale = ale_py.ALEInterface()
+    ale.setLoggerMode(ale_py.LoggerMode.Error)
+    if seed is not None:
+        ale.setInt("random_seed", int(seed) % (2**31))
+    return ale
+
+
+@lru_cache(maxsize=None)
+def atari_game_info(game: str) -> dict:
+    """Modes, difficulties and action sets of a game, read from ALE."""
+    from ale_py import roms
+
+    rom = _resolve_game(game)
+    ale = _new_ale()
+    ale.loadROM(roms.get_rom_path(rom))
+    return {
+        "rom": rom,
+        "modes": tuple(int(m) for m in ale.getAvailableModes()),
+        "difficulties": tuple(int(d) for d in ale.getAvailableDifficulties()),
+        "minimal_actions": tuple(a.name for a in ale.getMinimalActionSet()),
+        "legal_actions": tuple(a.name for a in ale.getLegalActionSet()),
+    }
+
+
+def _resolve_actions(info: dict, action_set) -> tuple[tuple[str, ...], bool]:
+    """Returns (action names, whether the full 18-action set is needed)."""
+    minimal, legal = info["minimal_actions"], info["legal_actions"]
+    if action_set in (None, "minimal"):
+        return minimal, False
+    if action_set == "full":
+        return legal, True
+    if action_set == "reduced":
+        if info["rom"] not in REDUCED_ACTION_SETS:
+            raise ValueError(
+                f"no reduced action set is defined for {info['rom']!r}; games with one: "
+                f"{sorted(REDUCED_ACTION_SETS)}. Pass a list of action names instead, from {list(legal)}"
+            )
+        action_set = REDUCED_ACTION_SETS[info["rom"]]
+    if isinstance(action_set, str):
+        raise ValueError(
+            f"action_set must be 'minimal', 'full', 'reduced' or a list of action names, got {action_set!r}"
+        )
+    names = []
+    for a in action_set:
+        name = legal[a] if isinstance(a, int) else str(a).upper()
+        if name not in legal:
+            raise ValueError(f"action {a!r} is not an ALE action; legal actions: {list(legal)}")
+        names.append(name)
+    return tuple(names), not all(n in minimal for n in names)
+
+
+class _VectorBackend:
+    """ale-py's native vector env (C++ preprocessing, threaded)."""
+
+    def __init__(self, rom, num_envs, action_names, full_action_space, *, noop_max, sticky, fire_reset,
+                 max_frames, frame_skip):
+        from ale_py.vector_env import AtariVectorEnv
+
+        self.env = AtariVectorEnv(
+            rom,
+            num_envs,
+            num_threads=min(num_envs, 8),
+            frameskip=frame_skip,
+            stack_num=_STACK,
+            img_height=_FRAME,
+            img_width=_FRAME,
+            grayscale=True,
+            maxpool=True,
+            noop_max=noop_max,
+            repeat_action_probability=sticky,
+            full_action_space=full_action_space,
+            use_fire_reset=fire_reset,
+            reward_clipping=False,  # clipped here, so that the raw reward is logged too
+            max_num_frames_per_episode=max_frames,
+        )
+        backend_names = [a.name for a in self.env.ale.get_action_set()]
+        self.action_map = np.array([backend_names.index(n) for n in action_names], dtype=np.int32)
+        self.num_envs = num_envs
+        self._started = False
+
+    def reset(self, mask: np.ndarray | None, seed: int | None):
+        if mask is None or not self._started:
+            obs, _ = self.env.reset(seed=seed)
+            self._started = True
+        else:
+            obs, _ = self.env.reset(seed=seed, options={"reset_mask": mask})
+        return obs
+
+    def step(self, actions: np.ndarray):
+        obs, reward, term, trunc, _ = self.env.step(self.action_map[actions])
+        return obs, reward, term, trunc
+
+
+class _ALEBackend:
+    """One ALEInterface per env; supports modes and difficulties."""
+
+    def __init__(self, rom, num_envs, action_names, full_action_space, *, mode, difficulty, noop_max, sticky,
+                 fire_reset, max_frames, frame_skip, seed=None):
+        import ale_py
+        from ale_py import roms
+
+        self.rom_path = roms.get_rom_path(rom)
+        self.num_envs = num_envs
+        self.mode, self.difficulty = mode, difficulty
+        self.noop_max, self.sticky, self.fire_reset = noop_max, sticky, fire_reset
+        self.max_frames, self.frame_skip = max_frames, frame_skip
+        self.all_actions = list(ale_py.Action.__members__.values())
+        self.action_ids = [ale_py.Action.__members__[n] for n in action_names]
+        self._build(seed)
+
+    def _build(self, seed):
+        self.rng = np.random.default_rng(seed)
+        self.ales = []
+        for i in range(self.num_envs):
+            ale = _new_ale(None if seed is None else seed + i)
+            ale.setFloat("repeat_action_probability", float(self.sticky))
+            ale.setInt("frame_skip", 1)
+            ale.setInt("max_num_frames_per_episode", int(self.max_frames))
+            ale.loadROM(self.rom_path)
+            if self.mode is not None:
+                ale.setMode(int(self.mode))
+            if self.difficulty is not None:
+                ale.setDifficulty(int(self.difficulty))
+            self.ales.append(ale)
+        h, w = self.ales[0].getScreenDims()
+        self._pool = np.zeros((self.num_envs, 2, h, w), dtype=np.uint8)
+        self.stack = np.zeros((self.num_envs, _STACK, _FRAME, _FRAME), dtype=np.uint8)
+        self._has_fire = "FIRE" in [a.name for a in self.ales[0].getMinimalActionSet()]
+        self._fire_id = self.all_actions[1]
+
+    def _frame(self, i):
+        import cv2
+
+        frame = np.maximum(self._pool[i, 0], self._pool[i, 1])
+        return cv2.resize(frame, (_FRAME, _FRAME), interpolation=cv2.INTER_AREA)
+
+    def _reset_one(self, i):
+        ale = self.ales[i]
+        ale.reset_game()
+        noops = int(self.rng.integers(0, self.noop_max + 1)) if self.noop_max > 0 else 0
+        for _ in range(noops):
+            ale.act(self.all_actions[0])
+            if ale.game_over():
+                ale.reset_game()
+        if self.fire_reset and self._has_fire:
+            ale.act(self._fire_id)
+        ale.getScreenGrayscale(self._pool[i, 0])
+        self._pool[i, 1] = self._pool[i, 0]
+        self.stack[i] = self._frame(i)
+
+    def reset(self, mask, seed):
+        if seed is not None:
+            self._build(seed)
+        for i in range(self.num_envs):
+            if mask is None or mask[i]:
+                self._reset_one(i)
+        return self.stack.copy()
+
+    def step(self, actions):
+        n = self.num_envs
+        reward = np.zeros(n, dtype=np.float32)
+        term = np.zeros(n, dtype=bool)
+        trunc = np.zeros(n, dtype=bool)
+        skip = self.frame_skip
+        for i in range(n):
+            ale, act = self.ales[i], self.action_ids[int(actions[i])]
+            for k in range(skip):
+                reward[i] += ale.act(act)
+                if k >= skip - 2:
+                    ale.getScreenGrayscale(self._pool[i, k - (skip - 2)])
+                if ale.game_over():
+                    break
+            term[i] = ale.game_over()
+            trunc[i] = not term[i] and ale.getEpisodeFrameNumber() >= self.max_frames
+            self.stack[i, :-1] = self.stack[i, 1:]
+            self.stack[i, -1] = self._frame(i)
+        return self.stack.copy(), reward, term, trunc
+
+
+class AtariEnv(EnvBase):
+    """A batch of ALE games with DQN preprocessing, as one TorchRL env.
+
+    Reads ``"action"`` (categorical int64, or one-hot with ``action_encoding="one_hot"``)
+    indexing ``self.action_names``.
+    Writes ``"pixels"`` (uint8 ``[N, 4, 84, 84]``: the 4 most recent max-pooled 84x84
+    grayscale frames, oldest first), ``"reward"`` (float32 ``[N, 1]``, clipped to
+    {-1, 0, 1} when ``clip_rewards``), ``"reward_raw"`` (the unclipped game reward),
+    ``"episode_reward"`` and ``"episode_reward_raw"`` (running returns of the current
+    episode, for logging), and ``"done"``/``"terminated"``/``"truncated"``.
+
+    Use :func:`make_atari_env` to build one; see the module docstring for backends.
+    """
+
+    def __init__(
+        self,
+        game: str = "Pong",
+        *,
+        num_envs: int = 1,
+        mode: int | None = None,
+        difficulty: int | None = None,
+        frame_skip: int = 4,
+        noop_max: int = 30,
+        sticky_actions: float = 0.0,
+        action_set: str | Sequence[str | int] | None = "minimal",
+        fire_reset: bool = False,
+        clip_rewards: bool = True,
+        max_episode_frames: int = 108_000,
+        action_encoding: str = "categorical",
+        backend: str = "auto",
+        device: torch.device | str = "cpu",
+    ):
+        info = atari_game_info(game)
+        self.game, self.rom = game, info["rom"]
+        for what, value, allowed in (("mode", mode, info["modes"]), ("difficulty", difficulty, info["difficulties"])):
+            if value is not None and int(value) not in allowed:
+                raise ValueError(
+                    f"{what} {value!r} is not available for {self.rom!r}; it offers {what} values {list(allowed)}"
+                )
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if not 0.0 <= sticky_actions <= 1.0:
+            raise ValueError(f"sticky_actions is a probability in [0, 1], got {sticky_actions}")
+        if action_encoding not in ("categorical", "one_hot"):
+            raise ValueError(f"action_encoding must be 'categorical' or 'one_hot', got {action_encoding!r}")
+        if backend == "auto":
+            backend = "vector" if mode is None and difficulty is None else "ale"
+        if backend not in ("vector", "ale"):
+            raise ValueError(f"backend must be 'auto', 'vector' or 'ale', got {backend!r}")
+        if backend == "vector" and (mode is not None or difficulty is not None):
+            raise ValueError("the 'vector' backend cannot set a mode or difficulty; use backend='ale' or 'auto'")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.mode, self.difficulty = mode, difficulty
+        self.action_names, full = _resolve_actions(info, action_set)
+        self.action_encoding = action_encoding
+        self.clip_rewards = clip_rewards
+        self.backend_name = backend
+        self._backend_kwargs = dict(
+            noop_max=noop_max, sticky=sticky_actions, fire_reset=fire_reset, max_frames=max_episode_frames,
+            frame_skip=frame_skip,
+        )
+        self._full_action_space = full
+        self._seed = None
+        self._pending_seed = None
+        self._backend = self._make_backend(None)
+        self._episode_reward = torch.zeros(num_envs, 1)
+        self._episode_reward_raw = torch.zeros(num_envs, 1)
+        self._make_specs()
+
+    def _make_backend(self, seed):
+        if self.backend_name == "vector":
+            return _VectorBackend(self.rom, self.batch_size[0], self.action_names, self._full_action_space,
+                                  **self._backend_kwargs)
+        return _ALEBackend(self.rom, self.batch_size[0], self.action_names, self._full_action_space,
+                           mode=self.mode, difficulty=self.difficulty, seed=seed, **self._backend_kwargs)
+
+    @property
+    def num_actions(self) -> int:
+        return len(self.action_names)
+
+    def _make_specs(self):
+        n, dev, na = self.batch_size[0], self.device, self.num_actions
+        if self.action_encoding == "one_hot":
+            self.action_spec = OneHot(na, shape=(n, na), device=dev)
+        else:
+            self.action_spec = Categorical(na, shape=(n,), device=dev)
+        self.observation_spec = Composite(
+            pixels=Bounded(0, 255, shape=(n, _STACK, _FRAME, _FRAME), dtype=torch.uint8, device=dev),
+            episode_reward=Unbounded(shape=(n, 1), dtype=torch.float32, device=dev),
+            episode_reward_raw=Unbounded(shape=(n, 1), dtype=torch.float32, device=dev),
+            shape=(n,),
+            device=dev,
+        )
+        self.reward_spec = Composite(
+            reward=Unbounded(shape=(n, 1), dtype=torch.float32, device=dev),
+            reward_raw=Unbounded(shape=(n, 1), dtype=torch.float32, device=dev),
+            shape=(n,),
+            device=dev,
+        )
+        self.full_done_spec = _done_spec((n,), dev)
+
+    def _set_seed(self, seed: int | None):
+        self._pending_seed = seed
+        self._seed = seed
+        return seed
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(-1).cpu().numpy().astype(bool)
+        seed, self._pending_seed = self._pending_seed, None
+        obs = self._backend.reset(None if seed is not None else mask, seed)
+        if mask is None or seed is not None:
+            self._episode_reward.zero_()
+            self._episode_reward_raw.zero_()
+        else:
+            m = torch.from_numpy(mask).unsqueeze(-1)
+            self._episode_reward.masked_fill_(m, 0.0)
+            self._episode_reward_raw.masked_fill_(m, 0.0)
+        n = self.batch_size[0]
+        done = torch.zeros(n, 1, dtype=torch.bool)
+        return self._as_tensordict(
+            {
+                "pixels": torch.from_numpy(obs),
+                "episode_reward": self._episode_reward.clone(),
+                "episode_reward_raw": self._episode_reward_raw.clone(),
+                "done": done,
+                "terminated": done.clone(),
+                "truncated": done.clone(),
+            }
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        if self.action_encoding == "one_hot":
+            action = action.argmax(-1)
+        obs, reward, term, trunc = self._backend.step(action.cpu().numpy())
+        raw = torch.from_numpy(np.asarray(reward, dtype=np.float32)).unsqueeze(-1)
+        clipped = raw.sign() if self.clip_rewards else raw
+        self._episode_reward += clipped
+        self._episode_reward_raw += raw
+        terminated = torch.from_numpy(np.asarray(term, dtype=bool)).unsqueeze(-1)
+        truncated = torch.from_numpy(np.asarray(trunc, dtype=bool)).unsqueeze(-1) & ~terminated
+        return self._as_tensordict(
+            {
+                "pixels": torch.from_numpy(obs),
+                "reward": clipped,
+                "reward_raw": raw,
+                "episode_reward": self._episode_reward.clone(),
+                "episode_reward_raw": self._episode_reward_raw.clone(),
+                "done": terminated | truncated,
+                "terminated": terminated,
+                "truncated": truncated,
+            }
+        )
+
+    def _step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        # A fused step + step_mdp + partial reset. EnvBase's generic version spends
+        # ~300 us per call on key bookkeeping for arbitrary specs, more than the
+        # emulator's own work for one frame-skipped step, and collectors call it once
+        # per step. This env's keys are fixed, so the next root is built directly;
+        # anything unusual (partial steps, preset "next", other devices) takes the
+        # generic path.
+        if "_step" in tensordict.keys() or "next" in tensordict.keys() or tensordict.device != self.device:
+            return super()._step_and_maybe_reset(tensordict)
+        next_td = self._step(tensordict)
+        tensordict._set_str("next", next_td, validated=True, inplace=False)
+        root = {k: v for k, v in next_td.items() if k not in ("reward", "reward_raw")}
+        for key, value in tensordict.items():
+            # step_mdp keeps other root entries (e.g. the collector's trajectory ids),
+            # but not the action or the policy's outputs that the next step rewrites.
+            if key not in root and key not in ("next", "action"):
+                root[key] = value
+        root = self._as_tensordict(root)
+        if next_td.get("done").any():
+            root = self.maybe_reset(root)
+        return tensordict, root
+
+    def _as_tensordict(self, data: dict) -> TensorDictBase:
+        # ``_new_unsafe`` skips tensordict's per-entry validation: the entries are
+        # built above with the right shapes, and the checked constructor costs
+        # more per step than the emulator's own work at these step rates.
+        if self.device.type == "cpu":
+            return TensorDict._new_unsafe(data, batch_size=self.batch_size, device=self.device)
+        return TensorDict._new_unsafe(data, batch_size=self.batch_size).to(self.device)
+
+
+def make_atari_env(
+    game: str = "Pong",
+    *,
+    mode: int | None = None,
+    difficulty: int | None = None,
+    num_envs: int = 1,
+    **kwargs,
+) -> AtariEnv:
+    """A TorchRL env for any ALE game with Mnih et al. (2015) preprocessing.
+
+    Args:
+        game: 'Pong', 'CrazyClimber', 'crazy_climber' or 'ALE/Pong-v5'.
+        mode, difficulty: ALE game mode and difficulty (``None``: the ROM's default).
+            A value the game lacks raises a ValueError listing what it offers.
+        num_envs: envs stepped together as one batch ``[num_envs]``.
+        **kwargs: see :class:`AtariEnv` (``sticky_actions=0.25`` for Machado et al.,
+            ``action_set="reduced"`` for Pong's stay/up/down, ``backend``, ...).
+    """
+    return AtariEnv(game, mode=mode, difficulty=difficulty, num_envs=num_envs, **kwargs)
