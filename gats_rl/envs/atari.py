@@ -394,7 +394,7 @@ class AtariEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")
         if self.action_encoding == "one_hot":
-            action = action.argmax(-1)
+            action = action.to(torch.uint8).argmax(-1)
         obs, reward, term, trunc = self._backend.step(action.cpu().numpy())
         raw = torch.from_numpy(np.asarray(reward, dtype=np.float32)).unsqueeze(-1)
         clipped = raw.sign() if self.clip_rewards else raw

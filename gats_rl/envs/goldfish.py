@@ -221,7 +221,7 @@ class GoldfishEnv(EnvBase):
     def action_index(self, action: torch.Tensor) -> torch.Tensor:
         """Categorical index of an action in this env's encoding."""
         if self.action_encoding == "one_hot":
-            return action.argmax(-1)
+            return action.to(torch.uint8).argmax(-1)
         return action.long()
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
@@ -229,8 +229,10 @@ class GoldfishEnv(EnvBase):
         start = torch.tensor(self.layout.start, dtype=torch.int64, device=self.device).expand(*bs, 2)
         position = start.clone()
         step_count = torch.zeros(*bs, 1, dtype=torch.int64, device=self.device)
-        if tensordict is not None and "_reset" in tensordict.keys():
-            # Partial reset: keep the sub-envs that are not being reset.
+        if tensordict is not None and "_reset" in tensordict.keys() and "position" in tensordict.keys():
+            # Partial reset with the current state at hand: keep the sub-envs that are
+            # not being reset (TorchRL's maybe_reset passes only "_reset" and merges
+            # the result itself, so the state is not always here).
             mask = tensordict.get("_reset").reshape(*bs, 1)
             position = torch.where(mask, position, tensordict.get("position"))
             step_count = torch.where(mask, step_count, tensordict.get("step_count"))

@@ -1,0 +1,145 @@
+"""Pong env throughput: the project's env through a TorchRL collector vs the baselines.
+
+Compares, in one run and at the same number of envs (env steps/s summed over envs,
+random actions, 84x84x4 uint8 output, frame skip 4):
+
+  (a) a plain gymnasium loop: AtariPreprocessing + FrameStackObservation
+      (1 env: a bare loop; 2 envs: gymnasium's SyncVectorEnv and AsyncVectorEnv, the faster kept)
+  (b) ale-py's AtariVectorEnv (native C++ preprocessing, threaded)
+  (c) gats_rl's AtariEnv in a TorchRL ``Collector`` (each backend, and "auto")
+
+and reports (c) / max(a, b). Measurements are interleaved and repeated; the median
+is kept. Writes ``benchmarks/results/collect.json``.
+
+    python benchmarks/collect.py [--seconds 4] [--repeats 3] [--envs 1 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _gym_env():
+    import ale_py
+    import gymnasium as gym
+
+    gym.register_envs(ale_py)
+    env = gym.make("ALE/Pong-v5", frameskip=1, repeat_action_probability=0.0)
+    env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84, grayscale_obs=True)
+    return gym.wrappers.FrameStackObservation(env, 4)
+
+
+def bench_gym_loop(n_envs: int, seconds: float, vector: str = "sync") -> float:
+    import gymnasium as gym
+
+    rng = np.random.default_rng(0)
+    if n_envs == 1:
+        env = _gym_env()
+        env.reset(seed=0)
+        steps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            _, _, term, trunc, _ = env.step(int(rng.integers(6)))
+            steps += 1
+            if term or trunc:
+                env.reset()
+        dt = time.perf_counter() - t0
+        env.close()
+        return steps / dt
+    cls = gym.vector.SyncVectorEnv if vector == "sync" else gym.vector.AsyncVectorEnv
+    env = cls([_gym_env for _ in range(n_envs)])
+    env.reset(seed=0)
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        env.step(rng.integers(6, size=n_envs))  # autoresets by itself
+        steps += n_envs
+    dt = time.perf_counter() - t0
+    env.close()
+    return steps / dt
+
+
+def bench_ale_vector(n_envs: int, seconds: float) -> float:
+    from ale_py.vector_env import AtariVectorEnv
+
+    env = AtariVectorEnv("pong", n_envs, num_threads=n_envs, noop_max=30, repeat_action_probability=0.0)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        env.step(rng.integers(6, size=n_envs))
+        steps += n_envs
+    dt = time.perf_counter() - t0
+    env.close()
+    return steps / dt
+
+
+def bench_project(n_envs: int, seconds: float, backend: str) -> float:
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import RandomPolicy
+
+    from gats_rl.envs import make_atari_env
+
+    env = make_atari_env("Pong", num_envs=n_envs, backend=backend)
+    env.set_seed(0)
+    fpb = 128 * n_envs
+    col = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=fpb, total_frames=-1, device="cpu")
+    it = iter(col)
+    next(it)  # warm-up: the first batch includes the carrier's set-up
+    frames, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        frames += next(it).numel()
+    dt = time.perf_counter() - t0
+    col.shutdown()
+    return frames / dt
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=4.0)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--envs", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "collect.json"))
+    args = parser.parse_args()
+
+    cases = {}
+    for n in args.envs:
+        cases[(n, "gym_loop")] = lambda n=n: bench_gym_loop(n, args.seconds, "sync")
+        if n > 1:
+            cases[(n, "gym_async")] = lambda n=n: bench_gym_loop(n, args.seconds, "async")
+        cases[(n, "ale_vector")] = lambda n=n: bench_ale_vector(n, args.seconds)
+        for backend in ("auto", "ale", "vector"):
+            cases[(n, f"gats_rl_{backend}")] = lambda n=n, b=backend: bench_project(n, args.seconds, b)
+    samples = {k: [] for k in cases}
+    for _ in range(args.repeats):  # interleaved, so that machine noise hits every case alike
+        for key, fn in cases.items():
+            samples[key].append(fn())
+    med = {k: statistics.median(v) for k, v in samples.items()}
+
+    rows = []
+    for n in args.envs:
+        gym_best = max(v for (m, name), v in med.items() if m == n and name.startswith("gym"))
+        baseline = max(gym_best, med[(n, "ale_vector")])
+        for (m, name), v in med.items():
+            if m == n:
+                rows.append({"envs": n, "pipeline": name, "steps_per_s": round(v, 1),
+                             "ratio_to_best_baseline": round(v / baseline, 3)})
+    print(f"{'envs':>4}  {'pipeline':<18} {'steps/s':>9}  {'/ best of (a),(b)':>17}")
+    for r in rows:
+        print(f"{r['envs']:>4}  {r['pipeline']:<18} {r['steps_per_s']:>9.0f}  {r['ratio_to_best_baseline']:>17.2f}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "w") as f:
+        json.dump({"date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.platform(),
+                   "processor": platform.processor(), "seconds": args.seconds, "repeats": args.repeats,
+                   "samples": {f"{k[0]}:{k[1]}": v for k, v in samples.items()}, "rows": rows}, f, indent=2)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

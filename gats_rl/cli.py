@@ -1,0 +1,119 @@
+"""The ``gats-rl`` command.
+
+Examples::
+
+    gats-rl dqn                                   # DQN on Goldfish (preset dqn_goldfish)
+    gats-rl dqn --preset dqn_pong collector.total_frames=100000
+    gats-rl dqn --resume runs/dqn_pong-20261212-101500
+    gats-rl presets                               # list the YAML presets
+    gats-rl atari-info Pong                       # modes, difficulties, actions of a game
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["main", "build_parser"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="gats-rl",
+        description="Generative Adversarial Tree Search (GATS) on TorchRL: environments, DQN baselines, and "
+        "(as they land) world models and tree-search agents.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Settings come from YAML presets (see `gats-rl presets`); override any of them with "
+        "key.sub=value arguments, e.g. `gats-rl dqn optim.lr=1e-4 seed=3`.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("dqn", help="train DQN / Double DQN", description="Train DQN / Double DQN from a preset.")
+    p.add_argument("--preset", default="dqn_goldfish", help="preset name or YAML path (default: dqn_goldfish)")
+    p.add_argument("--run-dir", default=None, help="output folder (default: <logger.log_dir>/<exp_name>-<time>)")
+    p.add_argument("--resume", default=None, metavar="RUN_DIR",
+                   help="continue the run in RUN_DIR from its last checkpoint (same settings)")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+
+    p = sub.add_parser("presets", help="list the YAML presets")
+    p.add_argument("name", nargs="?", help="print this preset, resolved")
+
+    p = sub.add_parser("atari-info", help="modes, difficulties and action sets of an Atari game")
+    p.add_argument("game", help="e.g. Pong, CrazyClimber, ALE/Breakout-v5")
+    return parser
+
+
+def _cmd_dqn(args) -> int:
+    import yaml
+
+    from gats_rl.config import load_config
+
+    if args.resume:
+        run_dir = Path(args.resume)
+        cfg_path = run_dir / "config.yaml"
+        if not cfg_path.exists():
+            raise SystemExit(f"gats-rl: --resume {run_dir}: no config.yaml there; is it a run folder?")
+        cfg = load_config(cfg_path, args.overrides)
+    else:
+        cfg = load_config(args.preset, args.overrides)
+        run_dir = args.run_dir
+    if args.print_config:
+        print(yaml.safe_dump(cfg, sort_keys=False))
+        return 0
+    from gats_rl.trainers.dqn import train_dqn
+
+    if run_dir is None:
+        lcfg = cfg["logger"]
+        run_dir = Path(lcfg.get("log_dir", "runs")) / f"{lcfg.get('exp_name', 'dqn')}-{time.strftime('%Y%m%d-%H%M%S')}"
+    print(f"gats-rl dqn: {cfg['env']['name']}, writing to {run_dir}", flush=True)
+    summary = train_dqn(cfg, run_dir, resume=bool(args.resume))
+    print(json.dumps(summary, indent=2))
+    print(f"returns plot: {Path(run_dir) / 'returns.png'}\nlogs: {run_dir}")
+    return 0
+
+
+def _cmd_presets(args) -> int:
+    import yaml
+
+    from gats_rl.config import CONFIG_DIR, available_presets, load_config
+
+    if args.name:
+        print(yaml.safe_dump(load_config(args.name), sort_keys=False))
+        return 0
+    print(f"presets in {CONFIG_DIR}:")
+    for name in available_presets():
+        with open(CONFIG_DIR / f"{name}.yaml") as f:
+            first = f.readline().strip().lstrip("# ")
+        print(f"  {name:24s} {first}")
+    return 0
+
+
+def _cmd_atari_info(args) -> int:
+    from gats_rl.envs import REDUCED_ACTION_SETS, atari_game_info
+
+    info = atari_game_info(args.game)
+    print(f"game: {info['rom']}")
+    print(f"modes: {list(info['modes'])}")
+    print(f"difficulties: {list(info['difficulties'])}")
+    print(f"minimal actions: {list(info['minimal_actions'])}")
+    if info["rom"] in REDUCED_ACTION_SETS:
+        print(f"reduced actions: {list(REDUCED_ACTION_SETS[info['rom']])}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return {"dqn": _cmd_dqn, "presets": _cmd_presets, "atari-info": _cmd_atari_info}[args.command](args)
+    except (ValueError, FileExistsError) as err:
+        print(f"gats-rl {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

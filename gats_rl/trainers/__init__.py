@@ -1,0 +1,5 @@
+"""Training loops: DQN / Double DQN now; GDM + RP and the GATS loop later."""
+
+from gats_rl.trainers.dqn import DQNTrainer, make_env, make_q_network, train_dqn
+
+__all__ = ["DQNTrainer", "make_env", "make_q_network", "train_dqn"]

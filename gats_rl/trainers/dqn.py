@@ -1,0 +1,416 @@
+"""DQN / Double DQN on TorchRL parts, for Atari and the Goldfish gridworld.
+
+The loop is the one of TorchRL's ``sota-implementations/dqn``: a ``Collector``
+(``MultiSyncCollector`` with several workers) runs an epsilon-greedy
+``QValueActor``; batches go to a ``TensorDictReplayBuffer``; ``DQNLoss`` (with
+``double_dqn``) and a ``HardUpdate``/``SoftUpdate`` target network learn from
+uniform samples. What is added here: checkpoints that resume a killed run,
+periodic greedy evaluation, logs through ``torchrl.record.loggers`` and a tqdm bar.
+
+Counting: "frames" are env steps summed over envs, as in TorchRL's collectors
+(one Atari step is ``frame_skip`` = 4 emulator frames).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import EnvBase, RewardSum, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import EGreedyModule, QValueActor
+from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
+from torchrl.record.loggers import get_logger
+from tqdm.auto import tqdm
+
+from gats_rl.envs import GoldfishEnv, GoldfishLayout, make_atari_env
+from gats_rl.models import make_mlp_q_network, make_nature_q_network
+from gats_rl.trainers.checkpoint import (
+    atomic_replace_dir,
+    atomic_save,
+    check_config_compatible,
+    load_checkpoint,
+    recover_dir,
+    rng_state,
+    set_rng_state,
+)
+from gats_rl.trainers.replay import make_replay_buffer
+
+__all__ = ["DQNTrainer", "make_env", "make_q_network", "train_dqn"]
+
+#: Settings that may change between a checkpoint and its resumed run.
+RESUMABLE_CHANGES = ("collector.total_frames", "logger", "checkpoint", "eval", "run_dir", "device")
+
+
+class TrainingInterrupted(RuntimeError):
+    """Raised by a ``stop_hook`` to simulate a crash (used by the resume tests)."""
+
+
+# --------------------------------------------------------------------------- builders
+def make_env(cfg: dict, *, num_envs: int | None = None, seed: int | None = None) -> EnvBase:
+    """The env named by ``cfg["env"]``, with an ``"episode_reward"`` entry for logging."""
+    ecfg = cfg["env"]
+    name = ecfg["name"]
+    n = int(num_envs if num_envs is not None else ecfg.get("num_envs", 1))
+    if name == "goldfish":
+        g = dict(ecfg.get("goldfish") or {})
+        for key in ("start", "bucket"):
+            if key in g and g[key] is not None:
+                g[key] = tuple(g[key])
+        if g.get("sharks") is not None:
+            g["sharks"] = tuple(tuple(s) for s in g["sharks"])
+        g.setdefault("gamma", cfg["loss"]["gamma"])
+        env = GoldfishEnv(GoldfishLayout(**g), batch_size=[n], action_encoding=ecfg.get("action_encoding", "categorical"))
+        env = TransformedEnv(env, RewardSum())
+    else:
+        atari = dict(ecfg.get("atari") or {})
+        env = make_atari_env(name, num_envs=n, **atari)
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def make_q_network(cfg: dict, env: EnvBase) -> QValueActor:
+    ncfg = cfg["network"]
+    if ncfg["type"] == "nature_cnn":
+        return make_nature_q_network(env.action_spec, in_keys=(ncfg.get("in_key", "pixels"),))
+    if ncfg["type"] == "mlp":
+        key = ncfg.get("in_key", "observation")
+        in_features = env.observation_spec[key].shape[-1]
+        return make_mlp_q_network(env.action_spec, in_features=in_features, num_cells=ncfg.get("num_cells", [50]),
+                                  activation=ncfg.get("activation", "relu"), in_keys=(key,))
+    raise ValueError(f"network.type must be 'nature_cnn' or 'mlp', got {ncfg['type']!r}")
+
+
+def make_optimizer(cfg: dict, params) -> torch.optim.Optimizer:
+    ocfg = cfg["optim"]
+    name = ocfg["name"].lower()
+    if name == "adam":
+        return torch.optim.Adam(params, lr=ocfg["lr"], eps=ocfg.get("eps", 1e-8),
+                                weight_decay=ocfg.get("weight_decay", 0.0))
+    if name == "rmsprop":
+        return torch.optim.RMSprop(params, lr=ocfg["lr"], alpha=ocfg.get("alpha", 0.95),
+                                   eps=ocfg.get("eps", 0.01), centered=ocfg.get("centered", True),
+                                   momentum=ocfg.get("momentum", 0.0))
+    if name == "sgd":
+        return torch.optim.SGD(params, lr=ocfg["lr"], momentum=ocfg.get("momentum", 0.0))
+    raise ValueError(f"optim.name must be 'adam', 'rmsprop' or 'sgd', got {ocfg['name']!r}")
+
+
+def _pixel_key(cfg: dict) -> str | None:
+    return cfg["network"].get("in_key", "pixels") if cfg["network"]["type"] == "nature_cnn" else None
+
+
+# --------------------------------------------------------------------------- trainer
+class DQNTrainer:
+    """Runs DQN / Double DQN as configured by a preset (see ``examples/configs/dqn_*.yaml``).
+
+    Writes, under ``run_dir``: ``config.yaml``, the logger's files (CSV scalars by
+    default: ``train/episode_return``, ``train/episode_return_raw``, ``train/loss``,
+    ``train/eps``, ``train/fps``, ``eval/return``), ``checkpoint.pt`` (+ ``buffer/``
+    when ``checkpoint.save_buffer``), ``episode_returns.csv`` and ``returns.png``.
+    """
+
+    def __init__(self, cfg: dict, run_dir: str | Path, *, resume: bool = False,
+                 stop_hook: Callable[[dict], None] | None = None):
+        self.cfg = copy.deepcopy(cfg)
+        self.run_dir = Path(run_dir)
+        self.stop_hook = stop_hook
+        ckpt_path = self.run_dir / "checkpoint.pt"
+        if not resume and ckpt_path.exists():
+            raise FileExistsError(f"{self.run_dir} already holds a checkpoint; resume it or choose another run dir")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        seed = int(cfg.get("seed", 0))
+        torch.manual_seed(seed)
+        np.random.seed(seed)
+        self.device = torch.device(cfg.get("device", "cpu"))
+
+        self.env = make_env(cfg, seed=seed)
+        self.q = make_q_network(cfg, self.env).to(self.device)
+        xcfg = cfg["exploration"]
+        self.greedy = EGreedyModule(self.env.action_spec, eps_init=xcfg["eps_init"], eps_end=xcfg["eps_end"],
+                                    annealing_num_steps=int(xcfg["annealing_frames"]))
+        self.policy = TensorDictSequential(self.q, self.greedy)
+        lcfg = cfg["loss"]
+        self.loss = DQNLoss(self.q, loss_function=lcfg.get("loss_function", "smooth_l1"), delay_value=True,
+                            double_dqn=bool(lcfg.get("double_dqn", False)), action_space=self.env.action_spec)
+        self.loss.make_value_estimator(gamma=lcfg["gamma"])
+        ucfg = cfg["updates"]
+        if ucfg.get("target_update", "hard") == "hard":
+            self.target_updater = HardUpdate(self.loss, value_network_update_interval=int(ucfg["target_update_interval"]))
+        elif ucfg["target_update"] == "soft":
+            self.target_updater = SoftUpdate(self.loss, tau=float(ucfg["tau"]))
+        else:
+            raise ValueError(f"updates.target_update must be 'hard' or 'soft', got {ucfg['target_update']!r}")
+        self.optim = make_optimizer(cfg, self.loss.parameters())
+        bcfg = cfg["buffer"]
+        scratch = bcfg.get("scratch_dir") or (self.run_dir / "buffer_storage")
+        self.buffer = make_replay_buffer(int(bcfg["size"]), int(bcfg["batch_size"]), storage=bcfg.get("storage", "tensor"),
+                                         scratch_dir=scratch, pixel_key=_pixel_key(cfg))
+        self.counters = {"frames": 0, "updates": 0, "episodes": 0, "update_credit": 0.0, "evals": 0,
+                         "last_eval_frames": 0, "last_ckpt_frames": 0, "wall_time": 0.0}
+        self.episode_log: list[tuple[int, int, float, float]] = []  # (episode, frames, return, raw return)
+        self.eval_log: list[tuple[int, float]] = []
+        self._logger = None
+        self._resumed = False
+        if resume and ckpt_path.exists():
+            self._load(ckpt_path)
+        with open(self.run_dir / "config.yaml", "w") as f:
+            import yaml
+
+            yaml.safe_dump(self.cfg, f, sort_keys=False)
+
+    # ---------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict:
+        return {
+            "config": self.cfg,
+            "loss": self.loss.state_dict(),
+            "greedy": self.greedy.state_dict(),
+            "optim": self.optim.state_dict(),
+            "target_updater": {"counter": getattr(self.target_updater, "counter", 0)},
+            "counters": dict(self.counters),
+            "episode_log": [list(e) for e in self.episode_log],
+            "eval_log": [list(e) for e in self.eval_log],
+            "rng": rng_state(),
+        }
+
+    def save(self) -> None:
+        if self.cfg["checkpoint"].get("save_buffer", False):
+            atomic_replace_dir(lambda d: self.buffer.dumps(d), self.run_dir / "buffer")
+        atomic_save(self.state_dict(), self.run_dir / "checkpoint.pt")
+
+    def _load(self, path: Path) -> None:
+        state = load_checkpoint(path)
+        check_config_compatible(state["config"], self.cfg, mutable=RESUMABLE_CHANGES)
+        self.loss.load_state_dict(state["loss"])
+        self.greedy.load_state_dict(state["greedy"])
+        self.optim.load_state_dict(state["optim"])
+        if hasattr(self.target_updater, "counter"):
+            self.target_updater.counter = state["target_updater"]["counter"]
+        self.counters.update(state["counters"])
+        self.episode_log = [tuple(e) for e in state["episode_log"]]
+        self.eval_log = [tuple(e) for e in state["eval_log"]]
+        set_rng_state(state["rng"])
+        buf_dir = recover_dir(self.run_dir / "buffer")
+        if self.cfg["checkpoint"].get("save_buffer", False) and buf_dir.exists():
+            self.buffer.loads(buf_dir)
+        # The envs restart from a reset: their emulator state is not checkpointed.
+        self.env.set_seed(int(self.cfg.get("seed", 0)) + 7919 * (self.counters["frames"] + 1))
+        self._resumed = True
+
+    # ---------------------------------------------------------------- pieces
+    @property
+    def logger(self):
+        if self._logger is None:
+            lcfg = self.cfg["logger"]
+            backend = lcfg.get("backend", "csv")
+            self._logger = get_logger(backend, logger_name=str(self.run_dir), experiment_name="logs") if backend else None
+        return self._logger
+
+    def _log(self, name: str, value: float, step: int) -> None:
+        if self.logger is not None:
+            self.logger.log_scalar(name, float(value), step=step)
+
+    def _make_collector(self):
+        ccfg = self.cfg["collector"]
+        remaining = int(ccfg["total_frames"]) - self.counters["frames"]
+        fpb = int(ccfg["frames_per_batch"])
+        init_random = max(0, int(ccfg.get("init_random_frames", 0)) - self.counters["frames"])
+        workers = int(ccfg.get("num_workers", 1))
+        kwargs = dict(frames_per_batch=fpb, total_frames=remaining, init_random_frames=init_random or None,
+                      device=self.device, storing_device="cpu", track_traj_ids=False)
+        if workers > 1:
+            seed = int(self.cfg.get("seed", 0))
+            cfg = self.cfg
+            fns = [_EnvFactory(cfg, seed + 1000 * (i + 1)) for i in range(workers)]
+            return MultiSyncCollector(fns, self.policy, **kwargs)
+        return Collector(self.env, self.policy, **kwargs)
+
+    def _update(self, num_updates: int) -> float | None:
+        losses = []
+        max_norm = self.cfg["updates"].get("max_grad_norm")
+        for _ in range(num_updates):
+            batch = self.buffer.sample().to(self.device)
+            loss = self.loss(batch)["loss"]
+            self.optim.zero_grad(set_to_none=True)
+            loss.backward()
+            if max_norm:
+                torch.nn.utils.clip_grad_norm_(self.loss.parameters(), float(max_norm))
+            self.optim.step()
+            self.target_updater.step()
+            losses.append(loss.detach())
+            self.counters["updates"] += 1
+        return float(torch.stack(losses).mean()) if losses else None
+
+    def evaluate(self) -> float:
+        """Mean return of ``eval.episodes`` greedy episodes (epsilon ``eval.eps``)."""
+        ecfg = self.cfg["eval"]
+        n = int(ecfg.get("episodes", 5))
+        env = make_env(self.cfg, num_envs=n, seed=int(self.cfg.get("seed", 0)) + 10_000 + self.counters["evals"])
+        eps = float(ecfg.get("eps", 0.0))
+        policy = self.q
+        if eps > 0:
+            policy = TensorDictSequential(self.q, EGreedyModule(env.action_spec, eps_init=eps, eps_end=eps,
+                                                                annealing_num_steps=1))
+        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM if eps > 0 else ExplorationType.DETERMINISTIC):
+            td = env.rollout(int(ecfg.get("max_steps", 10_000)), policy, break_when_any_done=False,
+                             break_when_all_done=True)
+        done = td["next", "done"].squeeze(-1)
+        ret = td["next", "episode_reward"].squeeze(-1)
+        # The return of each env's first episode; an unfinished one counts as it stands.
+        first = torch.where(done.any(-1), done.float().argmax(-1), torch.full_like(done[:, 0], done.shape[-1] - 1,
+                                                                                  dtype=torch.long))
+        returns = ret.gather(-1, first.unsqueeze(-1)).squeeze(-1)
+        env.close()
+        self.counters["evals"] += 1
+        return float(returns.mean())
+
+    # ---------------------------------------------------------------- loop
+    def train(self) -> dict:
+        cfg = self.cfg
+        ccfg, ucfg = cfg["collector"], cfg["updates"]
+        total = int(ccfg["total_frames"])
+        learning_starts = int(ucfg.get("learning_starts", ccfg.get("init_random_frames", 0)))
+        update_every = float(ucfg["update_every"])
+        eval_every = int(cfg["eval"].get("every_frames", 0) or 0)
+        ckpt_every = int(cfg["checkpoint"].get("every_frames", 0) or 0)
+        if self.counters["frames"] >= total:
+            return self.summary()
+        collector = self._make_collector()
+        bar = tqdm(total=total, initial=self.counters["frames"], unit="frame", dynamic_ncols=True,
+                   disable=not cfg["logger"].get("progress", True), desc=cfg["logger"].get("exp_name", "dqn"))
+        t_start = time.time()
+        wall0 = self.counters["wall_time"]
+        try:
+            for data in collector:
+                t_batch = time.time()
+                data = data.reshape(-1)
+                n = data.numel()
+                # The policy's outputs are recomputed by the loss: no need to store them.
+                self.buffer.extend(data.exclude("action_value", "chosen_action_value"))
+                self.counters["frames"] += n
+                self.greedy.step(n)
+                frames = self.counters["frames"]
+                self._log_episodes(data, frames)
+                loss = None
+                if frames >= learning_starts:
+                    self.counters["update_credit"] += n / update_every
+                    k = int(self.counters["update_credit"])
+                    self.counters["update_credit"] -= k
+                    loss = self._update(k)
+                    collector.update_policy_weights_()
+                self.counters["wall_time"] = wall0 + (time.time() - t_start)
+                if loss is not None:
+                    self._log("train/loss", loss, frames)
+                self._log("train/eps", float(self.greedy.eps), frames)
+                self._log("train/fps", n / max(time.time() - t_batch, 1e-9), frames)
+                if eval_every and frames - self.counters["last_eval_frames"] >= eval_every:
+                    self.counters["last_eval_frames"] = frames
+                    ret = self.evaluate()
+                    self.eval_log.append((frames, ret))
+                    self._log("eval/return", ret, frames)
+                    bar.set_postfix(eval_return=f"{ret:.3f}", refresh=False)
+                if ckpt_every and frames - self.counters["last_ckpt_frames"] >= ckpt_every:
+                    self.counters["last_ckpt_frames"] = frames
+                    self.save()
+                bar.update(n)
+                if self.stop_hook is not None:
+                    self.stop_hook(self.counters)
+        finally:
+            bar.close()
+            collector.shutdown()
+        self.save()
+        self.write_outputs()
+        return self.summary()
+
+    def _log_episodes(self, data, frames):
+        done = data["next", "done"].reshape(-1)
+        if not done.any():
+            return
+        rets = data["next", "episode_reward"].reshape(-1)[done]
+        raw_key = ("next", "episode_reward_raw")
+        raws = data[raw_key].reshape(-1)[done] if raw_key in data.keys(True) else rets
+        for r, rr in zip(rets.tolist(), raws.tolist()):
+            self.counters["episodes"] += 1
+            self.episode_log.append((self.counters["episodes"], frames, r, rr))
+        self._log("train/episode_return", float(rets.mean()), frames)
+        self._log("train/episode_return_raw", float(raws.mean()), frames)
+
+    def summary(self) -> dict:
+        rets = [e[2] for e in self.episode_log]
+        tail = rets[-max(1, len(rets) // 10):] if rets else []
+        return {
+            **{k: v for k, v in self.counters.items() if k != "update_credit"},
+            "buffer_size": len(self.buffer),
+            "mean_return_last_10pct": float(np.mean(tail)) if tail else float("nan"),
+            "last_eval_return": self.eval_log[-1][1] if self.eval_log else float("nan"),
+            "run_dir": str(self.run_dir),
+        }
+
+    def write_outputs(self) -> None:
+        """``episode_returns.csv``, ``eval_returns.csv``, ``summary.json`` and ``returns.png``."""
+        with open(self.run_dir / "episode_returns.csv", "w") as f:
+            f.write("episode,frames,return,return_raw\n")
+            for e in self.episode_log:
+                f.write(f"{e[0]},{e[1]},{e[2]:.6g},{e[3]:.6g}\n")
+        with open(self.run_dir / "eval_returns.csv", "w") as f:
+            f.write("frames,return\n")
+            for fr, r in self.eval_log:
+                f.write(f"{fr},{r:.6g}\n")
+        with open(self.run_dir / "summary.json", "w") as f:
+            json.dump(self.summary(), f, indent=2)
+        plot_returns(self.episode_log, self.eval_log, self.run_dir / "returns.png",
+                     title=f"{self.cfg['logger'].get('exp_name', 'dqn')}: {self.cfg['env']['name']}")
+
+
+class _EnvFactory:
+    """Picklable env constructor for multi-process collectors."""
+
+    def __init__(self, cfg, seed):
+        self.cfg, self.seed = cfg, seed
+
+    def __call__(self):
+        return make_env(self.cfg, seed=self.seed)
+
+
+def plot_returns(episode_log, eval_log, path, title="") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    if episode_log:
+        frames = np.array([e[1] for e in episode_log])
+        rets = np.array([e[2] for e in episode_log])
+        ax.plot(frames, rets, ".", alpha=0.15, ms=2, label="training episodes")
+        w = max(1, len(rets) // 50)
+        if len(rets) >= w:
+            smooth = np.convolve(rets, np.ones(w) / w, mode="valid")
+            ax.plot(frames[w - 1:], smooth, lw=2, label=f"training (mean of {w})")
+    if eval_log:
+        ax.plot([e[0] for e in eval_log], [e[1] for e in eval_log], "o-", label="greedy evaluation")
+    ax.set_xlabel("env steps (frames)")
+    ax.set_ylabel("episode return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def train_dqn(cfg: dict, run_dir: str | Path | None = None, *, resume: bool = False, **kwargs) -> dict:
+    """Builds a :class:`DQNTrainer` and trains it; returns its summary."""
+    if run_dir is None:
+        lcfg = cfg["logger"]
+        run_dir = Path(lcfg.get("log_dir", "runs")) / f"{lcfg.get('exp_name', 'dqn')}-{time.strftime('%Y%m%d-%H%M%S')}"
+    trainer = DQNTrainer(cfg, run_dir, resume=resume, **kwargs)
+    return trainer.train()

@@ -1,0 +1,111 @@
+import time
+
+import pytest
+import torch
+
+from gats_rl.config import load_config
+from gats_rl.envs import GoldfishLayout
+from gats_rl.trainers.checkpoint import load_checkpoint
+from gats_rl.trainers.dqn import DQNTrainer, TrainingInterrupted
+
+SMALL = [
+    "env.goldfish.width=5", "env.goldfish.height=5", "env.goldfish.bucket=[4,0]",
+    "env.num_envs=16", "collector.frames_per_batch=64", "collector.init_random_frames=1000",
+    "updates.learning_starts=1000", "exploration.annealing_frames=10000", "updates.target_update_interval=200",
+    "eval.every_frames=5000", "eval.episodes=4", "logger.progress=false", "checkpoint.every_frames=0",
+]
+
+
+def small_cfg(*extra):
+    return load_config("dqn_goldfish", [*SMALL, *extra])
+
+
+def optimal_return(layout: GoldfishLayout) -> float:
+    """Undiscounted return of the shortest path from start to bucket (no shark is ever in the way here)."""
+    steps = abs(layout.bucket[0] - layout.start[0]) + abs(layout.bucket[1] - layout.start[1])
+    return 1.0 - layout.step_cost * (steps - 1)
+
+
+def test_dqn_learns_small_goldfish_within_5_percent_of_optimal(tmp_path):
+    cfg = small_cfg("collector.total_frames=30000")
+    t0 = time.process_time()
+    trainer = DQNTrainer(cfg, tmp_path / "run")
+    before = trainer.evaluate()
+    summary = trainer.train()
+    cpu = time.process_time() - t0
+    opt = optimal_return(GoldfishLayout(width=5, height=5, bucket=(4, 0)))
+    assert opt == pytest.approx(0.85)
+    after = trainer.evaluate()
+    assert after >= 0.95 * opt, (before, after, summary)
+    assert after > before
+    assert cpu < 60 * 2, cpu  # 2 cores: under a minute of wall time
+    assert (tmp_path / "run" / "returns.png").stat().st_size > 0
+    assert (tmp_path / "run" / "episode_returns.csv").read_text().count("\n") == summary["episodes"] + 1
+
+
+def _short_run(run_dir, *extra, **kw):
+    trainer = DQNTrainer(small_cfg("collector.total_frames=4096", "checkpoint.save_buffer=true", *extra), run_dir, **kw)
+    return trainer, trainer.train()
+
+
+def test_seeded_runs_repeat_exactly(tmp_path):
+    t1, s1 = _short_run(tmp_path / "a")
+    t2, s2 = _short_run(tmp_path / "b")
+    assert t1.episode_log == t2.episode_log and len(t1.episode_log) > 10
+    for p1, p2 in zip(t1.q.parameters(), t2.q.parameters()):
+        assert torch.equal(p1, p2)
+    t3, _ = _short_run(tmp_path / "c", "seed=1")
+    assert not all(torch.equal(p1, p3) for p1, p3 in zip(t1.q.parameters(), t3.q.parameters()))
+
+
+def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
+    ref, ref_summary = _short_run(tmp_path / "ref", "checkpoint.every_frames=1024")
+
+    def crash(counters):
+        if counters["frames"] >= 2500:
+            raise TrainingInterrupted("simulated kill")
+
+    with pytest.raises(TrainingInterrupted):
+        _short_run(tmp_path / "run", "checkpoint.every_frames=1024", stop_hook=crash)
+    saved = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert saved["counters"]["frames"] == 2048  # the last checkpoint before the crash
+    resumed, summary = _short_run(tmp_path / "run", "checkpoint.every_frames=1024", resume=True)
+    for key in ("frames", "updates", "buffer_size", "last_ckpt_frames", "last_eval_frames"):
+        assert summary[key] == ref_summary[key], key
+    assert len(resumed.buffer) == len(ref.buffer) == 4096
+
+
+def test_resume_refuses_another_config(tmp_path):
+    _short_run(tmp_path / "run")
+    with pytest.raises(ValueError, match=r"another config.*optim.lr: checkpoint has 0.001, config has 0.5"):
+        _short_run(tmp_path / "run", "optim.lr=0.5", resume=True)
+    # Extending a run is allowed.
+    _, summary = _short_run(tmp_path / "run", "collector.total_frames=5120", resume=True)
+    assert summary["frames"] == 5120
+
+
+def test_new_run_refuses_to_overwrite_a_checkpoint(tmp_path):
+    _short_run(tmp_path / "run")
+    with pytest.raises(FileExistsError, match="already holds a checkpoint"):
+        _short_run(tmp_path / "run")
+
+
+def test_checkpoint_loads_with_weights_only(tmp_path):
+    _short_run(tmp_path / "run")
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert state["counters"]["frames"] == 4096
+    assert any(k.startswith("target_value_network_params") for k in state["loss"])
+
+
+def test_dqn_pong_smoke(tmp_path):
+    """The Atari path end to end: Nature CNN, memmap buffer with compact frames, Double DQN."""
+    cfg = load_config("dqn_pong_cpu_short", [
+        "collector.total_frames=320", "collector.init_random_frames=160", "updates.learning_starts=160",
+        "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=0", "logger.progress=false",
+    ])
+    trainer = DQNTrainer(cfg, tmp_path / "pong")
+    summary = trainer.train()
+    assert summary["frames"] == 320 and summary["updates"] == 40
+    batch = trainer.buffer.sample()
+    assert batch["pixels"].dtype == torch.uint8 and batch["next", "pixels"].shape[-3:] == (4, 84, 84)
+    assert torch.equal(batch["next", "pixels"][:, :3], batch["pixels"][:, 1:])
