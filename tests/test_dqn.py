@@ -10,8 +10,8 @@ from gats_rl.trainers.dqn import DQNTrainer, TrainingInterrupted
 
 SMALL = [
     "env.goldfish.width=5", "env.goldfish.height=5", "env.goldfish.bucket=[4,0]",
-    "env.num_envs=16", "collector.frames_per_batch=64", "collector.init_random_frames=1000",
-    "updates.learning_starts=1000", "exploration.annealing_frames=10000", "updates.target_update_interval=200",
+    "env.num_envs=16", "collector.frames_per_batch=64", "collector.init_random_frames=1024",
+    "updates.learning_starts=1024", "exploration.annealing_frames=10000", "updates.target_update_interval=200",
     "eval.every_frames=5000", "eval.episodes=4", "logger.progress=false", "checkpoint.every_frames=0",
 ]
 
@@ -27,7 +27,7 @@ def optimal_return(layout: GoldfishLayout) -> float:
 
 
 def test_dqn_learns_small_goldfish_within_5_percent_of_optimal(tmp_path):
-    cfg = small_cfg("collector.total_frames=30000")
+    cfg = small_cfg("collector.total_frames=30720")
     t0 = time.process_time()
     trainer = DQNTrainer(cfg, tmp_path / "run")
     before = trainer.evaluate()

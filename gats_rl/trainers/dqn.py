@@ -289,8 +289,8 @@ class DQNTrainer:
         t_start = time.time()
         wall0 = self.counters["wall_time"]
         try:
+            t_batch = time.time()
             for data in collector:
-                t_batch = time.time()
                 data = data.reshape(-1)
                 n = data.numel()
                 # The policy's outputs are recomputed by the loss: no need to store them.
@@ -300,8 +300,10 @@ class DQNTrainer:
                 frames = self.counters["frames"]
                 self._log_episodes(data, frames)
                 loss = None
-                if frames >= learning_starts:
-                    self.counters["update_credit"] += n / update_every
+                # Only frames past learning_starts earn updates (a batch may straddle it).
+                fresh = frames - max(frames - n, learning_starts)
+                if fresh > 0:
+                    self.counters["update_credit"] += fresh / update_every
                     k = int(self.counters["update_credit"])
                     self.counters["update_credit"] -= k
                     loss = self._update(k)
@@ -310,7 +312,9 @@ class DQNTrainer:
                 if loss is not None:
                     self._log("train/loss", loss, frames)
                 self._log("train/eps", float(self.greedy.eps), frames)
-                self._log("train/fps", n / max(time.time() - t_batch, 1e-9), frames)
+                now = time.time()
+                self._log("train/fps", n / max(now - t_batch, 1e-9), frames)  # collection + updates
+                t_batch = now
                 if eval_every and frames - self.counters["last_eval_frames"] >= eval_every:
                     self.counters["last_eval_frames"] = frames
                     ret = self.evaluate()
@@ -401,7 +405,10 @@ def plot_returns(episode_log, eval_log, path, title="") -> None:
     ax.set_ylabel("episode return")
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
+    if episode_log or eval_log:
+        ax.legend(loc="lower right")
+    else:
+        ax.text(0.5, 0.5, "no episode finished yet", ha="center", transform=ax.transAxes)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
