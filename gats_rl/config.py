@@ -15,9 +15,34 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+import re
+
 import yaml
 
 __all__ = ["CONFIG_DIR", "available_presets", "load_config", "apply_overrides", "config_get"]
+
+
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that reads ``1e-4`` as a float (YAML 1.1, PyYAML's default, needs ``1.0e-4``)."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(
+        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+        |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+        |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+        |[-+]?\.(?:inf|Inf|INF)
+        |\.(?:nan|NaN|NAN))$""",
+        re.X,
+    ),
+    list("-+0123456789."),
+)
+
+
+def parse_yaml(text):
+    return yaml.load(text, Loader=_Loader)
+
 
 #: Presets shipped with the repository.
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "examples" / "configs"
@@ -55,7 +80,7 @@ def _load_preset(preset: str | Path, seen: tuple = ()) -> dict:
     if path in seen:
         raise ValueError(f"preset {path} includes itself through 'base:'")
     with open(path) as f:
-        cfg = yaml.safe_load(f) or {}
+        cfg = parse_yaml(f) or {}
     if not isinstance(cfg, dict):
         raise ValueError(f"preset {path} must hold a mapping, got {type(cfg).__name__}")
     base = cfg.pop("base", None)
@@ -88,7 +113,7 @@ def apply_overrides(cfg: dict, overrides: Iterable[str]) -> dict:
                 f"override {item!r}: unknown key {key!r}; keys here: {sorted(node)} "
                 f"(prefix with '+' to add a new key)"
             )
-        node[parts[-1]] = yaml.safe_load(raw) if raw != "" else None
+        node[parts[-1]] = parse_yaml(raw) if raw != "" else None
     return cfg
 
 
