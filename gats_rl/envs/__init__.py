@@ -2,6 +2,7 @@
 
 from gats_rl.envs.atari import REDUCED_ACTION_SETS, AtariEnv, atari_game_info, available_games, make_atari_env
 from gats_rl.envs.goldfish import ACTION_DELTAS, ACTION_NAMES, GoldfishEnv, GoldfishLayout
+from gats_rl.envs.model_based import GoldfishTrueModel, TrueModelEnv
 
 __all__ = [
     "AtariEnv",
@@ -13,4 +14,6 @@ __all__ = [
     "GoldfishLayout",
     "ACTION_NAMES",
     "ACTION_DELTAS",
+    "TrueModelEnv",
+    "GoldfishTrueModel",
 ]

@@ -1,3 +1,5 @@
-"""Tree-search planners on model-based envs (the GATS planner lands here; see the planner issue)."""
+"""Tree-search planners on TorchRL model-based envs (the GATS planner)."""
 
-__all__: list[str] = []
+from gats_rl.planners.tree import TreeSearchPolicy, TreeSearchResult, encode_actions, tree_search, tree_size
+
+__all__ = ["TreeSearchPolicy", "TreeSearchResult", "encode_actions", "tree_search", "tree_size"]

@@ -1,0 +1,148 @@
+"""Model-based envs for planning: a TorchRL ``ModelBasedEnvBase`` over a known,
+deterministic transition function (the *true* model).
+
+``TrueModelEnv`` lets the GATS planner search with the exact dynamics, as in the
+paper's Goldfish study, or with any deterministic simulator a user writes as a
+``TensorDictModule``. It is batch-unlocked (``batch_size=[]``): a tree level of any
+number of nodes is one ``step`` call.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from torch import nn
+from torchrl.data import Categorical, Composite, OneHot, TensorSpec, Unbounded
+from torchrl.envs.model_based import ModelBasedEnvBase
+
+from gats_rl.envs.goldfish import GoldfishEnv, GoldfishLayout
+
+__all__ = ["TrueModelEnv", "GoldfishTrueModel", "action_index"]
+
+
+def action_index(action: torch.Tensor, spec: TensorSpec) -> torch.Tensor:
+    """Categorical index of ``action`` under ``spec`` (one-hot or categorical)."""
+    if isinstance(spec, OneHot):
+        return action.to(torch.uint8).argmax(-1)
+    if spec.shape and spec.shape[-1] == 1:
+        return action.squeeze(-1).long()
+    return action.long()
+
+
+class TrueModelEnv(ModelBasedEnvBase):
+    """A deterministic model as a batch-unlocked TorchRL env.
+
+    The ``world_model`` reads the state keys of ``observation_spec`` and ``"action"``,
+    and writes the next values of those keys, ``"reward"`` (``[..., 1]``) and
+    ``"terminated"`` (bool ``[..., 1]``). This env writes, under ``"next"``, the
+    observation keys, ``"reward"``, ``"terminated"``, ``"done"`` (= terminated) and
+    ``"truncated"`` (always False: a model has no time limit; the real env's
+    truncation stays with the real env).
+
+    Reset returns the state keys found in the input tensordict (so a planner can
+    start from any real state) or, when there are none, ``start_state`` expanded to
+    the requested batch.
+
+    Args:
+        world_model: a ``TensorDictModuleBase`` as above.
+        observation_spec: a ``Composite`` of the state keys, with no batch dims.
+        action_spec: ``OneHot`` or ``Categorical``, with no batch dims.
+        start_state: the state returned by an argument-less reset.
+    """
+
+    def __init__(
+        self,
+        world_model: TensorDictModuleBase,
+        observation_spec: Composite,
+        action_spec: TensorSpec,
+        *,
+        start_state: TensorDictBase | None = None,
+        device: torch.device | str = "cpu",
+    ):
+        super().__init__(world_model, device=device, batch_size=torch.Size([]))
+        if not isinstance(action_spec, (OneHot, Categorical)):
+            raise ValueError(f"TrueModelEnv needs a OneHot or Categorical action spec, got {type(action_spec).__name__}")
+        self.observation_spec = observation_spec.to(self.device)
+        self.action_spec = action_spec.to(self.device)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+        self.full_done_spec = Composite(
+            {k: Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
+             for k in ("done", "terminated", "truncated")},
+            device=self.device,
+        )
+        self._state_keys = list(self.observation_spec.keys(True, True))
+        self.start_state = None if start_state is None else start_state.to(self.device)
+
+    @property
+    def state_keys(self) -> list:
+        return list(self._state_keys)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if tensordict is not None and all(k in tensordict.keys(True, True) for k in self._state_keys):
+            out = tensordict.select(*self._state_keys).clone()
+        elif self.start_state is not None:
+            shape = tensordict.batch_size if tensordict is not None else torch.Size([])
+            out = self.start_state.select(*self._state_keys).expand(shape).clone()
+        else:
+            raise ValueError(
+                f"TrueModelEnv.reset needs the state keys {self._state_keys} in its input "
+                f"or a start_state; got keys {None if tensordict is None else list(tensordict.keys(True, True))}"
+            )
+        done = torch.zeros(*out.batch_size, 1, dtype=torch.bool, device=self.device)
+        out.update({"done": done, "terminated": done.clone(), "truncated": done.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self.world_model(tensordict.select(*self._state_keys, "action").copy())
+        terminated = out.get("terminated").to(torch.bool)
+        return TensorDict(
+            {
+                **{k: out.get(k) for k in self._state_keys},
+                "reward": out.get("reward"),
+                "terminated": terminated,
+                "done": terminated.clone(),
+                "truncated": torch.zeros_like(terminated),
+            },
+            batch_size=tensordict.batch_size,
+            device=self.device,
+        )
+
+    @classmethod
+    def from_goldfish(
+        cls, layout: GoldfishLayout | GoldfishEnv | None = None, *, action_encoding: str = "categorical",
+        device: torch.device | str = "cpu",
+    ) -> TrueModelEnv:
+        """The Goldfish gridworld's exact model. Its state keys are ``"observation"``
+        (what a Q network reads) and ``"position"`` (the exact state, a transposition key)."""
+        if isinstance(layout, GoldfishEnv):
+            action_encoding = layout.action_encoding
+            layout = layout.layout
+        env = GoldfishEnv(layout, action_encoding=action_encoding, device=device)
+        model = TensorDictModule(
+            GoldfishTrueModel(env), in_keys=["position", "action"],
+            out_keys=["observation", "position", "reward", "terminated"],
+        )
+        obs_spec = Composite(observation=env.observation_spec["observation"], position=env.observation_spec["position"])
+        start = env.reset().select("observation", "position")
+        return cls(model, obs_spec, env.action_spec, start_state=start, device=device)
+
+
+class GoldfishTrueModel(nn.Module):
+    """``(position, action) -> (observation, next position, reward [..., 1], terminated [..., 1])``
+    for any leading shape: :meth:`GoldfishLayout.transition` as a module."""
+
+    def __init__(self, env: GoldfishEnv):
+        super().__init__()
+        self.layout = env.layout
+        self.action_encoding = env.action_encoding
+        self.register_buffer("grid", env.layout.terminal_grid(env.device), persistent=False)
+        self.register_buffer("scale", env._scale.clone(), persistent=False)
+
+    def forward(self, position: torch.Tensor, action: torch.Tensor) -> Sequence[torch.Tensor]:
+        if self.action_encoding == "one_hot":
+            action = action.to(torch.uint8).argmax(-1)
+        nxt, reward, terminated = self.layout.transition(position, action.long(), self.grid)
+        return nxt.to(torch.float32) / self.scale, nxt, reward.unsqueeze(-1), terminated.unsqueeze(-1)

@@ -1,0 +1,202 @@
+import itertools
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.data import Categorical, Composite, OneHot, Unbounded
+from torchrl.envs.model_based import ModelBasedEnvBase
+from torchrl.envs.utils import check_env_specs
+
+from gats_rl.envs import GoldfishEnv, GoldfishLayout, TrueModelEnv
+from gats_rl.planners import TreeSearchPolicy, tree_search, tree_size
+
+
+class TableModelEnv(ModelBasedEnvBase):
+    """A user-written model env: a random deterministic finite MDP given by tables.
+
+    State key "state" (int64 [1]); reads "action" (categorical or one-hot)."""
+
+    def __init__(self, next_state, reward, terminal, one_hot=False):
+        super().__init__(torch.nn.Identity(), batch_size=torch.Size([]))
+        self.next_state, self.reward_table, self.terminal = next_state, reward, terminal
+        n_states, n_actions = next_state.shape
+        self.observation_spec = Composite(state=Categorical(n_states, shape=(1,), dtype=torch.int64))
+        self.action_spec = OneHot(n_actions) if one_hot else Categorical(n_actions)
+        self.reward_spec = Unbounded(shape=(1,))
+        self.one_hot = one_hot
+
+    def _reset(self, tensordict=None, **kwargs):
+        shape = tensordict.batch_size if tensordict is not None else torch.Size([])
+        state = tensordict.get("state") if tensordict is not None and "state" in tensordict.keys() else torch.zeros(*shape, 1, dtype=torch.int64)
+        return TensorDict({"state": state.clone(), "done": torch.zeros(*shape, 1, dtype=torch.bool)}, shape)
+
+    def _step(self, tensordict):
+        s = tensordict.get("state").squeeze(-1)
+        a = tensordict.get("action")
+        a = a.to(torch.uint8).argmax(-1) if self.one_hot else a
+        shape = tensordict.batch_size
+        return TensorDict(
+            {"state": self.next_state[s, a].unsqueeze(-1), "reward": self.reward_table[s, a].unsqueeze(-1),
+             "done": self.terminal[s, a].unsqueeze(-1)},
+            shape,
+        )
+
+
+def random_mdp(n_states, n_actions, seed, p_terminal=0.15):
+    g = torch.Generator().manual_seed(seed)
+    nxt = torch.randint(n_states, (n_states, n_actions), generator=g)
+    rew = torch.randn(n_states, n_actions, generator=g)
+    term = torch.rand(n_states, n_actions, generator=g) < p_terminal
+    q = torch.randn(n_states, n_actions, generator=g)
+    return nxt, rew, term, q
+
+
+def q_module(q_table):
+    return TensorDictModule(lambda s: q_table[s.squeeze(-1)], in_keys=["state"], out_keys=["action_value"])
+
+
+def brute_force_xi(s0, nxt, rew, term, q, depth, gamma):
+    n_actions = nxt.shape[1]
+    if depth == 0:
+        return q[s0].clone()
+    best = torch.full((n_actions,), -float("inf"), dtype=torch.float64)
+    for seq in itertools.product(range(n_actions), repeat=depth):
+        s, ret, ended = s0, 0.0, False
+        for h, a in enumerate(seq):
+            ret += gamma**h * float(rew[s, a])
+            if bool(term[s, a]):
+                ended = True
+                break
+            s = int(nxt[s, a])
+        if not ended:
+            ret += gamma**depth * float(q[s].max())
+        best[seq[0]] = max(best[seq[0]], ret)
+    return best.float()
+
+
+@pytest.mark.parametrize("batch, n_actions, depth", [(1, 2, 1), (3, 3, 2), (4, 2, 4), (2, 4, 3), (5, 3, 0)])
+@pytest.mark.parametrize("one_hot", [False, True])
+def test_xi_equals_brute_force_enumeration(batch, n_actions, depth, one_hot):
+    n_states, gamma = 7, 0.9
+    nxt, rew, term, q = random_mdp(n_states, n_actions, seed=batch * 100 + depth)
+    env = TableModelEnv(nxt, rew, term, one_hot=one_hot)
+    roots = torch.randint(n_states, (batch, 1), generator=torch.Generator().manual_seed(depth))
+    root = TensorDict({"state": roots}, [batch])
+    res = tree_search(root, env, q_module(q), depth=depth, gamma=gamma)
+    expected = torch.stack([brute_force_xi(int(s), nxt, rew, term, q, depth, gamma) for s in roots.squeeze(-1)])
+    torch.testing.assert_close(res.values, expected, atol=1e-5, rtol=1e-5)
+    assert torch.equal(res.action, expected.argmax(-1))
+    assert term.any()  # the trees do contain terminals
+    # the transposition merge gives the same values on the same tree
+    merged = tree_search(root, env, q_module(q), depth=depth, gamma=gamma, transposition_key="state")
+    torch.testing.assert_close(merged.values, res.values, atol=1e-5, rtol=1e-5)
+    for m, plain in zip(merged.nodes_per_level[1:], res.nodes_per_level[1:]):
+        assert m <= min(plain, n_states * n_actions)
+
+
+def test_batch_of_roots_equals_each_root_alone():
+    nxt, rew, term, q = random_mdp(9, 3, seed=3)
+    env = TableModelEnv(nxt, rew, term)
+    root = TensorDict({"state": torch.arange(9).unsqueeze(-1)}, [9])
+    together = tree_search(root, env, q_module(q), depth=3, gamma=0.95).values
+    alone = torch.cat([tree_search(root[i : i + 1], env, q_module(q), depth=3, gamma=0.95).values for i in range(9)])
+    torch.testing.assert_close(together, alone)
+    chunked = tree_search(root, env, q_module(q), depth=3, gamma=0.95, chunk_size=5).values
+    torch.testing.assert_close(together, chunked)
+
+
+def test_each_level_is_one_batched_model_call_and_terminals_are_pruned():
+    nxt, rew, term, q = random_mdp(6, 3, seed=4, p_terminal=0.0)
+    env = TableModelEnv(nxt, rew, term)
+    calls = []
+    orig = env._step
+    env._step = lambda td: (calls.append(td.shape[0]), orig(td))[1]
+    root = TensorDict({"state": torch.zeros(4, 1, dtype=torch.int64)}, [4])
+    res = tree_search(root, env, q_module(q), depth=3, gamma=0.9)
+    assert calls == [4 * 3, 4 * 9, 4 * 27] == res.nodes_per_level
+    assert sum(calls) == tree_size(4, 3, 3)
+    # all transitions terminal: nothing is expanded below the first level
+    env2 = TableModelEnv(nxt, rew, torch.ones_like(term))
+    res2 = tree_search(root, env2, q_module(q), depth=3, gamma=0.9)
+    assert res2.nodes_per_level == [12, 0, 0]
+    torch.testing.assert_close(res2.values, rew[0].expand(4, 3))
+
+
+def test_depth_zero_is_greedy_q_and_policy_writes_its_keys():
+    nxt, rew, term, q = random_mdp(5, 4, seed=5)
+    env = TableModelEnv(nxt, rew, term, one_hot=True)
+    policy = TreeSearchPolicy(env, q_module(q), depth=0, gamma=0.9)
+    td = TensorDict({"state": torch.arange(5).unsqueeze(-1)}, [5])
+    out = policy(td)
+    assert torch.equal(out["action"].long().argmax(-1), q.argmax(-1))
+    assert out["action"].shape == (5, 4)
+    torch.testing.assert_close(out["plan_value"], q)
+    torch.testing.assert_close(out["chosen_plan_value"], q.max(-1, keepdim=True).values)
+    single = policy(TensorDict({"state": torch.tensor([2])}, []))
+    assert single["action"].shape == (4,) and single["plan_value"].shape == (4,)
+
+
+def test_node_budget_error_names_depth_actions_and_bytes():
+    nxt, rew, term, q = random_mdp(5, 6, seed=6)
+    env = TableModelEnv(nxt, rew, term)
+    root = TensorDict({"state": torch.zeros(8, 1, dtype=torch.int64)}, [8])
+    with pytest.raises(MemoryError, match=r"depth-9 tree over 6 actions for 8 roots has 80,621,568 leaves: 0.60 GiB"):
+        tree_search(root, env, q_module(q), depth=9, gamma=0.9, max_tree_bytes=2**28)
+
+
+def test_spec_mismatches_raise_clear_errors():
+    nxt, rew, term, q = random_mdp(5, 3, seed=7)
+    env = TableModelEnv(nxt, rew, term)
+    root = TensorDict({"observation": torch.zeros(2, 1)}, [2])
+    with pytest.raises(KeyError, match=r"lacks the model env's state keys \['state'\]"):
+        tree_search(root, env, q_module(q), depth=1, gamma=0.9)
+    root = TensorDict({"state": torch.zeros(2, 1, dtype=torch.int64)}, [2])
+    with pytest.raises(ValueError, match="writes 'action_value' with 4 action values, but the model env has 3"):
+        tree_search(root, env, q_module(torch.zeros(5, 4)), depth=1, gamma=0.9)
+    with pytest.raises(ValueError, match="must be batch-unlocked"):
+        TreeSearchPolicy(GoldfishEnv(batch_size=[2]), q_module(q), depth=1)
+
+
+def goldfish_q_star(layout, gamma, iters=400):
+    """Value iteration on the exact model (no time limit)."""
+    xs, ys = torch.meshgrid(torch.arange(layout.width), torch.arange(layout.height), indexing="ij")
+    pos = torch.stack([xs, ys], -1).reshape(-1, 2)
+    nxt, rew, term = zip(*[layout.transition(pos, torch.full((pos.shape[0],), a)) for a in range(4)])
+    nxt, rew, term = torch.stack(nxt, 1), torch.stack(rew, 1), torch.stack(term, 1)
+    q = torch.zeros(layout.width, layout.height, 4)
+    for _ in range(iters):
+        v = q.max(-1).values
+        q = (rew + gamma * (~term) * v[nxt[..., 0], nxt[..., 1]]).reshape(layout.width, layout.height, 4)
+    return q
+
+
+@pytest.mark.parametrize("encoding", ["categorical", "one_hot"])
+def test_goldfish_true_model_env(encoding):
+    layout = GoldfishLayout()
+    env = TrueModelEnv.from_goldfish(layout, action_encoding=encoding)
+    check_env_specs(env)
+    real = GoldfishEnv(layout, batch_size=[6], action_encoding=encoding)
+    td = real.rollout(30)
+    model_td = env.step(td.select("observation", "position", "action").reshape(-1))
+    for key in ("observation", "position", "reward", "terminated"):
+        torch.testing.assert_close(model_td["next", key], td["next", key].reshape(-1, *td["next", key].shape[2:]))
+
+
+def test_goldfish_deep_tree_with_transpositions_finds_the_optimal_path():
+    """Depth 10 over 4 actions (about 10^6 leaves as a plain tree) from the start with Q = 0:
+    the merged tree sees the bucket 9 steps right and values it exactly."""
+    layout = GoldfishLayout()
+    env = TrueModelEnv.from_goldfish(layout)
+    zero_q = TensorDictModule(lambda o: torch.zeros(*o.shape[:-1], 4), in_keys=["observation"], out_keys=["action_value"])
+    policy = TreeSearchPolicy(env, zero_q, depth=10, gamma=0.99, transposition_key="position", max_tree_bytes=2**20)
+    root = env.reset().unsqueeze(0)
+    policy(root)
+    expected_right = sum(-0.05 * 0.99**h for h in range(8)) + 0.99**8 * 1.0
+    assert int(root["action"]) == 3  # right
+    assert float(root["plan_value"][0, 3]) == pytest.approx(expected_right, abs=1e-5)
+    # q* from value iteration: depth-10 planning with Q = 0 is exact here (the bucket is 9 steps away)
+    q_star = goldfish_q_star(layout, 0.99)
+    assert float(root["plan_value"][0, 3]) == pytest.approx(float(q_star[0, 0, 3]), abs=1e-5)
+    with pytest.raises(MemoryError):
+        TreeSearchPolicy(env, zero_q, depth=10, gamma=0.99, max_tree_bytes=2**20)(env.reset().unsqueeze(0))
