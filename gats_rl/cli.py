@@ -5,6 +5,7 @@ Examples::
     gats-rl dqn                                   # DQN on Goldfish (preset dqn_goldfish)
     gats-rl dqn --preset dqn_pong collector.total_frames=100000
     gats-rl dqn --resume runs/dqn_pong-20261212-101500
+    gats-rl gats --env goldfish --depth 2         # GATS with the true model (preset gats_goldfish)
     gats-rl presets                               # list the YAML presets
     gats-rl atari-info Pong                       # modes, difficulties, actions of a game
 """
@@ -40,6 +41,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
 
+    p = sub.add_parser("gats", help="train GATS: DQN acting through the tree-search planner",
+                       description="Train GATS (Algorithm 1): DQN / Double DQN whose actions come from a depth-H "
+                       "tree search on a model env. Goldfish uses the exact model.")
+    p.add_argument("--preset", default=None, help="preset name or YAML path (default: gats_<env>)")
+    p.add_argument("--env", default="goldfish", help="shortcut for the preset gats_<env> (default: goldfish)")
+    p.add_argument("--depth", type=int, default=None, help="tree depth H (planner.depth); 0 is plain DQN")
+    p.add_argument("--run-dir", default=None, help="output folder (default: <logger.log_dir>/<exp_name>-<time>)")
+    p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue the run in RUN_DIR")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+
     p = sub.add_parser("presets", help="list the YAML presets")
     p.add_argument("name", nargs="?", help="print this preset, resolved")
 
@@ -48,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _cmd_dqn(args) -> int:
+def _cmd_dqn(args, trainer: str = "dqn") -> int:
     import yaml
 
     from gats_rl.config import load_config
@@ -65,16 +77,27 @@ def _cmd_dqn(args) -> int:
     if args.print_config:
         print(yaml.safe_dump(cfg, sort_keys=False))
         return 0
-    from gats_rl.trainers.dqn import train_dqn
+    if trainer == "gats":
+        from gats_rl.trainers.gats import train_gats as train
+    else:
+        from gats_rl.trainers.dqn import train_dqn as train
 
     if run_dir is None:
         lcfg = cfg["logger"]
         run_dir = Path(lcfg.get("log_dir", "runs")) / f"{lcfg.get('exp_name', 'dqn')}-{time.strftime('%Y%m%d-%H%M%S')}"
-    print(f"gats-rl dqn: {cfg['env']['name']}, writing to {run_dir}", flush=True)
-    summary = train_dqn(cfg, run_dir, resume=bool(args.resume))
+    print(f"gats-rl {trainer}: {cfg['env']['name']}, writing to {run_dir}", flush=True)
+    summary = train(cfg, run_dir, resume=bool(args.resume))
     print(json.dumps(summary, indent=2))
     print(f"returns plot: {Path(run_dir) / 'returns.png'}\nlogs: {run_dir}")
     return 0
+
+
+def _cmd_gats(args) -> int:
+    if args.preset is None:
+        args.preset = f"gats_{args.env.lower()}"
+    if args.depth is not None:
+        args.overrides = [f"planner.depth={args.depth}", *args.overrides]
+    return _cmd_dqn(args, trainer="gats")
 
 
 def _cmd_presets(args) -> int:
@@ -109,7 +132,7 @@ def _cmd_atari_info(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"dqn": _cmd_dqn, "presets": _cmd_presets, "atari-info": _cmd_atari_info}[args.command](args)
+        return {"dqn": _cmd_dqn, "gats": _cmd_gats, "presets": _cmd_presets, "atari-info": _cmd_atari_info}[args.command](args)
     except (ValueError, FileExistsError) as err:
         print(f"gats-rl {args.command}: error: {err}", file=sys.stderr)
         return 2

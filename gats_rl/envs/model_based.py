@@ -9,12 +9,9 @@ number of nodes is one ``step`` call.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
-from torch import nn
+from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Categorical, Composite, OneHot, TensorSpec, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
@@ -121,18 +118,24 @@ class TrueModelEnv(ModelBasedEnvBase):
             action_encoding = layout.action_encoding
             layout = layout.layout
         env = GoldfishEnv(layout, action_encoding=action_encoding, device=device)
-        model = TensorDictModule(
-            GoldfishTrueModel(env), in_keys=["position", "action"],
-            out_keys=["observation", "position", "reward", "terminated"],
-        )
+        model = GoldfishTrueModel(env)
         obs_spec = Composite(observation=env.observation_spec["observation"], position=env.observation_spec["position"])
         start = env.reset().select("observation", "position")
         return cls(model, obs_spec, env.action_spec, start_state=start, device=device)
 
 
-class GoldfishTrueModel(nn.Module):
-    """``(position, action) -> (observation, next position, reward [..., 1], terminated [..., 1])``
-    for any leading shape: :meth:`GoldfishLayout.transition` as a module."""
+class GoldfishTrueModel(TensorDictModuleBase):
+    """:meth:`GoldfishLayout.transition` as a tensordict module, for any leading shape.
+
+    Reads ``"position"`` and ``"action"``; writes the next ``"observation"`` and
+    ``"position"``, ``"reward"`` (``[..., 1]``) and ``"terminated"`` (``[..., 1]``).
+    Written by hand rather than as a ``TensorDictModule`` because the latter passes
+    every output through ``TensorDict.from_any``, which looks for pandas on each call
+    (~50 us per output here), more than the transition itself costs.
+    """
+
+    in_keys = ["position", "action"]
+    out_keys = ["observation", "position", "reward", "terminated"]
 
     def __init__(self, env: GoldfishEnv):
         super().__init__()
@@ -141,8 +144,13 @@ class GoldfishTrueModel(nn.Module):
         self.register_buffer("grid", env.layout.terminal_grid(env.device), persistent=False)
         self.register_buffer("scale", env._scale.clone(), persistent=False)
 
-    def forward(self, position: torch.Tensor, action: torch.Tensor) -> Sequence[torch.Tensor]:
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
         if self.action_encoding == "one_hot":
             action = action.to(torch.uint8).argmax(-1)
-        nxt, reward, terminated = self.layout.transition(position, action.long(), self.grid)
-        return nxt.to(torch.float32) / self.scale, nxt, reward.unsqueeze(-1), terminated.unsqueeze(-1)
+        nxt, reward, terminated = self.layout.transition(tensordict.get("position"), action.long(), self.grid)
+        tensordict.set("observation", nxt.to(torch.float32) / self.scale)
+        tensordict.set("position", nxt)
+        tensordict.set("reward", reward.unsqueeze(-1))
+        tensordict.set("terminated", terminated.unsqueeze(-1))
+        return tensordict

@@ -74,8 +74,10 @@ def tree_size(batch: int, num_actions: int, depth: int) -> int:
 class TreeSearchResult:
     """``values``: ``Xi(x, a)`` ``[B, A]``; ``action``: their argmax ``[B]``;
     ``levels``: when asked for, one transition tensordict per depth (the model's
-    step output, with ``"parent"``, the index of the expanded node in the level
-    above, and ``"node_value"``, the backed-up value of the child node or ``0`` when
+    step output, with ``"parent"``, the index of the expanded node in this level
+    (node ``j``'s transitions are rows ``j*A .. j*A+A-1``; the root level's nodes are
+    the ``B`` roots), ``"child"``, the index of the reached node in the next level
+    (``-1``: terminal, not expanded), and ``"node_value"``, the backed-up value of the child node or ``0`` when
     terminal); ``nodes_per_level``: how many nodes each level stepped."""
 
     values: torch.Tensor
@@ -186,6 +188,7 @@ def tree_search(
         children.append(child.reshape(n, num_actions))
         if return_levels:
             stepped.set("parent", parent)
+            stepped.set("child", child)
             transitions.append(stepped)
         nodes = nxt.select(*state_keys)[keep]
 

@@ -137,7 +137,9 @@ class DQNTrainer:
         xcfg = cfg["exploration"]
         self.greedy = EGreedyModule(self.env.action_spec, eps_init=xcfg["eps_init"], eps_end=xcfg["eps_end"],
                                     annealing_num_steps=int(xcfg["annealing_frames"]))
-        self.policy = TensorDictSequential(self.q, self.greedy)
+        # What picks the greedy action: Q itself here, a tree-search planner in GATS.
+        self.actor = self._make_actor()
+        self.policy = TensorDictSequential(self.actor, self.greedy)
         lcfg = cfg["loss"]
         self.loss = DQNLoss(self.q, loss_function=lcfg.get("loss_function", "smooth_l1"), delay_value=True,
                             double_dqn=bool(lcfg.get("double_dqn", False)), action_space=self.env.action_spec)
@@ -225,7 +227,9 @@ class DQNTrainer:
         init_random = max(0, int(ccfg.get("init_random_frames", 0)) - self.counters["frames"])
         workers = int(ccfg.get("num_workers", 1))
         kwargs = dict(frames_per_batch=fpb, total_frames=remaining, init_random_frames=init_random or None,
-                      device=self.device, storing_device="cpu", track_traj_ids=False)
+                      device=self.device, storing_device="cpu", track_traj_ids=False,
+                      # Our policies need no env transforms (the planner holds its model env).
+                      auto_register_policy_transforms=False)
         if workers > 1:
             seed = int(self.cfg.get("seed", 0))
             cfg = self.cfg
@@ -233,11 +237,23 @@ class DQNTrainer:
             return MultiSyncCollector(fns, self.policy, **kwargs)
         return Collector(self.env, self.policy, **kwargs)
 
+    #: Policy outputs not stored in the replay buffer (the loss recomputes them).
+    policy_output_keys = ("action_value", "chosen_action_value")
+
+    def _make_actor(self):
+        return self.q
+
+    def _sample_batch(self):
+        return self.buffer.sample().to(self.device)
+
+    def _after_batch(self, data) -> None:
+        """Called after each collected batch is stored (GATS stores its generated transitions here)."""
+
     def _update(self, num_updates: int) -> float | None:
         losses = []
         max_norm = self.cfg["updates"].get("max_grad_norm")
         for _ in range(num_updates):
-            batch = self.buffer.sample().to(self.device)
+            batch = self._sample_batch()
             loss = self.loss(batch)["loss"]
             self.optim.zero_grad(set_to_none=True)
             loss.backward()
@@ -255,9 +271,10 @@ class DQNTrainer:
         n = int(ecfg.get("episodes", 5))
         env = make_env(self.cfg, num_envs=n, seed=int(self.cfg.get("seed", 0)) + 10_000 + self.counters["evals"])
         eps = float(ecfg.get("eps", 0.0))
-        policy = self.q
+        actor = getattr(self, "eval_actor", self.actor)
+        policy = actor
         if eps > 0:
-            policy = TensorDictSequential(self.q, EGreedyModule(env.action_spec, eps_init=eps, eps_end=eps,
+            policy = TensorDictSequential(actor, EGreedyModule(env.action_spec, eps_init=eps, eps_end=eps,
                                                                 annealing_num_steps=1))
         with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM if eps > 0 else ExplorationType.DETERMINISTIC):
             td = env.rollout(int(ecfg.get("max_steps", 10_000)), policy, break_when_any_done=False,
@@ -294,7 +311,8 @@ class DQNTrainer:
                 data = data.reshape(-1)
                 n = data.numel()
                 # The policy's outputs are recomputed by the loss: no need to store them.
-                self.buffer.extend(data.exclude("action_value", "chosen_action_value"))
+                self.buffer.extend(data.exclude(*self.policy_output_keys))
+                self._after_batch(data)
                 self.counters["frames"] += n
                 self.greedy.step(n)
                 frames = self.counters["frames"]

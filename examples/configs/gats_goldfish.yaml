@@ -1,0 +1,18 @@
+# GATS with the true model on the Goldfish gridworld (the paper's study; the full study preset comes with issue 5).
+base: dqn_goldfish
+planner:
+  depth: 2                   # paper's study: 1, 2, 4, 10 (0 = plain DQN)
+  model: exact               # the exact model, as the paper gives GATS in this study
+  transposition_key: position  # merge equal grid cells per level (exact; needed for depth 10)
+  chunk_size: null
+  max_tree_bytes: 1073741824
+dyna:
+  enabled: false             # GATS + Dyna-Q: generated transitions into a second buffer
+  strategy: leaves           # leaves | random | greedy_path | eps_greedy_path | geometric (paper's table)
+  num: 4                     # transitions per decision (leaves, random, geometric)
+  eps: 0.1                   # eps_greedy_path
+  p: 0.5                     # geometric: P(depth d) ∝ (1-p)^d
+  buffer_size: 100000
+  generated_fraction: 0.5    # share of each update batch drawn from generated transitions
+logger:
+  exp_name: gats_goldfish

@@ -1,0 +1,165 @@
+"""Dyna-Q: which of the tree's generated transitions go to the replay buffer.
+
+The paper (its table of approaches) tries several ways of picking transitions from
+the search tree: the leaves, random nodes, the greedy-Q path, the epsilon-greedy
+path, and nodes at a depth drawn from a geometric distribution. Each is a small
+callable ``strategy(levels, value_module) -> TensorDict [N]`` over the per-level
+transitions that :func:`gats_rl.planners.tree_search` returns with
+``return_levels=True`` (level ``d`` holds every expanded transition at depth ``d``;
+node ``j``'s transitions are rows ``j*A .. j*A+A-1``; ``"child"`` is the index of
+the reached node in the next level, ``-1`` when terminal). Pick one by name with
+:func:`make_dyna_strategy`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from tensordict import TensorDictBase
+
+__all__ = [
+    "DYNA_STRATEGIES",
+    "LeafNodes",
+    "RandomNodes",
+    "GreedyPath",
+    "EpsilonGreedyPath",
+    "GeometricDepth",
+    "make_dyna_strategy",
+    "transition_keys",
+]
+
+
+def transition_keys(state_keys: Sequence) -> list:
+    """The keys a replay transition needs: the state, the action, and the next state, reward and done flags."""
+    keys = [*state_keys, "action"]
+    keys += [("next", k) for k in state_keys]
+    keys += [("next", "reward"), ("next", "done"), ("next", "terminated")]
+    return keys
+
+
+def _select(level: TensorDictBase, index: torch.Tensor, keys: Sequence | None) -> TensorDictBase:
+    out = level[index]
+    return out.select(*keys, strict=False) if keys is not None else out
+
+
+def _cat(parts: list[TensorDictBase]) -> TensorDictBase:
+    parts = [p for p in parts if p.numel()]
+    return torch.cat(parts, 0) if parts else None
+
+
+class LeafNodes:
+    """Up to ``num`` random transitions of the deepest level (all of them if ``num`` is None)."""
+
+    def __init__(self, num: int | None = None, keys: Sequence | None = None, generator=None):
+        self.num, self.keys, self.generator = num, keys, generator
+
+    def __call__(self, levels, value_module=None):
+        last = levels[-1]
+        n = last.shape[0]
+        if self.num is None or self.num >= n:
+            index = torch.arange(n)
+        else:
+            index = torch.randperm(n, generator=self.generator)[: self.num]
+        return _select(last, index, self.keys)
+
+
+class RandomNodes:
+    """``num`` transitions drawn uniformly from the whole tree (without replacement)."""
+
+    def __init__(self, num: int, keys: Sequence | None = None, generator=None):
+        self.num, self.keys, self.generator = num, keys, generator
+
+    def __call__(self, levels, value_module=None):
+        sizes = torch.tensor([lvl.shape[0] for lvl in levels])
+        total = int(sizes.sum())
+        flat = torch.randperm(total, generator=self.generator)[: self.num]
+        offsets = torch.cumsum(sizes, 0) - sizes
+        parts = []
+        for d, lvl in enumerate(levels):
+            mine = flat[(flat >= offsets[d]) & (flat < offsets[d] + sizes[d])] - offsets[d]
+            parts.append(_select(lvl, mine, self.keys))
+        return _cat(parts)
+
+
+class GeometricDepth:
+    """``num`` transitions: for each, a depth ``d ~ Geometric(p)`` (``P(d) ∝ (1-p)^d``,
+    truncated to the tree) and a uniform transition of that level."""
+
+    def __init__(self, num: int, p: float = 0.5, keys: Sequence | None = None, generator=None):
+        if not 0 < p <= 1:
+            raise ValueError(f"GeometricDepth needs 0 < p <= 1, got {p}")
+        self.num, self.p, self.keys, self.generator = num, p, keys, generator
+
+    def depth_probs(self, depth: int) -> torch.Tensor:
+        w = (1 - self.p) ** torch.arange(depth, dtype=torch.float64)
+        return w / w.sum()
+
+    def __call__(self, levels, value_module=None):
+        live = [d for d, lvl in enumerate(levels) if lvl.shape[0]]
+        probs = self.depth_probs(len(levels))[live]
+        picks = torch.multinomial(probs / probs.sum(), self.num, replacement=True, generator=self.generator)
+        parts = []
+        for j, d in enumerate(live):
+            k = int((picks == j).sum())
+            if k:
+                idx = torch.randint(levels[d].shape[0], (k,), generator=self.generator)
+                parts.append(_select(levels[d], idx, self.keys))
+        return _cat(parts)
+
+
+class GreedyPath:
+    """From every root, the path that follows ``argmax_a Q(x, a)`` of the value module
+    through the tree: up to ``depth`` transitions per root (a path stops at a terminal).
+    With ``eps > 0`` each step takes a uniformly random action with probability ``eps``
+    (the epsilon-greedy path)."""
+
+    def __init__(self, eps: float = 0.0, value_key="action_value", state_keys: Sequence | None = None,
+                 keys: Sequence | None = None, generator=None):
+        self.eps, self.value_key, self.state_keys, self.keys, self.generator = eps, value_key, state_keys, keys, generator
+
+    def __call__(self, levels, value_module):
+        first = levels[0]
+        num_actions = int(first.get("parent").bincount()[0]) if first.shape[0] else 1
+        nodes = torch.arange(first.shape[0] // num_actions)  # the roots
+        state_keys = self.state_keys or [k for k in first.keys(True, True) if k not in (
+            "action", "parent", "child", "node_value") and not (isinstance(k, tuple) and k[0] == "next")]
+        parts = []
+        for d, lvl in enumerate(levels):
+            if nodes.numel() == 0:
+                break
+            rows = nodes * num_actions
+            with torch.no_grad():
+                q = value_module(lvl[rows].select(*state_keys).copy()).get(self.value_key)
+            action = q.argmax(-1)
+            if self.eps > 0:
+                explore = torch.rand(action.shape, generator=self.generator) < self.eps
+                action = torch.where(explore, torch.randint(num_actions, action.shape, generator=self.generator), action)
+            chosen = rows + action
+            parts.append(_select(lvl, chosen, self.keys))
+            child = lvl.get("child")[chosen]
+            nodes = child[child >= 0]
+        return _cat(parts)
+
+
+class EpsilonGreedyPath(GreedyPath):
+    """:class:`GreedyPath` with a random action with probability ``eps`` at each step."""
+
+    def __init__(self, eps: float = 0.1, **kwargs):
+        super().__init__(eps=eps, **kwargs)
+
+
+DYNA_STRATEGIES: dict[str, Callable] = {
+    "leaves": LeafNodes,
+    "random": RandomNodes,
+    "greedy_path": GreedyPath,
+    "eps_greedy_path": EpsilonGreedyPath,
+    "geometric": GeometricDepth,
+}
+
+
+def make_dyna_strategy(name: str, **kwargs):
+    """A strategy by its config name: one of ``DYNA_STRATEGIES``."""
+    if name not in DYNA_STRATEGIES:
+        raise ValueError(f"unknown Dyna-Q strategy {name!r}; choose one of {sorted(DYNA_STRATEGIES)}")
+    return DYNA_STRATEGIES[name](**kwargs)

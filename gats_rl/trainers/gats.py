@@ -1,0 +1,157 @@
+"""GATS (Algorithm 1 of the paper) on TorchRL: DQN whose actions come from a tree search.
+
+The loop is :class:`~gats_rl.trainers.dqn.DQNTrainer`'s (a TorchRL ``Collector``,
+replay buffer, ``DQNLoss``, target updater); what changes:
+
+* the collector's policy is ``TreeSearchPolicy(model_env, Q)`` followed by
+  ``EGreedyModule``, so every real action is the argmax of the planner's ``Xi``;
+* with ``dyna.enabled``, a Dyna-Q strategy picks transitions from each search tree
+  into a second replay buffer, and every update batch mixes real and generated
+  transitions in the ratio ``dyna.generated_fraction``.
+
+The model env is the exact model for Goldfish (the paper's study gives GATS the true
+model); the learned GDM + RP world-model env for Atari comes with the GDM issue.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+
+from gats_rl.envs import GoldfishEnv, TrueModelEnv
+from gats_rl.planners import TreeSearchPolicy
+from gats_rl.planners.dyna import make_dyna_strategy, transition_keys
+from gats_rl.trainers.checkpoint import atomic_replace_dir, recover_dir
+from gats_rl.trainers.dqn import DQNTrainer
+from gats_rl.trainers.replay import make_replay_buffer
+
+__all__ = ["GATSTrainer", "DynaRecorder", "make_model_env", "train_gats"]
+
+
+def make_model_env(cfg: dict, env) -> TrueModelEnv:
+    """The env the planner searches on, for ``cfg["planner"]["model"]``."""
+    kind = cfg["planner"].get("model", "exact")
+    base = getattr(env, "base_env", env)
+    if kind == "exact":
+        if isinstance(base, GoldfishEnv):
+            return TrueModelEnv.from_goldfish(base, device=cfg.get("device", "cpu"))
+        raise ValueError(
+            f"planner.model='exact' needs an env with a known model (goldfish); env.name is {cfg['env']['name']!r}. "
+            f"Atari planning uses the learned GDM world model, which lands with the GDM issue."
+        )
+    raise ValueError(f"planner.model must be 'exact' for now, got {kind!r}")
+
+
+class DynaRecorder(TensorDictModuleBase):
+    """Runs a :class:`TreeSearchPolicy` and keeps the Dyna-Q ``strategy``'s picks from
+    each search tree in ``self.pending`` (a list of transition tensordicts).
+
+    Reads and writes what the planner does. ``recording = False`` turns the
+    bookkeeping off (evaluation)."""
+
+    def __init__(self, planner: TreeSearchPolicy, strategy, keys):
+        super().__init__()
+        planner.return_tree = True
+        self.planner, self.strategy, self.keys = planner, strategy, list(keys)
+        self.in_keys, self.out_keys = planner.in_keys, planner.out_keys
+        self.pending = []
+        self.recording = True
+
+    def forward(self, tensordict):
+        out = self.planner(tensordict)
+        if self.recording and self.planner.last_tree:
+            picked = self.strategy(self.planner.last_tree, self.planner.value_module)
+            if picked is not None and picked.numel():
+                self.pending.append(picked.select(*self.keys).clone())
+        self.planner.last_tree = None
+        return out
+
+
+class GATSTrainer(DQNTrainer):
+    """DQN / Double DQN acting through the GATS planner (see the module docstring).
+
+    Config sections on top of the DQN ones (``examples/configs/gats_goldfish.yaml``):
+    ``planner`` (``depth``, ``model``, ``transposition_key``, ``chunk_size``,
+    ``max_tree_bytes``) and ``dyna`` (``enabled``, ``strategy``, ``num``, ``eps``,
+    ``p``, ``buffer_size``, ``generated_fraction``).
+    """
+
+    policy_output_keys = DQNTrainer.policy_output_keys + ("plan_value", "chosen_plan_value")
+
+    def _make_actor(self):
+        pcfg = self.cfg["planner"]
+        self.model_env = make_model_env(self.cfg, self.env)
+        self.planner = TreeSearchPolicy(
+            self.model_env, self.q, depth=int(pcfg["depth"]), gamma=float(self.cfg["loss"]["gamma"]),
+            transposition_key=pcfg.get("transposition_key"), chunk_size=pcfg.get("chunk_size"),
+            max_tree_bytes=int(pcfg.get("max_tree_bytes", 2**30)),
+        )
+        self.eval_actor = self.planner
+        dcfg = self.cfg.get("dyna") or {}
+        self.dyna = None
+        if dcfg.get("enabled", False) and self.planner.depth > 0:
+            keys = transition_keys(self.planner.state_keys)
+            name = dcfg.get("strategy", "leaves")
+            kwargs = {"keys": keys}
+            if name in ("leaves", "random", "geometric"):
+                kwargs["num"] = int(dcfg.get("num", 4))
+            if name == "geometric":
+                kwargs["p"] = float(dcfg.get("p", 0.5))
+            if name == "eps_greedy_path":
+                kwargs["eps"] = float(dcfg.get("eps", 0.1))
+            self.dyna = DynaRecorder(self.planner, make_dyna_strategy(name, **kwargs), keys)
+            self.generated = make_replay_buffer(int(dcfg.get("buffer_size", 100_000)), int(self.cfg["buffer"]["batch_size"]))
+            return self.dyna
+        return self.planner
+
+    def _after_batch(self, data) -> None:
+        if self.dyna is None or not self.dyna.pending:
+            return
+        self.generated.extend(torch.cat(self.dyna.pending, 0))
+        self.dyna.pending.clear()
+
+    def _sample_batch(self):
+        if self.dyna is None or len(self.generated) == 0:
+            return super()._sample_batch()
+        bs = int(self.cfg["buffer"]["batch_size"])
+        n_gen = int(round(float(self.cfg["dyna"].get("generated_fraction", 0.5)) * bs))
+        keys = self.dyna.keys
+        with warnings.catch_warnings():
+            # Sampling fewer than the buffers' default batch is intended here.
+            warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
+            real = self.buffer.sample(bs - n_gen).select(*keys)
+            gen = self.generated.sample(n_gen).select(*keys)
+        return torch.cat([real, gen], 0).to(self.device)
+
+    def save(self) -> None:
+        if self.dyna is not None and self.cfg["checkpoint"].get("save_buffer", False):
+            atomic_replace_dir(lambda d: self.generated.dumps(d), self.run_dir / "generated_buffer")
+        super().save()
+
+    def _load(self, path) -> None:
+        super()._load(path)
+        gen_dir = recover_dir(self.run_dir / "generated_buffer")
+        if self.dyna is not None and self.cfg["checkpoint"].get("save_buffer", False) and gen_dir.exists():
+            self.generated.loads(gen_dir)
+
+    def evaluate(self) -> float:
+        if self.dyna is not None:
+            self.dyna.recording = False
+        try:
+            return super().evaluate()
+        finally:
+            if self.dyna is not None:
+                self.dyna.recording = True
+
+    def summary(self) -> dict:
+        out = super().summary()
+        out["planner_depth"] = self.planner.depth
+        if self.dyna is not None:
+            out["generated_buffer_size"] = len(self.generated)
+        return out
+
+
+def train_gats(cfg: dict, run_dir, *, resume: bool = False, **kwargs) -> dict:
+    return GATSTrainer(cfg, run_dir, resume=resume, **kwargs).train()

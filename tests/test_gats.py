@@ -1,0 +1,120 @@
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from test_planner import TableModelEnv, q_module, random_mdp
+
+from gats_rl.cli import main
+from gats_rl.config import load_config
+from gats_rl.envs import TrueModelEnv
+from gats_rl.planners import tree_search
+from gats_rl.planners.dyna import DYNA_STRATEGIES, make_dyna_strategy, transition_keys
+from gats_rl.trainers.gats import GATSTrainer
+
+KEYS = transition_keys(["state"])
+
+
+def _tree(batch=3, n_actions=3, depth=3, seed=0):
+    nxt, rew, term, q = random_mdp(8, n_actions, seed=seed, p_terminal=0.2)
+    env = TableModelEnv(nxt, rew, term)
+    root = TensorDict({"state": torch.arange(batch).unsqueeze(-1)}, [batch])
+    res = tree_search(root, env, q_module(q), depth=depth, gamma=0.9, return_levels=True)
+    return env, q, res
+
+
+@pytest.mark.parametrize("name, kwargs", [
+    ("leaves", {"num": 5}), ("random", {"num": 7}), ("geometric", {"num": 9, "p": 0.5}),
+    ("greedy_path", {}), ("eps_greedy_path", {"eps": 0.5}),
+])
+def test_dyna_strategies_return_transitions_that_match_the_model(name, kwargs):
+    env, q, res = _tree()
+    g = torch.Generator().manual_seed(0)
+    picked = make_dyna_strategy(name, keys=KEYS, generator=g, **kwargs)(res.levels, q_module(q))
+    assert set(picked.keys(True, True)) == set(KEYS)
+    if "num" in kwargs:
+        assert picked.shape == (kwargs["num"],)
+    else:
+        assert 3 <= picked.shape[0] <= 3 * 3  # one path per root, up to depth steps each
+    again = env.step(picked.select("state", "action").clone())
+    for key in [("next", "state"), ("next", "reward"), ("next", "done")]:
+        assert torch.equal(again[key], picked[key]), key
+
+
+def test_greedy_path_follows_argmax_q_from_each_root():
+    env, q, res = _tree(batch=4, depth=4, seed=1)
+    picked = make_dyna_strategy("greedy_path", keys=KEYS)(res.levels, q_module(q))
+    s = picked["state"].squeeze(-1)
+    assert torch.equal(picked["action"], q[s].argmax(-1))
+    # the first 4 rows start at the 4 roots; later rows continue from a previous next state
+    assert torch.equal(s[:4], torch.arange(4))
+    reachable = set(picked["next", "state"].squeeze(-1)[~picked["next", "done"].squeeze(-1)].tolist())
+    assert set(s[4:].tolist()) <= reachable
+
+
+def test_leaves_and_geometric_pick_the_right_depths():
+    env, q, res = _tree(batch=2, depth=3)
+    leaves = make_dyna_strategy("leaves", keys=None, num=None)(res.levels, None)
+    assert leaves.shape[0] == res.levels[-1].shape[0]
+    strat = make_dyna_strategy("geometric", keys=None, num=4000, p=0.5, generator=torch.Generator().manual_seed(0))
+    picked = strat(res.levels, None)
+    sizes = [lvl.shape[0] for lvl in res.levels]
+    # tell the depths apart by the "parent" range each level's rows come from: count rows per level via node_value ids
+    depth_of = torch.cat([torch.full((n,), d) for d, n in enumerate(sizes)])
+    ids = torch.cat([lvl["node_value"] * 0 + torch.arange(lvl.shape[0]) + sum(sizes[:d]) for d, lvl in enumerate(res.levels)])
+    assert ids.unique().numel() == sum(sizes)
+    freq = np.bincount(
+        [int(depth_of[(torch.cat([lvl["node_value"] for lvl in res.levels]) == v).nonzero()[0]]) for v in picked["node_value"][:0]],
+        minlength=3,
+    )
+    del freq  # node values are not unique; count depths with a tagged copy instead
+    tagged = [lvl.clone().set("depth", torch.full((lvl.shape[0],), d)) for d, lvl in enumerate(res.levels)]
+    counts = torch.bincount(strat(tagged, None)["depth"], minlength=3).double()
+    np.testing.assert_allclose((counts / counts.sum()).numpy(), strat.depth_probs(3).numpy(), atol=0.03)
+
+
+def test_unknown_strategy_lists_the_known_ones():
+    with pytest.raises(ValueError, match=r"unknown Dyna-Q strategy 'leafs'.*'leaves'"):
+        make_dyna_strategy("leafs")
+    assert set(DYNA_STRATEGIES) == {"leaves", "random", "greedy_path", "eps_greedy_path", "geometric"}
+
+
+SMALL = [
+    "env.goldfish.width=5", "env.goldfish.height=5", "env.goldfish.bucket=[4,0]",
+    "collector.frames_per_batch=64", "collector.init_random_frames=1024", "updates.learning_starts=1024",
+    "exploration.annealing_frames=6000", "updates.target_update_interval=200", "eval.every_frames=0",
+    "logger.progress=false", "checkpoint.every_frames=0",
+]
+
+
+@pytest.mark.parametrize("extra", [[], ["dyna.enabled=true", "dyna.strategy=leaves"]])
+def test_gats_with_the_true_model_improves_its_return(tmp_path, extra):
+    cfg = load_config("gats_goldfish", [*SMALL, "collector.total_frames=8192", *extra])
+    trainer = GATSTrainer(cfg, tmp_path / "run")
+    summary = trainer.train()
+    rets = np.array([e[2] for e in trainer.episode_log])
+    k = max(1, len(rets) // 10)
+    assert rets[-k:].mean() > rets[:k].mean() + 0.3, (rets[:k].mean(), rets[-k:].mean())
+    assert summary["planner_depth"] == 2
+    if extra:
+        assert summary["generated_buffer_size"] > 1000
+        batch = trainer._sample_batch()
+        assert batch.shape == (64,) and set(batch.keys(True, True)) == set(transition_keys(["observation", "position"]))
+
+
+def test_gats_planner_acts_on_real_goldfish_states(tmp_path):
+    cfg = load_config("gats_goldfish", [*SMALL, "collector.total_frames=64", "planner.depth=3"])
+    trainer = GATSTrainer(cfg, tmp_path / "run")
+    assert isinstance(trainer.model_env, TrueModelEnv)
+    td = trainer.env.reset()
+    out = trainer.planner(td.clone())
+    assert out["plan_value"].shape == (16, 4) and out["action"].shape == (16,)
+    with pytest.raises(ValueError, match="needs an env with a known model"):
+        GATSTrainer(load_config("gats_goldfish", ["env.name=Pong", "network.type=nature_cnn"]), tmp_path / "pong")
+
+
+def test_cli_gats_runs(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["gats", "--depth", "1", "--run-dir", str(run), *SMALL, "collector.total_frames=1024",
+                 "collector.init_random_frames=512", "updates.learning_starts=512"]) == 0
+    out = capsys.readouterr().out
+    assert '"planner_depth": 1' in out and (run / "returns.png").exists()
