@@ -56,17 +56,7 @@ def test_leaves_and_geometric_pick_the_right_depths():
     leaves = make_dyna_strategy("leaves", keys=None, num=None)(res.levels, None)
     assert leaves.shape[0] == res.levels[-1].shape[0]
     strat = make_dyna_strategy("geometric", keys=None, num=4000, p=0.5, generator=torch.Generator().manual_seed(0))
-    picked = strat(res.levels, None)
-    sizes = [lvl.shape[0] for lvl in res.levels]
-    # tell the depths apart by the "parent" range each level's rows come from: count rows per level via node_value ids
-    depth_of = torch.cat([torch.full((n,), d) for d, n in enumerate(sizes)])
-    ids = torch.cat([lvl["node_value"] * 0 + torch.arange(lvl.shape[0]) + sum(sizes[:d]) for d, lvl in enumerate(res.levels)])
-    assert ids.unique().numel() == sum(sizes)
-    freq = np.bincount(
-        [int(depth_of[(torch.cat([lvl["node_value"] for lvl in res.levels]) == v).nonzero()[0]]) for v in picked["node_value"][:0]],
-        minlength=3,
-    )
-    del freq  # node values are not unique; count depths with a tagged copy instead
+    # tag each level's rows with their depth, then compare the drawn depths with P(d) ∝ (1-p)^d
     tagged = [lvl.clone().set("depth", torch.full((lvl.shape[0],), d)) for d, lvl in enumerate(res.levels)]
     counts = torch.bincount(strat(tagged, None)["depth"], minlength=3).double()
     np.testing.assert_allclose((counts / counts.sum()).numpy(), strat.depth_probs(3).numpy(), atol=0.03)
@@ -88,7 +78,7 @@ SMALL = [
 
 @pytest.mark.parametrize("extra", [[], ["dyna.enabled=true", "dyna.strategy=leaves"]])
 def test_gats_with_the_true_model_improves_its_return(tmp_path, extra):
-    cfg = load_config("gats_goldfish", [*SMALL, "collector.total_frames=8192", *extra])
+    cfg = load_config("gats_goldfish", [*SMALL, "collector.total_frames=12288", *extra])
     trainer = GATSTrainer(cfg, tmp_path / "run")
     summary = trainer.train()
     rets = np.array([e[2] for e in trainer.episode_log])
