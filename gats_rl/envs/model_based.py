@@ -74,7 +74,9 @@ class TrueModelEnv(ModelBasedEnvBase):
         self.start_state = None if start_state is None else start_state.to(self.device)
 
     @property
-    def state_keys(self) -> list:
+    def planning_state_keys(self) -> list:
+        """The keys that make a node's state for a planner (not TorchRL's ``state_keys``,
+        which name the non-action inputs of ``state_spec``)."""
         return list(self._state_keys)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:

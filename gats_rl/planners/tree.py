@@ -59,6 +59,13 @@ def encode_actions(index: torch.Tensor, spec: TensorSpec) -> torch.Tensor:
     )
 
 
+def default_state_keys(model_env: EnvBase) -> list:
+    """The keys that make a node's state: ``model_env.planning_state_keys`` when the env
+    names them, else all its observation keys."""
+    keys = getattr(model_env, "planning_state_keys", None)
+    return list(keys) if keys is not None else list(model_env.full_observation_spec.keys(True, True))
+
+
 def num_actions_of(spec: TensorSpec) -> int:
     if isinstance(spec, (OneHot, Categorical)):
         return int(spec.space.n)
@@ -128,7 +135,7 @@ def tree_search(
     action_spec = model_env.full_action_spec[model_env.action_key]
     num_actions = num_actions_of(action_spec)
     if state_keys is None:
-        state_keys = list(model_env.full_observation_spec.keys(True, True))
+        state_keys = default_state_keys(model_env)
     missing = [k for k in state_keys if k not in root.keys(True, True)]
     if missing:
         raise KeyError(
@@ -268,9 +275,7 @@ class TreeSearchPolicy(TensorDictModuleBase):
         self.value_module = value_module
         self.depth = int(depth)
         self.gamma = float(gamma)
-        self.state_keys = list(state_keys) if state_keys is not None else list(
-            model_env.full_observation_spec.keys(True, True)
-        )
+        self.state_keys = list(state_keys) if state_keys is not None else default_state_keys(model_env)
         self.action_key = action_key
         self.value_key = value_key
         self.plan_value_key = plan_value_key

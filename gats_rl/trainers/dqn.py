@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import json
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -301,7 +302,9 @@ class DQNTrainer:
         if self.counters["frames"] >= total:
             return self.summary()
         collector = self._make_collector()
+        # Redraw less often when the bar goes to a file (CI logs, nohup).
         bar = tqdm(total=total, initial=self.counters["frames"], unit="frame", dynamic_ncols=True,
+                   mininterval=0.1 if sys.stderr.isatty() else 30.0,
                    disable=not cfg["logger"].get("progress", True), desc=cfg["logger"].get("exp_name", "dqn"))
         t_start = time.time()
         wall0 = self.counters["wall_time"]
