@@ -113,6 +113,7 @@ def tree_search(
     chunk_size: int | None = None,
     max_tree_bytes: int = 4 * 2**30,
     return_levels: bool = False,
+    model_dtype: torch.dtype | None = None,
 ) -> TreeSearchResult:
     """Expands the full depth-``depth`` tree below each root and returns ``Xi``.
 
@@ -127,6 +128,8 @@ def tree_search(
         max_tree_bytes: raise before expanding a tree whose deepest level would hold
             more than this many bytes of node state.
         return_levels: keep each level's transitions (for Dyna-Q).
+        model_dtype: run the model env's networks under ``torch.autocast`` with this
+            dtype (e.g. ``torch.bfloat16``: 2-3x faster GDM on recent CPUs and GPUs).
     """
     if depth < 0:
         raise ValueError(f"depth must be >= 0, got {depth}")
@@ -173,7 +176,11 @@ def tree_search(
         parent = torch.arange(n, device=nodes.device).repeat_interleave(num_actions)
         batch_td = nodes[parent]
         batch_td.set(model_env.action_key, encode_actions(all_actions.repeat(n), action_spec))
-        stepped = _chunked(model_env.step, batch_td, chunk_size)
+        if model_dtype is not None:
+            with torch.autocast(nodes.device.type, dtype=model_dtype):
+                stepped = _chunked(model_env.step, batch_td, chunk_size)
+        else:
+            stepped = _chunked(model_env.step, batch_td, chunk_size)
         counts.append(n * num_actions)
         nxt = stepped.get("next")
         r = nxt.get(reward_key).reshape(n, num_actions).to(torch.float32)
@@ -246,6 +253,7 @@ class TreeSearchPolicy(TensorDictModuleBase):
         transposition_key: opt-in exact merge of equal states per level.
         chunk_size: cap on nodes per model call.
         max_tree_bytes: node-budget guard (see :func:`tree_search`).
+        model_dtype: autocast dtype for the model env (see :func:`tree_search`).
     """
 
     def __init__(
@@ -264,6 +272,7 @@ class TreeSearchPolicy(TensorDictModuleBase):
         chunk_size: int | None = None,
         max_tree_bytes: int = 4 * 2**30,
         return_tree: bool = False,
+        model_dtype: torch.dtype | None = None,
     ):
         super().__init__()
         if model_env.batch_locked:
@@ -284,6 +293,7 @@ class TreeSearchPolicy(TensorDictModuleBase):
         self.chunk_size = chunk_size
         self.max_tree_bytes = max_tree_bytes
         self.return_tree = return_tree
+        self.model_dtype = model_dtype
         self.action_spec = model_env.full_action_spec[model_env.action_key]
         self.num_actions = num_actions_of(self.action_spec)
         self.in_keys = list(self.state_keys)
@@ -300,6 +310,7 @@ class TreeSearchPolicy(TensorDictModuleBase):
             root, self.model_env, self.value_module, depth=self.depth, gamma=self.gamma,
             state_keys=self.state_keys, value_key=self.value_key, transposition_key=self.transposition_key,
             chunk_size=self.chunk_size, max_tree_bytes=self.max_tree_bytes, return_levels=self.return_tree,
+            model_dtype=self.model_dtype,
         )
         self.last_tree = result.levels
         shape = tensordict.batch_size
