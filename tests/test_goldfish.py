@@ -130,3 +130,20 @@ def test_render_draws_the_layout():
 def test_bad_layouts_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         GoldfishLayout(**kwargs)
+
+
+def test_q_star_matches_hand_computed_values_on_3x3():
+    # 3x3, start (0,0), bucket (2,0), sharks on row y=2, step cost 0.05, gamma 0.9.
+    layout = GoldfishLayout(width=3, height=3, start=(0, 0), bucket=(2, 0), gamma=0.9)
+    q = layout.q_star()
+    g, c = 0.9, 0.05
+    v10 = 1.0                      # from (1,0), "right" reaches the bucket: +1, terminal
+    v00 = -c + g * v10             # (0,0): right to (1,0), then right
+    v11 = -c + g * v10             # (1,1): up to (1,0)
+    torch.testing.assert_close(q[1, 0, 3], torch.tensor(1.0))
+    torch.testing.assert_close(q[0, 0, 3], torch.tensor(v00))
+    v01 = -c + g * max(v11, v00)   # (0,1): right to (1,1) or up to (0,0)
+    torch.testing.assert_close(q[0, 0, 1], torch.tensor(-c + g * v01))  # down to (0,1)
+    torch.testing.assert_close(q[0, 1, 1], torch.tensor(-1.0))  # (0,1) down: shark
+    torch.testing.assert_close(q[0, 0, 0], torch.tensor(-c + g * v00))  # up: wall, stays at (0,0)
+    torch.testing.assert_close(q[2, 1, 0], torch.tensor(1.0))  # (2,1) up: bucket

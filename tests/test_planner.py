@@ -158,19 +158,6 @@ def test_spec_mismatches_raise_clear_errors():
         TreeSearchPolicy(GoldfishEnv(batch_size=[2]), q_module(q), depth=1)
 
 
-def goldfish_q_star(layout, gamma, iters=400):
-    """Value iteration on the exact model (no time limit)."""
-    xs, ys = torch.meshgrid(torch.arange(layout.width), torch.arange(layout.height), indexing="ij")
-    pos = torch.stack([xs, ys], -1).reshape(-1, 2)
-    nxt, rew, term = zip(*[layout.transition(pos, torch.full((pos.shape[0],), a)) for a in range(4)])
-    nxt, rew, term = torch.stack(nxt, 1), torch.stack(rew, 1), torch.stack(term, 1)
-    q = torch.zeros(layout.width, layout.height, 4)
-    for _ in range(iters):
-        v = q.max(-1).values
-        q = (rew + gamma * (~term) * v[nxt[..., 0], nxt[..., 1]]).reshape(layout.width, layout.height, 4)
-    return q
-
-
 @pytest.mark.parametrize("encoding", ["categorical", "one_hot"])
 def test_goldfish_true_model_env(encoding):
     layout = GoldfishLayout()
@@ -196,7 +183,7 @@ def test_goldfish_deep_tree_with_transpositions_finds_the_optimal_path():
     assert int(root["action"]) == 3  # right
     assert float(root["plan_value"][0, 3]) == pytest.approx(expected_right, abs=1e-5)
     # q* from value iteration: depth-10 planning with Q = 0 is exact here (the bucket is 9 steps away)
-    q_star = goldfish_q_star(layout, 0.99)
+    q_star = layout.q_star(0.99)
     assert float(root["plan_value"][0, 3]) == pytest.approx(float(q_star[0, 0, 3]), abs=1e-5)
     with pytest.raises(MemoryError):
         TreeSearchPolicy(env, zero_q, depth=10, gamma=0.99, max_tree_bytes=2**20)(env.reset().unsqueeze(0))

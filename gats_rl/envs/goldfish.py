@@ -117,6 +117,31 @@ class GoldfishLayout:
         ).to(torch.float32)
         return nxt, reward, cell != 0
 
+    def q_star(self, gamma: float | None = None, *, tol: float = 1e-7, max_iters: int = 10_000) -> torch.Tensor:
+        """Exact optimal action values by value iteration, ``[width, height, 4]``
+        (indexed ``[x, y, action]``), for the model without its time limit.
+
+        Terminal transitions (bucket, shark) end the sum; the values of the bucket and
+        shark cells themselves are never used and are left as computed.
+        """
+        gamma = self.gamma if gamma is None else gamma
+        xs, ys = torch.meshgrid(torch.arange(self.width), torch.arange(self.height), indexing="ij")
+        pos = torch.stack([xs, ys], -1).reshape(-1, 2)
+        grid = self.terminal_grid()
+        steps = [self.transition(pos, torch.full((pos.shape[0],), a), grid) for a in range(len(ACTION_DELTAS))]
+        nxt = torch.stack([s[0] for s in steps], 1).double()
+        nxt_index = (nxt[..., 0] * self.height + nxt[..., 1]).long()
+        reward = torch.stack([s[1] for s in steps], 1).double()
+        cont = (~torch.stack([s[2] for s in steps], 1)).double()
+        q = torch.zeros_like(reward)
+        for _ in range(max_iters):
+            new = reward + gamma * cont * q.max(-1).values[nxt_index]
+            delta = (new - q).abs().max()
+            q = new
+            if delta < tol:
+                break
+        return q.reshape(self.width, self.height, -1).float()
+
     def render(self, positions: Iterable[Sequence[int]] = (), cell_px: int = 24) -> np.ndarray:
         """RGB image (``uint8 [H*cell_px, W*cell_px, 3]``) of the grid, with a fish
         drawn at each of ``positions``."""
