@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Categorical, Composite, OneHot, TensorSpec, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, OneHot, TensorSpec, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from gats_rl.envs.goldfish import GoldfishEnv, GoldfishLayout
@@ -112,10 +112,14 @@ class TrueModelEnv(ModelBasedEnvBase):
     @classmethod
     def from_goldfish(
         cls, layout: GoldfishLayout | GoldfishEnv | None = None, *, action_encoding: str = "categorical",
-        device: torch.device | str = "cpu",
+        device: torch.device | str = "cpu", ensemble_members: int | None = None,
     ) -> TrueModelEnv:
         """The Goldfish gridworld's exact model. Its state keys are ``"observation"``
-        (what a Q network reads) and ``"position"`` (the exact state, a transposition key)."""
+        (what a Q network reads) and ``"position"`` (the exact state, a transposition key).
+
+        With ``ensemble_members=K`` the state also holds ``"member"`` (int64 ``[1]``,
+        carried unchanged), so one tree can plan for the fish of ``K`` independently
+        trained agents: merge transpositions on ``["member", "position"]``."""
         if isinstance(layout, GoldfishEnv):
             action_encoding = layout.action_encoding
             layout = layout.layout
@@ -123,6 +127,9 @@ class TrueModelEnv(ModelBasedEnvBase):
         model = GoldfishTrueModel(env)
         obs_spec = Composite(observation=env.observation_spec["observation"], position=env.observation_spec["position"])
         start = env.reset().select("observation", "position")
+        if ensemble_members is not None:
+            obs_spec["member"] = Bounded(0, int(ensemble_members) - 1, shape=(1,), dtype=torch.int64, device=device)
+            start["member"] = torch.zeros(1, dtype=torch.int64, device=device)
         return cls(model, obs_spec, env.action_spec, start_state=start, device=device)
 
 

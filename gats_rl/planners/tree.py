@@ -123,7 +123,8 @@ def tree_search(
         value_module: writes ``value_key`` (``[N, A]``) from the state keys.
         state_keys: the keys that make a node's state (default: the model env's
             observation keys).
-        transposition_key: merge the nodes of a level that share this key's value.
+        transposition_key: merge the nodes of a level that share this key's value (a
+            list of keys of one dtype: their concatenation).
         chunk_size: step at most this many nodes per ``model_env.step`` call.
         max_tree_bytes: raise before expanding a tree whose deepest level would hold
             more than this many bytes of node state.
@@ -191,7 +192,8 @@ def tree_search(
             keep = live
             child[live] = torch.arange(live.numel(), device=nodes.device)
         else:
-            key = nxt.get(transposition_key)[live].reshape(live.numel(), -1)
+            tkeys = transposition_key if isinstance(transposition_key, list) else [transposition_key]
+            key = torch.cat([nxt.get(k)[live].reshape(live.numel(), -1) for k in tkeys], -1)
             uniq, inverse = torch.unique(key, dim=0, return_inverse=True)
             first = torch.full((uniq.shape[0],), live.numel(), dtype=torch.long, device=nodes.device)
             first = first.scatter_reduce(0, inverse, torch.arange(live.numel(), device=nodes.device), "amin")

@@ -1,0 +1,35 @@
+# The paper's Goldfish study (section "Hypothesis on negative results", figure fig:goldfish(c)):
+# GATS with the true model at depths 0 (DQN), 1, 2, 4, 10 and GATS + Dyna-Q at 1 and 2.
+# Sources: "paper" = the paper's text; "notebook" = the authors' public notebook.
+# The notebook's tree-depth argument also clamps the grid's height (a bug): not copied here.
+seed: 0
+seeds: 5                     # issue: at least 5 seeds per agent
+agents: [dqn, gats-1, gats-2, gats-4, gats-10, gats-1+dyna, gats-2+dyna]   # paper's agents + GATS-10 (panel c)
+steps: 300000                # env steps per seed
+gamma: 0.99                  # paper
+env:
+  goldfish:
+    width: 10                # paper: 10x10
+    height: 10
+    start: [0, 0]            # notebook
+    bucket: [9, 0]           # notebook
+    sharks: null             # notebook: every cell of the row y = 9
+    step_cost: 0.05          # paper: "cost of living is 0.05"
+    max_steps: 100           # paper
+network:
+  num_cells: [50]            # notebook: 2 -> 50 -> 4 on the (x, y) position
+optim:
+  name: sgd                  # notebook: SGD, lr 1e-4, momentum 0.9
+  lr: 0.0001
+  momentum: 0.9
+batch_size: 64               # notebook
+update_every: 4              # notebook: one update every 4 steps
+learning_starts: 5000        # notebook: after 5,000 steps
+target_update_steps: 10000   # notebook: target synced every 10,000 steps
+eps: 0.1                     # notebook: fixed epsilon 0.1
+buffer_size: 100000
+dyna:
+  strategy: leaves           # generated leaf transitions into the replay buffer
+  num: 4                     # per decision and seed
+eval_every: 10000            # e_Q and planner error vs Q* (value iteration)
+smooth: 50                   # episodes in the curves' moving mean

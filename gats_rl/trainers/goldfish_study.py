@@ -1,0 +1,424 @@
+"""The paper's Goldfish study: GATS with the true model at several depths, with and
+without Dyna-Q, several seeds each, trained side by side.
+
+Each agent (a depth, Dyna-Q or not) runs all its seeds as one batched ensemble: the
+``K`` seeds' Q networks are a :class:`~gats_rl.models.ensemble.StackedEnsemble`,
+their fish are one ``GoldfishEnv`` of batch ``[K]``, one tree search plans for all of
+them (the model env carries each node's ``"member"``, and transpositions merge on
+``(member, position)``), and one SGD step updates all members, each on its own batch
+from its own replay memory. This loop does not go through a TorchRL ``Collector``:
+at one fish per seed a collector's per-batch overhead would be most of a step.
+
+Logged per agent: every episode's return per seed, and every ``eval_every`` steps
+the worst-case error ``e_Q = max |Q - Q*|`` over non-terminal cells and actions
+(``Q*`` from value iteration), the planner's measured error
+``max |Xi - Q*|`` and Proposition 1's bound ``gamma^H e_Q`` (``e_T = e_R = 0``
+with the true model).
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.envs.utils import step_mdp
+from tqdm.auto import tqdm
+
+from gats_rl.envs import GoldfishEnv, GoldfishLayout, TrueModelEnv
+from gats_rl.models.ensemble import EnsembleQValues, StackedEnsemble
+from gats_rl.planners import TreeSearchPolicy
+from gats_rl.planners.dyna import make_dyna_strategy
+
+__all__ = ["StudyAgent", "EnsembleReplay", "EnsembleDQN", "run_agent", "run_study", "parse_agents"]
+
+
+@dataclass(frozen=True)
+class StudyAgent:
+    name: str
+    depth: int
+    dyna: bool = False
+
+
+def parse_agents(specs) -> list[StudyAgent]:
+    """``["dqn", "gats-1", "gats-2+dyna", ...]`` or dicts ``{name, depth, dyna}``."""
+    out = []
+    for spec in specs:
+        if isinstance(spec, dict):
+            out.append(StudyAgent(spec["name"], int(spec["depth"]), bool(spec.get("dyna", False))))
+            continue
+        text = str(spec).lower()
+        dyna = text.endswith("+dyna")
+        core = text.removesuffix("+dyna")
+        if core == "dqn":
+            depth = 0
+        elif core.startswith("gats-") and core[5:].isdigit():
+            depth = int(core[5:])
+        else:
+            raise ValueError(f"unknown agent {spec!r}: use 'dqn', 'gats-<depth>' or 'gats-<depth>+dyna'")
+        if dyna and depth == 0:
+            raise ValueError(f"agent {spec!r}: Dyna-Q needs a tree (depth >= 1)")
+        name = "DQN" if depth == 0 else f"GATS-{depth}" + ("+Dyna" if dyna else "")
+        out.append(StudyAgent(name, depth, dyna))
+    return out
+
+
+class EnsembleReplay:
+    """``K`` ring buffers in one set of tensors ``[K, capacity, ...]``.
+
+    ``add(member, data)`` appends rows to their members' rings (any number per
+    member, vectorised); ``sample(batch)`` draws ``[K, batch]`` with independent
+    uniform indices per member. Hand-written because TorchRL's buffers sample over the
+    whole storage, and the study needs ``K`` independent memories sampled in one gather.
+    """
+
+    def __init__(self, num_members: int, capacity: int, example: TensorDict, generator: torch.Generator):
+        self.K, self.capacity, self.generator = num_members, capacity, generator
+        self.data = example[:1].expand(num_members, capacity).clone().zero_()
+        self.ptr = torch.zeros(num_members, dtype=torch.long)
+        self.size = torch.zeros(num_members, dtype=torch.long)
+
+    def add(self, member: torch.Tensor, rows: TensorDict) -> None:
+        member = member.reshape(-1)
+        if member.numel() == 0:
+            return
+        order = torch.argsort(member, stable=True)
+        member, rows = member[order], rows[order]
+        counts = torch.bincount(member, minlength=self.K)
+        starts = torch.cumsum(counts, 0) - counts
+        rank = torch.arange(member.numel()) - starts[member]
+        slot = (self.ptr[member] + rank) % self.capacity
+        self.data[member, slot] = rows
+        self.ptr = (self.ptr + counts) % self.capacity
+        self.size = torch.clamp(self.size + counts, max=self.capacity)
+
+    def sample(self, batch: int) -> TensorDict:
+        u = torch.rand(self.K, batch, generator=self.generator)
+        idx = (u * self.size.unsqueeze(-1)).long()
+        return self.data[torch.arange(self.K).unsqueeze(-1), idx]
+
+
+class EnsembleDQN:
+    """DQN for ``K`` members at once: Huber TD loss (TD error clipped to +-1), a target
+    copy synced every ``target_every`` updates' worth of steps, and SGD with momentum on
+    the stacked parameters (elementwise, so each member's step is its own)."""
+
+    def __init__(self, ensemble: StackedEnsemble, *, gamma: float, lr: float, momentum: float, optim: str = "sgd"):
+        self.ensemble, self.gamma = ensemble, gamma
+        self.target = ensemble.frozen_params()
+        params = list(ensemble.parameters())
+        if optim == "sgd":
+            self.opt = torch.optim.SGD(params, lr=lr, momentum=momentum)
+        elif optim == "adam":
+            self.opt = torch.optim.Adam(params, lr=lr)
+        else:
+            raise ValueError(f"optim must be 'sgd' or 'adam', got {optim!r}")
+
+    def loss(self, batch: TensorDict) -> torch.Tensor:
+        """Per-member mean Huber loss ``[K]`` on a ``[K, B]`` batch."""
+        q = self.ensemble(batch["observation"])  # [K, B, A]
+        q_sa = q.gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)
+        with torch.no_grad():
+            q_next = self.ensemble(batch["next", "observation"], self.target).max(-1).values
+            target = batch["next", "reward"].squeeze(-1) + self.gamma * (~batch["next", "terminated"].squeeze(-1)) * q_next
+        return nn.functional.smooth_l1_loss(q_sa, target, reduction="none").mean(-1)
+
+    def update(self, batch: TensorDict) -> torch.Tensor:
+        per_member = self.loss(batch)
+        self.opt.zero_grad(set_to_none=True)
+        per_member.sum().backward()
+        self.opt.step()
+        return per_member.detach()
+
+    def sync_target(self) -> None:
+        self.target = self.ensemble.frozen_params()
+
+
+def _make_layout(cfg: dict) -> GoldfishLayout:
+    g = dict(cfg["env"]["goldfish"])
+    for key in ("start", "bucket"):
+        if g.get(key) is not None:
+            g[key] = tuple(g[key])
+    if g.get("sharks") is not None:
+        g["sharks"] = tuple(tuple(s) for s in g["sharks"])
+    g["gamma"] = cfg["gamma"]
+    return GoldfishLayout(**g)
+
+
+def _all_cells(layout: GoldfishLayout):
+    xs, ys = torch.meshgrid(torch.arange(layout.width), torch.arange(layout.height), indexing="ij")
+    pos = torch.stack([xs, ys], -1).reshape(-1, 2)
+    grid = layout.terminal_grid()
+    live = grid[pos[:, 0], pos[:, 1]] == 0
+    return pos[live]
+
+
+def run_agent(agent: StudyAgent, cfg: dict, seeds, *, progress: bool = True) -> dict:
+    """Trains one agent for all ``seeds`` at once; returns its logs."""
+    layout = _make_layout(cfg)
+    K = len(seeds)
+    steps = int(cfg["steps"])
+    gamma = float(cfg["gamma"])
+    torch.manual_seed(int(seeds[0]) * 7919 + agent.depth * 31 + int(agent.dyna))
+    gen = torch.Generator().manual_seed(int(seeds[0]) + 17 * agent.depth + int(agent.dyna))
+    net_cfg = cfg["network"]
+
+    def make_member():
+        layers, width = [], 2
+        for h in net_cfg["num_cells"]:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        return nn.Sequential(*layers, nn.Linear(width, 4))
+
+    ensemble = StackedEnsemble(make_member, seeds)
+    learner = EnsembleDQN(ensemble, gamma=gamma, lr=float(cfg["optim"]["lr"]), momentum=float(cfg["optim"]["momentum"]),
+                          optim=cfg["optim"].get("name", "sgd"))
+    env = GoldfishEnv(layout, batch_size=[K])
+    model_env = TrueModelEnv.from_goldfish(layout, ensemble_members=K)
+    planner = TreeSearchPolicy(model_env, EnsembleQValues(ensemble), depth=agent.depth, gamma=gamma,
+                               transposition_key=["member", "position"], return_tree=agent.dyna,
+                               max_tree_bytes=2**30)
+    dcfg = cfg.get("dyna") or {}
+    strategy = None
+    if agent.dyna:
+        keys = ["observation", "position", "member", "action", ("next", "observation"), ("next", "reward"),
+                ("next", "terminated")]
+        kwargs = {"keys": keys, "generator": gen}
+        name = dcfg.get("strategy", "leaves")
+        if name in ("leaves", "random", "geometric"):
+            kwargs["num"] = int(dcfg.get("num", 4)) * K
+        strategy = make_dyna_strategy(name, **kwargs)
+
+    member = torch.arange(K).unsqueeze(-1)
+    td = env.reset()
+    td["member"] = member.clone()
+    example = TensorDict({
+        "observation": torch.zeros(1, 2), "action": torch.zeros(1, dtype=torch.long),
+        ("next", "observation"): torch.zeros(1, 2), ("next", "reward"): torch.zeros(1, 1),
+        ("next", "terminated"): torch.zeros(1, 1, dtype=torch.bool),
+    }, [1])
+    replay = EnsembleReplay(K, int(cfg["buffer_size"]), example, gen)
+    eps = float(cfg["eps"])
+    cells = _all_cells(layout)
+    q_star = layout.q_star(gamma)
+    q_star_cells = q_star[cells[:, 0], cells[:, 1]]  # [C, 4]
+
+    episodes = [[] for _ in range(K)]  # (step, return)
+    running = torch.zeros(K)
+    errors = []  # (step, e_Q per member, planner error per member)
+    learning_starts, update_every = int(cfg["learning_starts"]), int(cfg["update_every"])
+    target_every, eval_every = int(cfg["target_update_steps"]), int(cfg.get("eval_every", 0) or 0)
+    batch_size = int(cfg["batch_size"])
+    bar = tqdm(total=steps, desc=agent.name, unit="step", disable=not progress, leave=False,
+               mininterval=0.5)
+
+    def measure(step):
+        with torch.no_grad():
+            n = cells.shape[0]
+            obs = cells.float() / env._scale
+            q = ensemble.all_members(obs)  # [K, C, 4]
+            e_q = (q - q_star_cells).abs().amax((-1, -2))
+            roots = TensorDict({"observation": obs.repeat(K, 1), "position": cells.repeat(K, 1),
+                                "member": torch.arange(K).repeat_interleave(n).unsqueeze(-1)}, [K * n])
+            xi = TreeSearchPolicy(model_env, EnsembleQValues(ensemble), depth=agent.depth, gamma=gamma,
+                                  transposition_key=["member", "position"], max_tree_bytes=2**30)(roots)["plan_value"]
+            e_plan = (xi.reshape(K, n, 4) - q_star_cells).abs().amax((-1, -2))
+        errors.append((step, e_q.tolist(), e_plan.tolist()))
+
+    t0 = time.perf_counter()
+    for step in range(1, steps + 1):
+        with torch.no_grad():
+            planner(td)
+        if strategy is not None and planner.last_tree:
+            picked = strategy(planner.last_tree, planner.value_module)
+            if picked is not None and picked.numel():
+                replay.add(picked["member"], picked.select(*example.keys(True, True)))
+            planner.last_tree = None
+        explore = torch.rand(K, generator=gen) < eps
+        td["action"] = torch.where(explore, torch.randint(4, (K,), generator=gen), td["action"])
+        td = env.step(td)
+        nxt = td["next"]
+        replay.add(member.squeeze(-1), TensorDict({
+            "observation": td["observation"], "action": td["action"],
+            ("next", "observation"): nxt["observation"], ("next", "reward"): nxt["reward"],
+            ("next", "terminated"): nxt["terminated"]}, [K]))
+        running += nxt["reward"].squeeze(-1)
+        done = nxt["done"].squeeze(-1)
+        if done.any():
+            for k in done.nonzero().squeeze(-1).tolist():
+                episodes[k].append((step, float(running[k])))
+            running[done] = 0.0
+        td = step_mdp(td, keep_other=True)
+        if done.any():
+            td["_reset"] = done.unsqueeze(-1)
+            td.update(env.reset(td).exclude("_reset"))
+            td = td.exclude("_reset")
+        td["member"] = member.clone()
+        if step >= learning_starts and step % update_every == 0:
+            learner.update(replay.sample(batch_size))
+        if step % target_every == 0:
+            learner.sync_target()
+        if eval_every and (step % eval_every == 0 or step == steps):
+            measure(step)
+        if step % 1000 == 0:
+            bar.update(1000)
+    bar.close()
+    return {"agent": agent.name, "depth": agent.depth, "dyna": agent.dyna, "seeds": list(map(int, seeds)),
+            "episodes": episodes, "errors": errors, "wall_s": time.perf_counter() - t0,
+            "params": ensemble.params.detach().clone()}
+
+
+# --------------------------------------------------------------------------- outputs
+def _smooth(x: np.ndarray, w: int) -> np.ndarray:
+    if w <= 1 or len(x) < w:
+        return x
+    c = np.cumsum(np.insert(x, 0, 0.0))
+    head = c[1:w] / np.arange(1, w)
+    return np.concatenate([head, (c[w:] - c[:-w]) / w])
+
+
+def summarize(results: list[dict], frac: float = 0.1) -> list[dict]:
+    """Per agent: mean return over the first and last ``frac`` of each seed's episodes
+    (mean over seeds, with a 95% half-width over seeds), episodes per seed, wall time."""
+    rows = []
+    for res in results:
+        firsts, lasts, counts = [], [], []
+        for eps in res["episodes"]:
+            rets = np.array([r for _, r in eps], dtype=float)
+            counts.append(len(rets))
+            if len(rets) == 0:
+                continue
+            k = max(1, int(math.ceil(frac * len(rets))))
+            firsts.append(rets[:k].mean())
+            lasts.append(rets[-k:].mean())
+        n = max(1, len(firsts))
+
+        def ci(v):
+            return float(1.96 * np.std(v, ddof=1) / math.sqrt(len(v))) if len(v) > 1 else float("nan")
+
+        final_err = res["errors"][-1] if res["errors"] else None
+        rows.append({
+            "agent": res["agent"], "depth": res["depth"], "dyna": res["dyna"], "seeds": n,
+            "first_10pct": float(np.mean(firsts)) if firsts else float("nan"), "first_10pct_ci95": ci(firsts),
+            "last_10pct": float(np.mean(lasts)) if lasts else float("nan"), "last_10pct_ci95": ci(lasts),
+            "episodes_per_seed": float(np.mean(counts)),
+            "final_e_q": float(np.mean(final_err[1])) if final_err else float("nan"),
+            "final_planner_error": float(np.mean(final_err[2])) if final_err else float("nan"),
+            "wall_s": res["wall_s"],
+        })
+    return rows
+
+
+def plot_curves(results: list[dict], path: Path, smooth: int = 50, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.8))
+    for res in results:
+        curves = [_smooth(np.array([r for _, r in eps], dtype=float), smooth) for eps in res["episodes"] if eps]
+        if not curves:
+            continue
+        n = min(len(c) for c in curves)
+        arr = np.stack([c[:n] for c in curves])
+        mean = arr.mean(0)
+        half = 1.96 * arr.std(0, ddof=1) / math.sqrt(len(arr)) if len(arr) > 1 else np.zeros(n)
+        x = np.arange(1, n + 1)
+        style = "--" if res["dyna"] else "-"
+        (line,) = ax.plot(x, mean, style, lw=1.6, label=f"{res['agent']} ({len(arr)} seeds)")
+        ax.fill_between(x, mean - half, mean + half, color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("episode")
+    ax.set_ylabel(f"return (moving mean of {smooth} episodes)")
+    ax.set_title(title or "Goldfish and gold bucket: GATS with the true model")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_errors(results: list[dict], gamma: float, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.8))
+    for res in results:
+        if not res["errors"]:
+            continue
+        steps = np.array([e[0] for e in res["errors"]])
+        e_q = np.array([np.mean(e[1]) for e in res["errors"]])
+        e_plan = np.array([np.mean(e[2]) for e in res["errors"]])
+        (line,) = ax.plot(steps, e_plan, "-", lw=1.6, label=f"{res['agent']}: measured max|Xi - Q*|")
+        ax.plot(steps, gamma ** res["depth"] * e_q, ":", color=line.get_color(), lw=1.6,
+                label=f"{res['agent']}: bound gamma^H e_Q")
+    ax.set_xlabel("env steps (per seed)")
+    ax.set_ylabel("worst-case error (mean over seeds)")
+    ax.set_yscale("log")
+    ax.set_title("Proposition 1 with the true model (e_T = e_R = 0): bound vs measured planner error")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_table(rows: list[dict], path: Path) -> str:
+    lines = ["| agent | mean return, first 10% of episodes | last 10% | episodes / seed | final e_Q | final max abs(Xi - Q*) | wall time |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r['agent']} | {r['first_10pct']:.3f} ± {r['first_10pct_ci95']:.3f} | {r['last_10pct']:.3f} ± "
+            f"{r['last_10pct_ci95']:.3f} | {r['episodes_per_seed']:.0f} | {r['final_e_q']:.3f} | "
+            f"{r['final_planner_error']:.3f} | {r['wall_s']:.0f} s |")
+    text = "\n".join(lines) + "\n\n(± is the 95% half-width over seeds.)\n"
+    path.write_text(text)
+    return text
+
+
+def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
+    """Runs every agent of ``cfg["agents"]`` over ``cfg["seeds"]`` seeds and writes
+    ``returns.csv``, ``errors.csv``, ``returns.png``, ``errors.png``, ``table.md`` and
+    ``summary.json`` under ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    agents = parse_agents(cfg["agents"])
+    seeds = list(range(int(cfg.get("seed", 0)), int(cfg.get("seed", 0)) + int(cfg["seeds"])))
+    t0 = time.perf_counter()
+    results = []
+    bar = tqdm(agents, desc="goldfish study", unit="agent", disable=not progress)
+    for agent in bar:
+        bar.set_postfix(agent=agent.name)
+        results.append(run_agent(agent, cfg, seeds, progress=progress))
+    wall = time.perf_counter() - t0
+    with open(out / "returns.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["agent", "seed", "episode", "step", "return"])
+        for res in results:
+            for seed, eps in zip(res["seeds"], res["episodes"]):
+                for i, (step, ret) in enumerate(eps):
+                    w.writerow([res["agent"], seed, i + 1, step, f"{ret:.6g}"])
+    with open(out / "errors.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["agent", "seed", "step", "e_q", "planner_error", "bound"])
+        for res in results:
+            for step, e_q, e_plan in res["errors"]:
+                for seed, a, b in zip(res["seeds"], e_q, e_plan):
+                    w.writerow([res["agent"], seed, step, f"{a:.6g}", f"{b:.6g}", f"{cfg['gamma'] ** res['depth'] * a:.6g}"])
+    rows = summarize(results)
+    plot_curves(results, out / "returns.png", smooth=int(cfg.get("smooth", 50)))
+    plot_errors(results, float(cfg["gamma"]), out / "errors.png")
+    table = write_table(rows, out / "table.md")
+    summary = {"wall_s": wall, "agents": rows, "config": copy.deepcopy(cfg)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return {"summary": summary, "results": results, "table": table, "out_dir": str(out)}
