@@ -27,6 +27,7 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
+from torch.nn.utils import parametrize
 from torch.nn.utils.parametrizations import spectral_norm
 from torchrl.modules import MLP, ConvNet
 
@@ -142,8 +143,10 @@ class GDMGenerator(nn.Module):
     the last two halve to a 1x1 bottleneck. The decoder mirrors each layer and picks
     ``output_padding`` so every deconv lands exactly on its skip's size (21 <- 10
     needs ``output_padding=1``). This runs on 84x84 directly instead of zero-padding to
-    128x128 with stride 2 throughout (same 5.2M parameters, but the padded version costs
-    about 4.5x the FLOPs, nearly all of it on padding).
+    128x128 with stride 2 throughout: the same 5.2M parameters, but 0.19 GFLOP per
+    sample (``torch.utils.flop_counter``) against 0.41 for the padded probe, which
+    spent the difference on padding. About half of the FLOPs are the 42x42 deconv, whose
+    input carries the broadcast noise and action.
 
     Args:
         num_actions: size of the one-hot action.
@@ -322,7 +325,13 @@ class GDMCritic(nn.Module):
     sequence, and a spectrally normalised linear output: one unbounded scalar.
     Spectral norm (``torch.nn.utils.parametrizations.spectral_norm``) keeps every
     weight's largest singular value at 1, the Lipschitz constraint WGAN needs
-    (BatchNorm's affine rescaling is not constrained, as in the paper).
+    (BatchNorm's affine rescaling is not constrained, as in the paper). Its sigma is a
+    power-iteration estimate, ``n_power_iterations`` per training forward; torch starts
+    from 15 iterations, which leaves freshly initialised layers here at sigma up to
+    ~1.03, so the constructor runs ``warmup_power_iterations`` more (-> <= 1.003).
+    One iteration per step tracks the paper's slow critic optimiser (SGD, lr 1e-5) but
+    lags fast ones: after 6 Adam(1e-3) steps a layer measured sigma 1.27; 5 iterations
+    per forward kept it at 1.002.
 
     ``forward(frames, next_frame, action)``: ``frames`` ``[*B, 4, H, W]`` conditioning
     stack, ``next_frame`` ``[*B, H, W]`` or ``[*B, 1, H, W]`` real or generated (uint8
@@ -343,6 +352,8 @@ class GDMCritic(nn.Module):
         frame_size: int = 84,
         negative_slope: float = 0.2,
         action_encoding: str = "auto",
+        n_power_iterations: int = 1,
+        warmup_power_iterations: int = 100,
     ):
         super().__init__()
         self.num_actions = num_actions
@@ -352,17 +363,32 @@ class GDMCritic(nn.Module):
         layers = []
         c_in, size = frames + 1, frame_size
         for c, k, s in zip(channels, self.kernel_sizes, self.strides):
-            layers += [spectral_norm(nn.Conv2d(c_in, c, k, s)), nn.BatchNorm2d(c), nn.LeakyReLU(negative_slope)]
+            layers += [spectral_norm(nn.Conv2d(c_in, c, k, s), n_power_iterations=n_power_iterations),
+                       nn.BatchNorm2d(c), nn.LeakyReLU(negative_slope)]
             c_in, size = c, _conv_out(size, k, s, 0)
         self.features = nn.Sequential(*layers, nn.Flatten())
         n_act = action_seq_len * num_actions
         self.fc = nn.ModuleList()
         n_in = c_in * size * size
         for h in hidden:
-            self.fc.append(spectral_norm(nn.Linear(n_in + n_act, h)))
+            self.fc.append(spectral_norm(nn.Linear(n_in + n_act, h), n_power_iterations=n_power_iterations))
             n_in = h
-        self.out = spectral_norm(nn.Linear(n_in, 1))
+        self.out = spectral_norm(nn.Linear(n_in, 1), n_power_iterations=n_power_iterations)
         self.act = nn.LeakyReLU(negative_slope)
+        self.warm_up_spectral_norm(warmup_power_iterations)
+
+    @torch.no_grad()
+    def warm_up_spectral_norm(self, iterations: int) -> None:
+        """Runs ``iterations`` extra power iterations on every spectrally normalised
+        weight (each training-mode read of ``module.weight`` runs one), e.g. after
+        loading weights without their ``_u``/``_v`` vectors."""
+        was = self.training
+        self.train()
+        for m in self.modules():
+            if parametrize.is_parametrized(m, "weight"):
+                for _ in range(iterations):
+                    m.weight  # noqa: B018 -- the read runs the power iteration
+        self.train(was)
 
     def forward(self, frames: torch.Tensor, next_frame: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         x = frames_to_gdm(frames)
