@@ -316,6 +316,10 @@ def test_gdm_loss_set_keys_and_weights():
     assert torch.allclose(out["loss_generator"], 50 * out["l1"] + 50 * out["l2"], rtol=1e-5)
     with pytest.raises(ValueError):
         loss.set_keys(nope="x")
+    # TensorDictModule wrappers are accepted too
+    wrapped = GDMLoss(make_gdm_generator_module(NA, generator=g), make_gdm_critic_module(NA, critic=c))
+    assert wrapped.generator is g and wrapped.critic is c
+    assert torch.isfinite(wrapped(_seq_batch())["loss_generator"])
     with pytest.raises(ValueError, match="frames"):
         GDMLoss(g, c, rollout_steps=5)(_seq_batch(k=3))
 
@@ -421,6 +425,12 @@ def test_recency_sampler_not_full_storage_uniform_default():
     s = RecencySampler()
     assert torch.equal(s.ages(st), 29 - torch.arange(30))
     assert torch.allclose(s.probabilities(st), torch.full((30,), 1 / 30, dtype=torch.float64))
+    # the cached window mask follows new writes
+    seq = RecencySampler(half_life=3.0, seq_len=4)
+    assert seq.probabilities(st)[27:].sum() == 0 and seq.probabilities(st)[26] > 0
+    rb.extend(TensorDict({"t": torch.arange(30, 40), "next": {"done": torch.zeros(10, 1, dtype=torch.bool)}}, [10]))
+    p = seq.probabilities(st)
+    assert p.shape == (40,) and p[36] > 0 and p[37:].sum() == 0 and p.argmax() == 36
 
 
 @pytest.mark.parametrize("use_traj", [False, True])
@@ -491,6 +501,23 @@ def test_reward_metrics():
     assert torch.isnan(reward_metrics(torch.tensor([1]), torch.tensor([0.0]))["recall"][0])
 
 
+@pytest.mark.parametrize("one_hot", [False, True])
+def test_reward_predictor_loss_keys(one_hot):
+    rp = RewardPredictor(NA, num_cells=(8, 16, 16), hidden=(16,))
+    a = torch.randint(0, NA, (6,))
+    if one_hot:
+        a = torch.nn.functional.one_hot(a, NA).bool()
+    td = TensorDict({"obs": _frames(6), "a": a, "nxt": _frames(6)[:, 0], "r": torch.tensor([-1.0, 0, 1, 0, 0, 1])},
+                    [6])
+    loss = RewardPredictorLoss(make_reward_predictor_module(NA, predictor=rp)[0], class_weights=[1.0, 0.1, 1.0])
+    loss.set_keys(pixels="obs", action="a", next_pixels="nxt", reward="r")
+    out = loss(td)
+    assert set(out.keys()) == {"loss_reward", "accuracy", "mistakes_per_1000"}
+    out["loss_reward"].backward()
+    assert all(p.grad is not None for p in rp.parameters())
+    assert make_reward_predictor_optimizer(loss).param_groups[0]["lr"] == 1e-4
+
+
 def test_qprime_loss_trains_only_q_prime():
     spec = Categorical(NA)
     q = make_nature_q_network(spec)
@@ -545,7 +572,8 @@ def test_gdm_learns_synthetic_game(game_buffers):
         opt_c.step()
         assert torch.isfinite(out["loss_generator"]) and torch.isfinite(out["loss_critic"])
     held_out = gdm_batch_from_sequences(sample_sequences(test, 64, 3, generator=rng))
-    with torch.no_grad():  # train-mode BatchNorm (batch statistics), as pix2pix evaluates
+    g.eval()  # BatchNorm on running statistics, as a planner would run it
+    with torch.no_grad():
         pred = g.rollout(held_out["pixels_seq"][:, :4], held_out["action_seq"])
     real = frames_to_gdm(held_out["pixels_seq"])
     target, last = real[:, 4:], real[:, 3:4]

@@ -145,7 +145,7 @@ class GDMGenerator(nn.Module):
     needs ``output_padding=1``). This runs on 84x84 directly instead of zero-padding to
     128x128 with stride 2 throughout: the same 5.2M parameters, but 0.19 GFLOP per
     sample (``torch.utils.flop_counter``) against 0.41 for the padded probe, which
-    spent the difference on padding. About half of the FLOPs are the 42x42 deconv, whose
+    spent the difference on padding. About 40% of the FLOPs are the 21 -> 42 deconv, whose
     input carries the broadcast noise and action.
 
     Args:
