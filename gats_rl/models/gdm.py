@@ -164,6 +164,11 @@ class GDMGenerator(nn.Module):
     or float in [-1, 1]); ``action`` categorical ``[*B]``/``[*B, L]`` or one-hot
     ``[*B, A]``/``[*B, L, A]``; ``noise`` ``[*B, noise_dim]`` (drawn from N(0, I) when
     omitted). Returns the next frame ``[*B, H, W]`` in [-1, 1].
+
+    A plain ``nn.Module`` on tensors (no tensordict keys);
+    :func:`make_gdm_generator_module` wraps it to read ``"pixels"``/``"action"`` and
+    write ``"next_frame"`` by default. BatchNorm: train mode normalises with batch
+    statistics, eval mode (planning) with running ones.
     """
 
     kernel_sizes = (4, 4, 4, 4, 2, 2, 2)
@@ -336,6 +341,9 @@ class GDMCritic(nn.Module):
     ``forward(frames, next_frame, action)``: ``frames`` ``[*B, 4, H, W]`` conditioning
     stack, ``next_frame`` ``[*B, H, W]`` or ``[*B, 1, H, W]`` real or generated (uint8
     or [-1, 1]), ``action`` as for :class:`GDMGenerator`. Returns ``[*B, 1]``.
+
+    A plain ``nn.Module`` on tensors; :func:`make_gdm_critic_module` wraps it to read
+    ``"pixels"``/``"next_frame"``/``"action"`` and write ``"critic_score"`` by default.
     """
 
     kernel_sizes = (8, 4, 4, 3)
@@ -417,6 +425,10 @@ class RewardPredictor(nn.Module):
     categorical ``[*B]``/``[*B, 1]`` or one-hot ``[*B, A]``; ``next_frame`` the next
     frame ``[*B, H, W]``/``[*B, 1, H, W]`` or the whole next stack ``[*B, 4, H, W]``
     (its newest frame is used). uint8 or [-1, 1]. Returns logits ``[*B, 3]``.
+
+    A plain ``nn.Module`` on tensors; :func:`make_reward_predictor_module` wraps it to
+    read ``"pixels"``/``"action"``/``("next", "pixels")`` and write ``"reward_logits"``,
+    ``"reward_probs"`` and ``"reward"`` by default.
     """
 
     def __init__(self, num_actions: int, frames: int = 4, *, frame_size: int = 84,
