@@ -22,6 +22,7 @@ import json
 import platform
 import statistics
 import time
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -30,7 +31,12 @@ from torchrl.data import OneHot
 
 from gats_rl.envs import GATSWorldModelEnv, frames_to_uint8
 from gats_rl.models import make_nature_q_network
-from gats_rl.models.gdm import GDMGenerator, RewardPredictor, make_gdm_generator_module, make_reward_predictor_module
+from gats_rl.models.gdm import (
+    GDMGenerator,
+    RewardPredictor,
+    make_gdm_generator_module,
+    make_reward_predictor_module,
+)
 from gats_rl.planners import TreeSearchPolicy, tree_size
 
 
@@ -142,12 +148,12 @@ def main():
         for depth in args.depths:
             nodes = tree_size(1, num_actions, depth)
             policy = TreeSearchPolicy(env, q, depth=depth, gamma=0.99, chunk_size=args.chunk or None, model_dtype=dtype)
-            t_plan = timed(lambda policy=policy: policy(root.clone()), device, args.repeats, 60)
-            t_floor = timed(lambda depth=depth: floor_plan(stack, gen, rp, qnet, num_actions, depth, 0.99,
-                                                           args.chunk or None, autocast), device, args.repeats, 60)
+            t_plan = timed(partial(lambda p, r: p(r.clone()), policy, root), device, args.repeats, 60)
+            t_floor = timed(partial(floor_plan, stack, gen, rp, qnet, num_actions, depth, 0.99, args.chunk or None,
+                                    autocast), device, args.repeats, 60)
             t_node = None
             if per_node_s is None or per_node_s * nodes < args.node_budget_s:
-                t_node = timed(lambda depth=depth: node_by_node(stack, gen, rp, qnet, num_actions, depth, 0.99, autocast),
+                t_node = timed(partial(node_by_node, stack, gen, rp, qnet, num_actions, depth, 0.99, autocast),
                                device, 1 if depth >= 3 else args.repeats, args.node_budget_s)
                 per_node_s = t_node / nodes
             row = dict(actions=num_actions, depth=depth, nodes=nodes, planner_s=t_plan, floor_s=t_floor,

@@ -11,11 +11,10 @@ ignored) unless it is prefixed with ``+``, as in Hydra.
 from __future__ import annotations
 
 import copy
+import re
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
-
-import re
 
 import yaml
 

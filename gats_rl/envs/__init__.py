@@ -1,6 +1,12 @@
 """Environments: Atari games with DQN preprocessing and the Goldfish gridworld."""
 
-from gats_rl.envs.atari import REDUCED_ACTION_SETS, AtariEnv, atari_game_info, available_games, make_atari_env
+from gats_rl.envs.atari import (
+    REDUCED_ACTION_SETS,
+    AtariEnv,
+    atari_game_info,
+    available_games,
+    make_atari_env,
+)
 from gats_rl.envs.goldfish import ACTION_DELTAS, ACTION_NAMES, GoldfishEnv, GoldfishLayout
 from gats_rl.envs.model_based import GoldfishTrueModel, TrueModelEnv
 from gats_rl.envs.world_model import GATSWorldModelEnv, frames_to_uint8

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import torch
@@ -57,7 +57,7 @@ def _snake_case(game: str) -> str:
     return name.lower()
 
 
-@lru_cache(maxsize=None)
+@cache
 def available_games() -> tuple[str, ...]:
     """ALE ROM ids (snake_case) shipped with the installed ale-py."""
     from ale_py import roms
@@ -87,7 +87,7 @@ def _new_ale(seed: int | None = None):
     return ale
 
 
-@lru_cache(maxsize=None)
+@cache
 def atari_game_info(game: str) -> dict:
     """Modes, difficulties and action sets of a game, read from ALE."""
     from ale_py import roms

@@ -125,7 +125,7 @@ class GreedyPath:
         state_keys = self.state_keys or [k for k in first.keys(True, True) if k not in (
             "action", "parent", "child", "node_value") and not (isinstance(k, tuple) and k[0] == "next")]
         parts = []
-        for d, lvl in enumerate(levels):
+        for lvl in levels:
             if nodes.numel() == 0:
                 break
             rows = nodes * num_actions
