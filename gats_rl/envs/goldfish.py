@@ -100,22 +100,25 @@ class GoldfishLayout:
         """
         if grid is None:
             grid = self.terminal_grid(position.device)
-        deltas = torch.as_tensor(ACTION_DELTAS, dtype=position.dtype, device=position.device)
-        nxt = position + deltas[action]
-        nxt = torch.stack(
-            (nxt[..., 0].clamp(0, self.width - 1), nxt[..., 1].clamp(0, self.height - 1)), dim=-1
-        )
+        deltas, upper, rewards = self._constants(position.device, position.dtype)
+        nxt = torch.minimum((position + deltas[action]).clamp_(min=0), upper)
         cell = grid[nxt[..., 0], nxt[..., 1]]
-        reward = torch.where(
-            cell > 0,
-            torch.tensor(self.bucket_reward, device=position.device),
-            torch.where(
-                cell < 0,
-                torch.tensor(self.shark_reward, device=position.device),
-                torch.tensor(-self.step_cost, device=position.device),
-            ),
-        ).to(torch.float32)
+        # cell codes 0 (water), 1 (bucket), -1 (shark) index rewards[0], [1], [-1].
+        reward = rewards[cell.long()]
         return nxt, reward, cell != 0
+
+    def _constants(self, device, dtype):
+        # Cached: building these tensors on every call cost more than the step itself.
+        cache = self.__dict__.setdefault("_cache", {})
+        key = (str(device), dtype)
+        if key not in cache:
+            cache[key] = (
+                torch.as_tensor(ACTION_DELTAS, dtype=dtype, device=device),
+                torch.tensor([self.width - 1, self.height - 1], dtype=dtype, device=device),
+                torch.tensor([-self.step_cost, self.bucket_reward, self.shark_reward], dtype=torch.float32,
+                             device=device),
+            )
+        return cache[key]
 
     def q_star(self, gamma: float | None = None, *, tol: float = 1e-7, max_iters: int = 10_000) -> torch.Tensor:
         """Exact optimal action values by value iteration, ``[width, height, 4]``

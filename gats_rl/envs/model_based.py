@@ -95,7 +95,8 @@ class TrueModelEnv(ModelBasedEnvBase):
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        out = self.world_model(tensordict.select(*self._state_keys, "action").copy())
+        # select() is a new tensordict over the same tensors: the model writes into it.
+        out = self.world_model(tensordict.select(*self._state_keys, "action"))
         terminated = out.get("terminated").to(torch.bool)
         return TensorDict(
             {

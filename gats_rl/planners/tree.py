@@ -32,6 +32,7 @@ wrapper used as a TorchRL policy.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -91,6 +92,25 @@ class TreeSearchResult:
     action: torch.Tensor
     nodes_per_level: list[int]
     levels: list[TensorDictBase] | None = None
+
+
+def _unique_rows(key: torch.Tensor) -> tuple[int, torch.Tensor]:
+    """Number of distinct rows of ``key`` ``[N, D]`` and each row's group index.
+
+    Integer rows are folded into one int64 by mixed radix first: a 1-d ``unique`` is
+    about 10x faster than ``unique(dim=0)``, which sorts rows lexicographically."""
+    if key.numel() and not torch.is_floating_point(key) and key.dtype != torch.bool:
+        lo = key.amin(0)
+        span = (key.amax(0) - lo + 1).tolist()
+        if math.prod(span) < 2**62:
+            flat = torch.zeros(key.shape[0], dtype=torch.int64, device=key.device)
+            shifted = (key - lo).to(torch.int64)
+            for d, n in enumerate(span):
+                flat = flat * n + shifted[:, d]
+            uniq, inverse = torch.unique(flat, return_inverse=True)
+            return uniq.numel(), inverse
+    uniq, inverse = torch.unique(key, dim=0, return_inverse=True)
+    return uniq.shape[0], inverse
 
 
 def _chunked(fn, td: TensorDictBase, chunk_size: int | None) -> TensorDictBase:
@@ -194,8 +214,8 @@ def tree_search(
         else:
             tkeys = transposition_key if isinstance(transposition_key, list) else [transposition_key]
             key = torch.cat([nxt.get(k)[live].reshape(live.numel(), -1) for k in tkeys], -1)
-            uniq, inverse = torch.unique(key, dim=0, return_inverse=True)
-            first = torch.full((uniq.shape[0],), live.numel(), dtype=torch.long, device=nodes.device)
+            uniq, inverse = _unique_rows(key)
+            first = torch.full((uniq,), live.numel(), dtype=torch.long, device=nodes.device)
             first = first.scatter_reduce(0, inverse, torch.arange(live.numel(), device=nodes.device), "amin")
             keep = live[first]
             child[live] = inverse
