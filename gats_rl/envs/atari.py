@@ -11,11 +11,14 @@ batch dimension, so TorchRL's collectors, transforms and replay buffers apply.
 Two backends do the per-frame work:
 
 * ``"vector"``: ale-py's ``ALEVectorInterface`` (C++, one thread per env). The
-  fastest, but it has no game mode or difficulty setting.
+  fastest for 2+ envs, but it has no game mode or difficulty setting.
 * ``"ale"``: one ``ALEInterface`` per env, frames pooled and resized with numpy/cv2.
-  Slower, but supports every mode and difficulty the ROM offers.
+  Supports every mode and difficulty the ROM offers, and is the faster one for a
+  single env (no thread hand-off: 1,900 vs 1,380 steps/s through a collector, see
+  ``docs/benchmarks.md``).
 
-``backend="auto"`` picks ``"vector"`` unless a mode or difficulty is asked for.
+``backend="auto"`` picks ``"ale"`` for one env or when a mode or difficulty is asked
+for, ``"vector"`` otherwise.
 """
 
 from __future__ import annotations
@@ -305,7 +308,7 @@ class AtariEnv(EnvBase):
         if action_encoding not in ("categorical", "one_hot"):
             raise ValueError(f"action_encoding must be 'categorical' or 'one_hot', got {action_encoding!r}")
         if backend == "auto":
-            backend = "vector" if mode is None and difficulty is None else "ale"
+            backend = "vector" if mode is None and difficulty is None and num_envs > 1 else "ale"
         if backend not in ("vector", "ale"):
             raise ValueError(f"backend must be 'auto', 'vector' or 'ale', got {backend!r}")
         if backend == "vector" and (mode is not None or difficulty is not None):
