@@ -187,3 +187,19 @@ def test_goldfish_deep_tree_with_transpositions_finds_the_optimal_path():
     assert float(root["plan_value"][0, 3]) == pytest.approx(float(q_star[0, 0, 3]), abs=1e-5)
     with pytest.raises(MemoryError):
         TreeSearchPolicy(env, zero_q, depth=10, gamma=0.99, max_tree_bytes=2**20)(env.reset().unsqueeze(0))
+
+
+@pytest.mark.parametrize("merge", [None, "state"])
+def test_per_root_depths_equal_separate_searches(merge):
+    nxt, rew, term, q = random_mdp(8, 3, seed=21)
+    env = TableModelEnv(nxt, rew, term)
+    depths = torch.tensor([0, 3, 1, 2, 3, 0])
+    root = TensorDict({"state": torch.tensor([[1], [2], [3], [4], [2], [5]])}, [6])
+    mixed = tree_search(root, env, q_module(q), depth=depths, gamma=0.9, transposition_key=merge, return_levels=True)
+    for i, d in enumerate(depths.tolist()):
+        alone = tree_search(root[i : i + 1], env, q_module(q), depth=d, gamma=0.9)
+        torch.testing.assert_close(mixed.values[i : i + 1], alone.values, atol=1e-5, rtol=1e-5)
+        expected = brute_force_xi(int(root["state"][i]), nxt, rew, term, q, d, 0.9)
+        torch.testing.assert_close(mixed.values[i], expected, atol=1e-5, rtol=1e-5)
+    # levels record each transition's root depth; the first level holds only the roots of depth >= 1
+    assert mixed.levels[0].shape[0] == 3 * 4 and set(mixed.levels[0]["depth_limit"].tolist()) == {1, 2, 3}

@@ -49,19 +49,31 @@ def _cat(parts: list[TensorDictBase]) -> TensorDictBase:
 
 
 class LeafNodes:
-    """Up to ``num`` random transitions of the deepest level (all of them if ``num`` is None)."""
+    """Up to ``num`` random transitions into leaves: those of each root's deepest level
+    (the deepest level of the tree when all roots have one depth; all of them if
+    ``num`` is None)."""
 
     def __init__(self, num: int | None = None, keys: Sequence | None = None, generator=None):
         self.num, self.keys, self.generator = num, keys, generator
 
     def __call__(self, levels, value_module=None):
-        last = levels[-1]
-        n = last.shape[0]
+        parts = []
+        for d, lvl in enumerate(levels):
+            if "depth_limit" in lvl.keys():
+                rows = (lvl.get("depth_limit") == d + 1).nonzero().squeeze(-1)
+            else:
+                rows = torch.arange(lvl.shape[0]) if d == len(levels) - 1 else torch.arange(0)
+            if rows.numel():
+                parts.append(lvl[rows])
+        leaves = _cat(parts)
+        if leaves is None:
+            return None
+        n = leaves.shape[0]
         if self.num is None or self.num >= n:
             index = torch.arange(n)
         else:
             index = torch.randperm(n, generator=self.generator)[: self.num]
-        return _select(last, index, self.keys)
+        return _select(leaves, index, self.keys)
 
 
 class RandomNodes:
@@ -120,15 +132,26 @@ class GreedyPath:
 
     def __call__(self, levels, value_module):
         first = levels[0]
-        num_actions = int(first.get("parent").bincount()[0]) if first.shape[0] else 1
-        nodes = torch.arange(first.shape[0] // num_actions)  # the roots
+        if first.shape[0] == 0:
+            return None
+        parent0 = first.get("parent")
+        num_actions = int((parent0 == parent0[0]).sum())
+        nodes = parent0[::num_actions]  # the expanded roots
         state_keys = self.state_keys or [k for k in first.keys(True, True) if k not in (
-            "action", "parent", "child", "node_value") and not (isinstance(k, tuple) and k[0] == "next")]
+            "action", "parent", "child", "node_value", "depth_limit") and not (isinstance(k, tuple) and k[0] == "next")]
         parts = []
         for lvl in levels:
-            if nodes.numel() == 0:
+            if nodes.numel() == 0 or lvl.shape[0] == 0:
                 break
-            rows = nodes * num_actions
+            # Row of each expanded node's first transition; nodes that are leaves have none.
+            parent = lvl.get("parent")
+            row_of_node = torch.full((int(parent.max()) + 1,), -1, dtype=torch.long)
+            row_of_node[parent[::num_actions]] = torch.arange(0, lvl.shape[0], num_actions)
+            nodes = nodes[nodes < row_of_node.numel()]
+            rows = row_of_node[nodes]
+            rows = rows[rows >= 0]
+            if rows.numel() == 0:
+                break
             with torch.no_grad():
                 q = value_module(lvl[rows].select(*state_keys).copy()).get(self.value_key)
             action = q.argmax(-1)

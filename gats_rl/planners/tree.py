@@ -125,7 +125,7 @@ def tree_search(
     model_env: EnvBase,
     value_module: TensorDictModuleBase,
     *,
-    depth: int,
+    depth: int | torch.Tensor,
     gamma: float,
     state_keys: Sequence | None = None,
     value_key="action_value",
@@ -141,6 +141,9 @@ def tree_search(
         root: tensordict of batch ``[B]`` holding the model env's state keys.
         model_env: a batch-unlocked env (e.g. ``TrueModelEnv``, a GDM world-model env).
         value_module: writes ``value_key`` (``[N, A]``) from the state keys.
+        depth: the tree depth, or one depth per root (int64 ``[B]``): roots of
+            different depths share the levels they have in common, so agents of several
+            depths can plan in one search.
         state_keys: the keys that make a node's state (default: the model env's
             observation keys).
         transposition_key: merge the nodes of a level that share this key's value (a
@@ -152,10 +155,20 @@ def tree_search(
         model_dtype: run the model env's networks under ``torch.autocast`` with this
             dtype (e.g. ``torch.bfloat16``: 2-3x faster GDM on recent CPUs and GPUs).
     """
-    if depth < 0:
-        raise ValueError(f"depth must be >= 0, got {depth}")
     if root.batch_dims != 1:
         raise ValueError(f"the planner takes roots of batch [B], got batch_size {tuple(root.batch_size)}")
+    batch = root.shape[0]
+    device = root.device if root.device is not None else torch.device("cpu")
+    if isinstance(depth, torch.Tensor):
+        limit = depth.to(device=device, dtype=torch.long).reshape(-1)
+        if limit.numel() != batch:
+            raise ValueError(f"per-root depth has {limit.numel()} entries for {batch} roots")
+    else:
+        limit = torch.full((batch,), int(depth), dtype=torch.long, device=device)
+    if batch and int(limit.min()) < 0:
+        raise ValueError(f"depth must be >= 0, got {int(limit.min())}")
+    max_depth = int(limit.max()) if batch else 0
+    uniform = batch == 0 or int(limit.min()) == max_depth
     action_spec = model_env.full_action_spec[model_env.action_key]
     num_actions = num_actions_of(action_spec)
     if state_keys is None:
@@ -166,91 +179,116 @@ def tree_search(
             f"the root tensordict lacks the model env's state keys {missing}; it has {list(root.keys(True, True))}"
         )
     nodes = root.select(*state_keys)
-    batch = nodes.shape[0]
 
-    if transposition_key is None and depth > 0:
-        per_node = sum(
-            nodes.get(k).element_size() * nodes.get(k)[0].numel() for k in state_keys
-        ) if batch else 0
-        leaves = batch * num_actions**depth
+    if transposition_key is None and max_depth > 0:
+        per_node = sum(nodes.get(k).element_size() * nodes.get(k)[0].numel() for k in state_keys) if batch else 0
+        leaves = int((num_actions ** limit.double()).sum()) if not uniform else batch * num_actions**max_depth
         need = leaves * per_node
         if need > max_tree_bytes:
             raise MemoryError(
-                f"a depth-{depth} tree over {num_actions} actions for {batch} roots has {leaves:,} leaves: "
+                f"a depth-{max_depth} tree over {num_actions} actions for {batch} roots has {leaves:,} leaves: "
                 f"{need / 2**30:.2f} GiB of node state (> max_tree_bytes = {max_tree_bytes / 2**30:.2f} GiB). "
                 f"Lower the depth, plan fewer roots at once, raise max_tree_bytes, or merge transpositions."
             )
 
     reward_key = model_env.reward_key
     term_key = "terminated" if "terminated" in model_env.full_done_spec.keys() else model_env.done_key
-    all_actions = torch.arange(num_actions, device=nodes.device)
-    # Per level: rewards [n_d, A], terminal flags [n_d, A], child index into level d+1 (-1: pruned).
-    rewards, terms, children, transitions, counts = [], [], [], [], []
-    for _ in range(depth):
-        n = nodes.shape[0]
-        if n == 0:
-            rewards.append(torch.zeros(0, num_actions, device=nodes.device))
-            terms.append(torch.ones(0, num_actions, dtype=torch.bool, device=nodes.device))
-            children.append(torch.zeros(0, num_actions, dtype=torch.long, device=nodes.device))
-            counts.append(0)
-            continue
-        parent = torch.arange(n, device=nodes.device).repeat_interleave(num_actions)
-        batch_td = nodes[parent]
-        batch_td.set(model_env.action_key, encode_actions(all_actions.repeat(n), action_spec))
-        if model_dtype is not None:
-            with torch.autocast(nodes.device.type, dtype=model_dtype):
-                stepped = _chunked(model_env.step, batch_td, chunk_size)
-        else:
-            stepped = _chunked(model_env.step, batch_td, chunk_size)
-        counts.append(n * num_actions)
-        nxt = stepped.get("next")
-        r = nxt.get(reward_key).reshape(n, num_actions).to(torch.float32)
-        t = nxt.get(term_key).reshape(n, num_actions).to(torch.bool)
-        live = (~t).reshape(-1).nonzero().squeeze(-1)
-        child = torch.full((n * num_actions,), -1, dtype=torch.long, device=nodes.device)
-        if transposition_key is None:
-            keep = live
-            child[live] = torch.arange(live.numel(), device=nodes.device)
-        else:
-            tkeys = transposition_key if isinstance(transposition_key, list) else [transposition_key]
-            key = torch.cat([nxt.get(k)[live].reshape(live.numel(), -1) for k in tkeys], -1)
-            uniq, inverse = _unique_rows(key)
-            first = torch.full((uniq,), live.numel(), dtype=torch.long, device=nodes.device)
-            first = first.scatter_reduce(0, inverse, torch.arange(live.numel(), device=nodes.device), "amin")
-            keep = live[first]
-            child[live] = inverse
-        rewards.append(r)
-        terms.append(t)
-        children.append(child.reshape(n, num_actions))
-        if return_levels:
-            stepped.set("parent", parent)
-            stepped.set("child", child)
-            transitions.append(stepped)
-        nodes = nxt.select(*state_keys)[keep]
+    all_actions = torch.arange(num_actions, device=device)
+    tkeys = None
+    if transposition_key is not None:
+        tkeys = transposition_key if isinstance(transposition_key, list) else [transposition_key]
 
-    # Leaves: bootstrap with max_a Q.
-    if nodes.shape[0]:
-        q = _chunked(lambda td: value_module(td.copy()), nodes, chunk_size).get(value_key)
+    def leaf_q(td):
+        q = _chunked(lambda x: value_module(x.copy()), td, chunk_size).get(value_key)
         if q.shape[-1] != num_actions:
             raise ValueError(
                 f"the value module writes {value_key!r} with {q.shape[-1]} action values, but the model env "
                 f"has {num_actions} actions"
             )
-        value = q.max(-1).values.to(torch.float32)
-    else:
-        value = torch.zeros(0, device=root.device)
-    if depth == 0:
-        values = q.to(torch.float32)
-    for d in reversed(range(depth)):
-        cont = torch.zeros_like(rewards[d])
-        if value.numel():
-            cont = torch.where(terms[d], 0.0, value[children[d].clamp(min=0)])
-        q_d = rewards[d] + gamma * cont
+        return q.to(torch.float32)
+
+    # Per level d: the nodes that are leaves (bootstrapped) and those expanded; for the
+    # expanded ones rewards/terminal flags [n_exp, A] and the child index in level d+1.
+    levels, transitions, counts = [], [], []
+    for d in range(max_depth + 1):
+        n = nodes.shape[0]
+        is_leaf = limit == d
+        leaf_idx = is_leaf.nonzero().squeeze(-1)
+        exp_idx = (~is_leaf).nonzero().squeeze(-1)
+        info = {"n": n, "leaf_idx": leaf_idx, "exp_idx": exp_idx}
+        if leaf_idx.numel():
+            info["leaf_q"] = leaf_q(nodes if uniform else nodes[leaf_idx])
+        levels.append(info)
+        if d == max_depth:
+            break
+        n_exp = exp_idx.numel()
+        if n_exp == 0:
+            counts.append(0)
+            nodes, limit = nodes[:0], limit[:0]
+            info["r"] = torch.zeros(0, num_actions, device=device)
+            info["t"] = torch.ones(0, num_actions, dtype=torch.bool, device=device)
+            info["child"] = torch.zeros(0, num_actions, dtype=torch.long, device=device)
+            continue
+        parent = exp_idx.repeat_interleave(num_actions)
+        batch_td = nodes[parent]
+        batch_td.set(model_env.action_key, encode_actions(all_actions.repeat(n_exp), action_spec))
+        if model_dtype is not None:
+            with torch.autocast(device.type, dtype=model_dtype):
+                stepped = _chunked(model_env.step, batch_td, chunk_size)
+        else:
+            stepped = _chunked(model_env.step, batch_td, chunk_size)
+        counts.append(n_exp * num_actions)
+        nxt = stepped.get("next")
+        r = nxt.get(reward_key).reshape(n_exp, num_actions).to(torch.float32)
+        t = nxt.get(term_key).reshape(n_exp, num_actions).to(torch.bool)
+        child_limit = limit[parent]
+        live = (~t).reshape(-1).nonzero().squeeze(-1)
+        child = torch.full((n_exp * num_actions,), -1, dtype=torch.long, device=device)
+        if tkeys is None:
+            keep = live
+            child[live] = torch.arange(live.numel(), device=device)
+        else:
+            key = torch.cat([nxt.get(k)[live].reshape(live.numel(), -1) for k in tkeys], -1)
+            if not uniform:  # nodes of different remaining depth have different values
+                key = torch.cat([key, child_limit[live].unsqueeze(-1).to(key.dtype)], -1)
+            num_unique, inverse = _unique_rows(key)
+            first = torch.full((num_unique,), live.numel(), dtype=torch.long, device=device)
+            first = first.scatter_reduce(0, inverse, torch.arange(live.numel(), device=device), "amin")
+            keep = live[first]
+            child[live] = inverse
+        info.update(r=r, t=t, child=child.reshape(n_exp, num_actions))
         if return_levels:
-            transitions[d].set("node_value", cont.reshape(-1))
+            stepped.set("parent", parent)
+            stepped.set("child", child)
+            stepped.set("depth_limit", child_limit)
+            transitions.append(stepped)
+        nodes = nxt.select(*state_keys)[keep]
+        limit = child_limit[keep]
+
+    # Back up from the deepest level: V(leaf) = max_a Q, V(node) = max_a [r + gamma (1 - t) V(child)].
+    value = None
+    values = None
+    for d in reversed(range(len(levels))):
+        info = levels[d]
+        v = torch.zeros(info["n"], device=device)
+        q_root = torch.zeros(info["n"], num_actions, device=device) if d == 0 else None
+        if info["leaf_idx"].numel():
+            v[info["leaf_idx"]] = info["leaf_q"].max(-1).values
+            if d == 0:
+                q_root[info["leaf_idx"]] = info["leaf_q"]
+        if "r" in info and info["exp_idx"].numel():
+            cont = torch.zeros_like(info["r"])
+            if value is not None and value.numel():
+                cont = torch.where(info["t"], 0.0, value[info["child"].clamp(min=0)])
+            q_d = info["r"] + gamma * cont
+            if return_levels:
+                transitions[d].set("node_value", cont.reshape(-1))
+            v[info["exp_idx"]] = q_d.max(-1).values
+            if d == 0:
+                q_root[info["exp_idx"]] = q_d
         if d == 0:
-            values = q_d
-        value = q_d.max(-1).values
+            values = q_root
+        value = v
     return TreeSearchResult(
         values=values, action=values.argmax(-1), nodes_per_level=counts,
         levels=transitions if return_levels else None,
