@@ -43,6 +43,19 @@ class StackedEnsemble(nn.Module):
         # A parameter-free copy to call functionally; the stacked params are the only state.
         base = copy.deepcopy(members[0])
         self.__dict__["_base"] = base.to("meta")
+        self._mlp_layers = None
+        if isinstance(base, nn.Sequential):
+            layers = []
+            for name, layer in base.named_children():
+                if isinstance(layer, nn.Linear):
+                    layers.append((name, None))
+                elif not any(True for _ in layer.parameters()) and not any(True for _ in layer.buffers()):
+                    layers.append((None, layer))
+                else:
+                    layers = None
+                    break
+            if layers is not None:
+                self._mlp_layers = [(n, lay) for n, lay in layers]
 
     def _call(self, params, x):
         with params.to_module(self._base):
@@ -53,6 +66,32 @@ class StackedEnsemble(nn.Module):
 
     def all_members(self, x: torch.Tensor, params: TensorDictBase | None = None) -> torch.Tensor:
         return torch.vmap(self._call, in_dims=(0, None))(self.params if params is None else params, x)
+
+    def per_sample(self, x: torch.Tensor, member: torch.Tensor, params: TensorDictBase | None = None) -> torch.Tensor:
+        """Sample ``i`` of ``x`` ``[N, ...]`` through member ``member[i]``: the members'
+        parameters are gathered per sample and vmapped over, so each sample costs one
+        member's arithmetic (not ``K``)."""
+        params = self.params if params is None else params
+        if self._mlp_layers is not None:
+            return self._mlp_per_sample(x, member, params)
+        p = params[member]
+        return torch.vmap(self._call)(p, x.unsqueeze(1)).squeeze(1)
+
+    def _mlp_per_sample(self, x, member, params):
+        # A Sequential of Linear layers and parameter-free activations, done with one
+        # gathered matmul per layer: vmap's fixed cost is ~10x the arithmetic of a
+        # 2-50-4 MLP on a few hundred tree nodes.
+        h = x
+        for name, layer in self._mlp_layers:
+            if name is None:
+                h = layer(h)
+                continue
+            weight = params.get((name, "weight"))[member]  # [N, out, in]
+            h = torch.bmm(weight, h.unsqueeze(-1)).squeeze(-1)
+            bias = params.get((name, "bias"), None)
+            if bias is not None:
+                h = h + bias[member]
+        return h
 
     def member(self, k: int) -> nn.Module:
         """A standalone copy of member ``k`` (for checks and export)."""
@@ -69,8 +108,7 @@ class EnsembleQValues(TensorDictModuleBase):
     """Q values of each node by its own member: reads ``obs_key`` ``[N, F]`` and
     ``member_key`` ``[N]`` or ``[N, 1]`` (int64), writes ``out_key`` ``[N, A]``.
 
-    Evaluates every member on every node and gathers (``K`` times the arithmetic of
-    the right member only, which for small Q networks is cheaper than grouping).
+    Each node goes through its own member only (:meth:`StackedEnsemble.per_sample`).
     ``params`` overrides the ensemble's own (e.g. a target copy)."""
 
     def __init__(self, ensemble: StackedEnsemble, *, obs_key="observation", member_key="member",
@@ -83,7 +121,6 @@ class EnsembleQValues(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(self.obs_key)
         member = tensordict.get(self.member_key).reshape(-1)
-        values = self.ensemble.all_members(obs.reshape(-1, obs.shape[-1]), self.params)  # [K, N, A]
-        picked = values[member, torch.arange(member.numel(), device=member.device)]
-        tensordict.set(self.out_key, picked.reshape(*obs.shape[:-1], -1))
+        values = self.ensemble.per_sample(obs.reshape(-1, obs.shape[-1]), member, self.params)
+        tensordict.set(self.out_key, values.reshape(*obs.shape[:-1], -1))
         return tensordict

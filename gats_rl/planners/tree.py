@@ -321,7 +321,7 @@ class TreeSearchPolicy(TensorDictModuleBase):
         model_env: EnvBase,
         value_module: TensorDictModuleBase,
         *,
-        depth: int,
+        depth: int | torch.Tensor,
         gamma: float = 0.99,
         state_keys: Sequence | None = None,
         action_key="action",
@@ -342,7 +342,8 @@ class TreeSearchPolicy(TensorDictModuleBase):
             )
         self.model_env = model_env
         self.value_module = value_module
-        self.depth = int(depth)
+        # An int, or one depth per root (int64 [B]) when the roots are of several agents.
+        self.depth = depth if isinstance(depth, torch.Tensor) else int(depth)
         self.gamma = float(gamma)
         self.state_keys = list(state_keys) if state_keys is not None else default_state_keys(model_env)
         self.action_key = action_key

@@ -35,10 +35,10 @@ from tqdm.auto import tqdm
 
 from gats_rl.envs import GoldfishEnv, GoldfishLayout, TrueModelEnv
 from gats_rl.models.ensemble import EnsembleQValues, StackedEnsemble
-from gats_rl.planners import TreeSearchPolicy
+from gats_rl.planners import TreeSearchPolicy, tree_search
 from gats_rl.planners.dyna import make_dyna_strategy
 
-__all__ = ["StudyAgent", "EnsembleReplay", "EnsembleDQN", "run_agent", "run_study", "parse_agents"]
+__all__ = ["StudyAgent", "EnsembleReplay", "EnsembleDQN", "run_agent", "run_agents", "run_study", "parse_agents"]
 
 
 @dataclass(frozen=True)
@@ -163,12 +163,22 @@ def _all_cells(layout: GoldfishLayout):
 
 def run_agent(agent: StudyAgent, cfg: dict, seeds, *, progress: bool = True) -> dict:
     """Trains one agent for all ``seeds`` at once; returns its logs."""
+    return run_agents([agent], cfg, seeds, progress=progress)[0]
+
+
+def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = True) -> list[dict]:
+    """Trains every agent for every seed in one batch of ``len(agents) * len(seeds)``
+    members (member ``m`` is agent ``m // K``, seed ``seeds[m % K]``; the same seed
+    gives every agent the same initial Q). One tree search per step plans for all
+    members, each to its own agent's depth; members never share data or parameters."""
     layout = _make_layout(cfg)
     K = len(seeds)
+    M = len(agents) * K
     steps = int(cfg["steps"])
     gamma = float(cfg["gamma"])
-    torch.manual_seed(int(seeds[0]) * 7919 + agent.depth * 31 + int(agent.dyna))
-    gen = torch.Generator().manual_seed(int(seeds[0]) + 17 * agent.depth + int(agent.dyna))
+    base_seed = int(seeds[0])
+    torch.manual_seed(base_seed * 7919 + 1)
+    gen = torch.Generator().manual_seed(base_seed + 17)
     net_cfg = cfg["network"]
 
     def make_member():
@@ -178,59 +188,62 @@ def run_agent(agent: StudyAgent, cfg: dict, seeds, *, progress: bool = True) -> 
             width = h
         return nn.Sequential(*layers, nn.Linear(width, 4))
 
-    ensemble = StackedEnsemble(make_member, seeds)
+    ensemble = StackedEnsemble(make_member, [int(seeds[m % K]) for m in range(M)])
     learner = EnsembleDQN(ensemble, gamma=gamma, lr=float(cfg["optim"]["lr"]), momentum=float(cfg["optim"]["momentum"]),
                           optim=cfg["optim"].get("name", "sgd"))
-    env = GoldfishEnv(layout, batch_size=[K])
-    model_env = TrueModelEnv.from_goldfish(layout, ensemble_members=K)
-    planner = TreeSearchPolicy(model_env, EnsembleQValues(ensemble), depth=agent.depth, gamma=gamma,
-                               transposition_key=["member", "position"], return_tree=agent.dyna,
-                               max_tree_bytes=2**30)
+    env = GoldfishEnv(layout, batch_size=[M])
+    model_env = TrueModelEnv.from_goldfish(layout, ensemble_members=M)
+    depth = torch.tensor([agents[m // K].depth for m in range(M)])
+    dyna_member = torch.tensor([agents[m // K].dyna for m in range(M)])
+    any_dyna = bool(dyna_member.any())
+    planner = TreeSearchPolicy(model_env, EnsembleQValues(ensemble), depth=depth, gamma=gamma,
+                               transposition_key=["member", "position"], return_tree=any_dyna, max_tree_bytes=2**30)
     dcfg = cfg.get("dyna") or {}
     strategy = None
-    if agent.dyna:
-        keys = ["observation", "position", "member", "action", ("next", "observation"), ("next", "reward"),
-                ("next", "terminated")]
-        kwargs = {"keys": keys, "generator": gen}
-        name = dcfg.get("strategy", "leaves")
-        if name in ("leaves", "random", "geometric"):
-            kwargs["num"] = int(dcfg.get("num", 4)) * K
-        strategy = make_dyna_strategy(name, **kwargs)
-
-    member = torch.arange(K).unsqueeze(-1)
-    td = env.reset()
-    td["member"] = member.clone()
     example = TensorDict({
         "observation": torch.zeros(1, 2), "action": torch.zeros(1, dtype=torch.long),
         ("next", "observation"): torch.zeros(1, 2), ("next", "reward"): torch.zeros(1, 1),
         ("next", "terminated"): torch.zeros(1, 1, dtype=torch.bool),
     }, [1])
-    replay = EnsembleReplay(K, int(cfg["buffer_size"]), example, gen)
+    if any_dyna:
+        keys = [*example.keys(True, True), "member"]
+        kwargs = {"keys": keys, "generator": gen}
+        name = dcfg.get("strategy", "leaves")
+        if name in ("leaves", "random", "geometric"):
+            num = dcfg.get("num")
+            kwargs["num"] = None if num is None and name == "leaves" else int(num or 4) * M
+        strategy = make_dyna_strategy(name, **kwargs)
+
+    member = torch.arange(M).unsqueeze(-1)
+    td = env.reset()
+    td["member"] = member.clone()
+    replay = EnsembleReplay(M, int(cfg["buffer_size"]), example, gen)
     eps = float(cfg["eps"])
     cells = _all_cells(layout)
     q_star = layout.q_star(gamma)
     q_star_cells = q_star[cells[:, 0], cells[:, 1]]  # [C, 4]
 
-    episodes = [[] for _ in range(K)]  # (step, return)
-    running = torch.zeros(K)
+    episodes = [[] for _ in range(M)]  # (step, return)
+    running = torch.zeros(M)
     errors = []  # (step, e_Q per member, planner error per member)
     learning_starts, update_every = int(cfg["learning_starts"]), int(cfg["update_every"])
     target_every, eval_every = int(cfg["target_update_steps"]), int(cfg.get("eval_every", 0) or 0)
     batch_size = int(cfg["batch_size"])
-    bar = tqdm(total=steps, desc=agent.name, unit="step", disable=not progress, leave=False,
-               mininterval=0.5)
+    names = ", ".join(a.name for a in agents)
+    bar = tqdm(total=steps, desc=names if len(agents) == 1 else f"{len(agents)} agents x {K} seeds", unit="step",
+               disable=not progress, mininterval=1.0)
 
     def measure(step):
         with torch.no_grad():
             n = cells.shape[0]
             obs = cells.float() / env._scale
-            q = ensemble.all_members(obs)  # [K, C, 4]
+            q = ensemble.all_members(obs)  # [M, C, 4]
             e_q = (q - q_star_cells).abs().amax((-1, -2))
-            roots = TensorDict({"observation": obs.repeat(K, 1), "position": cells.repeat(K, 1),
-                                "member": torch.arange(K).repeat_interleave(n).unsqueeze(-1)}, [K * n])
-            xi = TreeSearchPolicy(model_env, EnsembleQValues(ensemble), depth=agent.depth, gamma=gamma,
-                                  transposition_key=["member", "position"], max_tree_bytes=2**30)(roots)["plan_value"]
-            e_plan = (xi.reshape(K, n, 4) - q_star_cells).abs().amax((-1, -2))
+            roots = TensorDict({"observation": obs.repeat(M, 1), "position": cells.repeat(M, 1),
+                                "member": torch.arange(M).repeat_interleave(n).unsqueeze(-1)}, [M * n])
+            xi = tree_search(roots, model_env, EnsembleQValues(ensemble), depth=depth.repeat_interleave(n),
+                             gamma=gamma, transposition_key=["member", "position"], max_tree_bytes=2**30).values
+            e_plan = (xi.reshape(M, n, 4) - q_star_cells).abs().amax((-1, -2))
         errors.append((step, e_q.tolist(), e_plan.tolist()))
 
     t0 = time.perf_counter()
@@ -240,16 +253,18 @@ def run_agent(agent: StudyAgent, cfg: dict, seeds, *, progress: bool = True) -> 
         if strategy is not None and planner.last_tree:
             picked = strategy(planner.last_tree, planner.value_module)
             if picked is not None and picked.numel():
-                replay.add(picked["member"], picked.select(*example.keys(True, True)))
+                owner = picked["member"].reshape(-1)
+                mine = dyna_member[owner]
+                replay.add(owner[mine], picked[mine].select(*example.keys(True, True)))
             planner.last_tree = None
-        explore = torch.rand(K, generator=gen) < eps
-        td["action"] = torch.where(explore, torch.randint(4, (K,), generator=gen), td["action"])
+        explore = torch.rand(M, generator=gen) < eps
+        td["action"] = torch.where(explore, torch.randint(4, (M,), generator=gen), td["action"])
         td = env.step(td)
         nxt = td["next"]
         replay.add(member.squeeze(-1), TensorDict({
             "observation": td["observation"], "action": td["action"],
             ("next", "observation"): nxt["observation"], ("next", "reward"): nxt["reward"],
-            ("next", "terminated"): nxt["terminated"]}, [K]))
+            ("next", "terminated"): nxt["terminated"]}, [M]))
         running += nxt["reward"].squeeze(-1)
         done = nxt["done"].squeeze(-1)
         if done.any():
@@ -271,9 +286,18 @@ def run_agent(agent: StudyAgent, cfg: dict, seeds, *, progress: bool = True) -> 
         if step % 1000 == 0:
             bar.update(1000)
     bar.close()
-    return {"agent": agent.name, "depth": agent.depth, "dyna": agent.dyna, "seeds": list(map(int, seeds)),
-            "episodes": episodes, "errors": errors, "wall_s": time.perf_counter() - t0,
-            "params": ensemble.params.detach().clone()}
+    wall = time.perf_counter() - t0
+    params = ensemble.params.detach().clone()
+    out = []
+    for i, agent in enumerate(agents):
+        sl = slice(i * K, (i + 1) * K)
+        out.append({
+            "agent": agent.name, "depth": agent.depth, "dyna": agent.dyna, "seeds": list(map(int, seeds)),
+            "episodes": episodes[sl], "errors": [(st, eq[sl], ep[sl]) for st, eq, ep in errors],
+            # Agents trained together share the wall time; it is reported per batch.
+            "wall_s": wall, "params": params[sl],
+        })
+    return out
 
 
 # --------------------------------------------------------------------------- outputs
@@ -395,11 +419,8 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
     agents = parse_agents(cfg["agents"])
     seeds = list(range(int(cfg.get("seed", 0)), int(cfg.get("seed", 0)) + int(cfg["seeds"])))
     t0 = time.perf_counter()
-    results = []
-    bar = tqdm(agents, desc="goldfish study", unit="agent", disable=not progress)
-    for agent in bar:
-        bar.set_postfix(agent=agent.name)
-        results.append(run_agent(agent, cfg, seeds, progress=progress))
+    # All agents in one batch: one tree search per step serves every depth.
+    results = run_agents(agents, cfg, seeds, progress=progress)
     wall = time.perf_counter() - t0
     with open(out / "returns.csv", "w", newline="") as f:
         w = csv.writer(f)
