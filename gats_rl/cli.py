@@ -6,6 +6,7 @@ Examples::
     gats-rl dqn --preset dqn_pong collector.total_frames=100000
     gats-rl dqn --resume runs/dqn_pong-20261212-101500
     gats-rl gats --env goldfish --depth 2         # GATS with the true model (preset gats_goldfish)
+    gats-rl goldfish                              # the quick Goldfish study (--full: the whole study)
     gats-rl presets                               # list the YAML presets
     gats-rl atari-info Pong                       # modes, difficulties, actions of a game
 """
@@ -49,6 +50,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth", type=int, default=None, help="tree depth H (planner.depth); 0 is plain DQN")
     p.add_argument("--run-dir", default=None, help="output folder (default: <logger.log_dir>/<exp_name>-<time>)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue the run in RUN_DIR")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+
+    p = sub.add_parser("goldfish", help="the paper's Goldfish study (quick by default, --full for the whole)",
+                       description="GATS with the true model on the Goldfish gridworld at several depths, with and "
+                       "without Dyna-Q, several seeds each trained as one batch; writes the return curves, a table, "
+                       "raw CSVs and the e_Q / Proposition 1 plot.")
+    p.add_argument("--full", action="store_true", help="the full study (preset goldfish_study) instead of the quick one")
+    p.add_argument("--preset", default=None, help="preset name or YAML path (overrides --full)")
+    p.add_argument("--depths", type=int, nargs="+", default=None, help="depths of the plain agents (0 = DQN)")
+    p.add_argument("--dyna-depths", type=int, nargs="*", default=None, help="depths of the GATS + Dyna-Q agents")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per agent")
+    p.add_argument("--steps", type=int, default=None, help="env steps per seed")
+    p.add_argument("--out", default=None, help="output folder (default: runs/<preset>-<time>)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
 
@@ -100,6 +115,48 @@ def _cmd_gats(args) -> int:
     return _cmd_dqn(args, trainer="gats")
 
 
+def _cmd_goldfish(args) -> int:
+    import yaml
+
+    from gats_rl.config import load_config
+    from gats_rl.trainers.goldfish_study import parse_agents
+
+    preset = args.preset or ("goldfish_study" if args.full else "goldfish_study_quick")
+    cfg = load_config(preset, args.overrides)
+    agents = [str(a).lower() for a in cfg["agents"]]
+    for depths, dyna in ((args.depths, False), (args.dyna_depths, True)):
+        if depths is None:
+            continue
+        bad = [d for d in depths if d < 0 or (dyna and d == 0)]
+        if bad:
+            raise ValueError(f"depths must be >= 0 (>= 1 with Dyna-Q), got {bad}")
+        agents = [a for a in agents if a.endswith("+dyna") != dyna]
+        agents += [("dqn" if d == 0 else f"gats-{d}") + ("+dyna" if dyna else "") for d in depths]
+    parse_agents(agents)  # fail before running
+    cfg["agents"] = agents
+    if args.seeds is not None:
+        cfg["seeds"] = args.seeds
+    if args.steps is not None:
+        cfg["steps"] = args.steps
+    if args.print_config:
+        print(yaml.safe_dump(cfg, sort_keys=False))
+        return 0
+    import torch
+
+    from gats_rl.trainers.goldfish_study import run_study
+
+    # Small networks: intra-op threads only add synchronisation (and thrash on a shared machine).
+    torch.set_num_threads(1)
+    out = Path(args.out or Path("runs") / f"{Path(preset).stem}-{time.strftime('%Y%m%d-%H%M%S')}")
+    print(f"gats-rl goldfish: {len(agents)} agents x {cfg['seeds']} seeds x {cfg['steps']} steps -> {out}", flush=True)
+    result = run_study(cfg, out)
+    print(result["table"])
+    print(f"wall time: {result['summary']['wall_s']:.0f} s")
+    print(f"figure: {out / 'returns.png'}\nerrors vs Proposition 1: {out / 'errors.png'}\ntable: {out / 'table.md'}\n"
+          f"raw returns: {out / 'returns.csv'}")
+    return 0
+
+
 def _cmd_presets(args) -> int:
     import yaml
 
@@ -132,7 +189,7 @@ def _cmd_atari_info(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"dqn": _cmd_dqn, "gats": _cmd_gats, "presets": _cmd_presets, "atari-info": _cmd_atari_info}[args.command](args)
+        return {"dqn": _cmd_dqn, "gats": _cmd_gats, "goldfish": _cmd_goldfish, "presets": _cmd_presets, "atari-info": _cmd_atari_info}[args.command](args)
     except (ValueError, FileExistsError) as err:
         print(f"gats-rl {args.command}: error: {err}", file=sys.stderr)
         return 2
