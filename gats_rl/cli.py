@@ -8,6 +8,10 @@ Examples::
     gats-rl gats --env goldfish --depth 2         # GATS with the true model (preset gats_goldfish)
     gats-rl presets                               # list the YAML presets
     gats-rl atari-info Pong                       # modes, difficulties, actions of a game
+    gats-rl collect --game Pong --frames 100000 --out data/pong_train          # frames for the GDM
+    gats-rl gdm train --data data/pong_train --test-data data/pong_test --run-dir runs/gdm
+    gats-rl gdm eval --run-dir runs/gdm --data data/pong_test --dqn runs/dqn_pong
+    gats-rl gdm rollouts --run-dir runs/gdm --data data/pong_test --out rollouts.png
 """
 
 from __future__ import annotations
@@ -51,6 +55,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue the run in RUN_DIR")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+
+    p = sub.add_parser("collect", help="fill an on-disk replay buffer with Atari frames (for the GDM)",
+                       description="Play one Atari env under a random policy or a trained DQN and store the "
+                       "transitions, in time order with episode ends, as a TorchRL memmap replay buffer.")
+    p.add_argument("--game", required=True, help="e.g. Pong (see `gats-rl atari-info`)")
+    p.add_argument("--mode", type=int, default=None, help="ALE game mode (default: the ROM's)")
+    p.add_argument("--difficulty", type=int, default=None, help="ALE difficulty (default: the ROM's)")
+    p.add_argument("--frames", type=int, required=True, help="transitions (agent steps) to store")
+    p.add_argument("--out", required=True, help="output folder (must be new or empty)")
+    p.add_argument("--policy", default="random",
+                   help="'random', or a `gats-rl dqn` run dir whose checkpoint.pt acts greedily (default: random)")
+    p.add_argument("--eps", type=float, default=None,
+                   help="random-action probability with a DQN policy (default: the DQN's eval.eps)")
+    p.add_argument("--action-set", default=None,
+                   help="minimal | reduced | full, for the random policy (default: minimal; a DQN's own)")
+    p.add_argument("--seed", type=int, default=0)
+
+    p = sub.add_parser("gdm", help="train / evaluate the GDM world model on collected frames",
+                       description="The generative dynamics model (GDM) and reward predictor of GATS.")
+    gsub = p.add_subparsers(dest="gdm_command", metavar="GDM_COMMAND")
+    gsub.required = True
+    g = gsub.add_parser("train", help="train GDM + RP on a collected buffer")
+    g.add_argument("--data", default=None, help="training frames (a `gats-rl collect` folder); "
+                   "with --resume, defaults to the run's")
+    g.add_argument("--test-data", default=None, help="held-out frames for test metrics and images "
+                   "(default: the training data)")
+    g.add_argument("--run-dir", required=True, help="output folder")
+    g.add_argument("--preset", default="gdm_pong", help="preset name or YAML path (default: gdm_pong)")
+    g.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
+    g.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    g.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    g = gsub.add_parser("eval", help="k-step rollout errors, RP confusion matrix, Q deviation")
+    g.add_argument("--run-dir", required=True, help="a `gats-rl gdm train` run dir")
+    g.add_argument("--data", required=True, help="held-out frames (a `gats-rl collect` folder)")
+    g.add_argument("--dqn", default=None, help="a `gats-rl dqn` run dir: adds |Q(x^) - Q(x)| / |Q(x)|")
+    g.add_argument("--steps", type=int, default=8, help="rollout steps k (default: 8)")
+    g.add_argument("--sequences", type=int, default=256, help="held-out windows (default: 256)")
+    g.add_argument("--rp-transitions", type=int, default=None, help="transitions for the RP (default: all)")
+    g.add_argument("--out", default=None, help="output folder (default: RUN_DIR/eval)")
+    g.add_argument("--seed", type=int, default=0)
+    g = gsub.add_parser("rollouts", help="PNG of random action sequences unrolled from one test state")
+    g.add_argument("--run-dir", required=True, help="a `gats-rl gdm train` run dir")
+    g.add_argument("--data", required=True, help="held-out frames (a `gats-rl collect` folder)")
+    g.add_argument("--sequences", type=int, default=8, help="action sequences = rows (default: 8)")
+    g.add_argument("--length", type=int, default=5, help="actions per sequence = steps (default: 5)")
+    g.add_argument("--out", required=True, help="PNG path")
+    g.add_argument("--seed", type=int, default=0)
 
     p = sub.add_parser("presets", help="list the YAML presets")
     p.add_argument("name", nargs="?", help="print this preset, resolved")
@@ -129,10 +180,66 @@ def _cmd_atari_info(args) -> int:
     return 0
 
 
+def _cmd_collect(args) -> int:
+    from gats_rl.trainers.gdm import collect_frames
+
+    atari = {"action_set": args.action_set} if args.action_set else None
+    meta = collect_frames(args.game, args.frames, args.out, mode=args.mode, difficulty=args.difficulty,
+                          policy=args.policy, eps=args.eps, seed=args.seed, atari=atari)
+    print(json.dumps({k: v for k, v in meta.items() if k != "episode_returns_raw"}, indent=2))
+    print(f"buffer: {Path(args.out) / 'buffer'}")
+    return 0
+
+
+def _cmd_gdm(args) -> int:
+    import yaml
+
+    from gats_rl.config import load_config
+
+    if args.gdm_command == "train":
+        from gats_rl.trainers.gdm import GDMDivergenceError, train_gdm
+
+        run_dir = Path(args.run_dir)
+        if args.resume and (run_dir / "config.yaml").exists():
+            cfg = load_config(run_dir / "config.yaml", args.overrides)
+        else:
+            cfg = load_config(args.preset, args.overrides)
+        if args.print_config:
+            print(yaml.safe_dump(cfg, sort_keys=False))
+            return 0
+        print(f"gats-rl gdm train: writing to {run_dir}", flush=True)
+        try:
+            summary = train_gdm(cfg, run_dir, args.data, args.test_data, resume=args.resume)
+        except GDMDivergenceError as err:
+            print(f"gats-rl gdm train: error: {err}", file=sys.stderr)
+            return 1
+        print(json.dumps(summary, indent=2))
+        print(f"logs: {run_dir / 'logs'}\nimages: {run_dir / 'images'}")
+        return 0
+    if args.gdm_command == "eval":
+        from gats_rl.trainers.gdm import evaluate_gdm
+
+        res = evaluate_gdm(args.run_dir, args.data, dqn=args.dqn, steps=args.steps, sequences=args.sequences,
+                           rp_transitions=args.rp_transitions, seed=args.seed, out_dir=args.out)
+        out = Path(args.out) if args.out else Path(args.run_dir) / "eval"
+        print(json.dumps({k: res[k] for k in ("l1", "l2", "copy_last_l1", "copy_last_l2")}, indent=2))
+        print(json.dumps(res["reward_predictor"]))
+        print(f"written: {out / 'eval.json'}, {out / 'l1_l2.png'}, {out / 'confusion.png'}")
+        return 0
+    from gats_rl.trainers.gdm import plot_rollouts
+
+    res = plot_rollouts(args.run_dir, args.data, args.out, sequences=args.sequences, length=args.length,
+                        seed=args.seed)
+    print(f"written: {res['path']}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    commands = {"dqn": _cmd_dqn, "gats": _cmd_gats, "presets": _cmd_presets, "atari-info": _cmd_atari_info,
+                "collect": _cmd_collect, "gdm": _cmd_gdm}
     try:
-        return {"dqn": _cmd_dqn, "gats": _cmd_gats, "presets": _cmd_presets, "atari-info": _cmd_atari_info}[args.command](args)
+        return commands[args.command](args)
     except (ValueError, FileExistsError) as err:
         print(f"gats-rl {args.command}: error: {err}", file=sys.stderr)
         return 2

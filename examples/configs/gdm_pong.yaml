@@ -1,0 +1,46 @@
+# GDM + reward predictor on collected Pong frames (`gats-rl gdm train`). Sources: "A" = paper appendix "GDM Architecture and parameters", "S5" = paper section 5 (GATS experiments), "choice" = ours.
+seed: 0
+device: cpu
+model:
+  generator_channels: [32, 32, 64, 128, 256, 512, 512]  # A: encoder widths (decoder mirrors them); tests use [8, 8, 16, 16, 32, 32, 32]
+  noise_dim: 100                 # A: Gaussian noise of dimension 100
+  action_seq_len: 1              # choice: A conditions on "the action sequence" without its length; 1 = the action at the last frame
+  critic_channels: [64, 128, 256, 16]  # A: SN-conv widths, kernels 8, 4, 4, 3
+  critic_hidden: [400, 18]       # A: two fully connected layers of 400 and 18
+  critic_power_iterations: 1     # choice: spectral-norm power iterations per forward (torch's default; enough for SGD lr 1e-5)
+  rp_num_cells: [32, 64, 64]     # choice: A gives no RP architecture; Nature-DQN conv widths
+  rp_hidden: [256]               # choice
+loss:
+  rollout_steps: 3               # A: trained on its own samples "for depth of three"
+  lambda_l1: 10                  # A: "10*L1 + 90*L2"; the authors' released code used 50 / 50
+  lambda_l2: 90
+  lambda_adv: 1.0                # A: plain W-GAN generator term
+  detach_rollout: false          # choice: gradient flows through generated frames (the multi-step loss)
+  rp_class_weights: null         # choice: plain cross-entropy; e.g. [10, 1, 10] to up-weight the rare reward events
+optim:
+  generator: {lr: 1.0e-4, betas: [0.5, 0.999], weight_decay: 1.0e-3}   # A: Adam
+  critic: {lr: 1.0e-5, momentum: 0.9, weight_decay: 0.1}               # A: SGD
+  reward_predictor: {lr: 1.0e-4, betas: [0.5, 0.999], weight_decay: 0.0}  # choice: A gives none; the generator's Adam without decay
+sampler:
+  type: recency                  # S5: "prioritized weighted mini-batches (more weight on recent samples)"; `uniform` is the paper's ablation (its Fig. "sampling uniformly"), and the natural choice for a fixed offline data set
+  half_life: 100000              # choice: weight halves every 100k writes (the paper gives no weights)
+  power: null                    # choice: alternative heavy-tailed weights (1 + age)^-power instead of half_life
+  uniform_mix: 0.1               # choice: 10% of the probability spread uniformly so old data stays in play
+train:
+  batch_size: 128                # S5: mini-batches of size 128
+  iterations: 3000               # A: domain transfer trained "over approximately 3,000 training iterations"
+  rp_transitions: all            # choice: the RP trains on all k transitions of each window (`first`: one per window, batch 128)
+guard:
+  max_abs_wasserstein: 1000.0    # choice: spectral norm keeps the critic's estimate O(1); 1000 means it has blown up
+  max_abs_critic_loss: 1000.0    # choice
+  max_rollbacks: 3               # choice: then stop with an error
+  lr_factor: 1.0                 # choice: learning rates x this after each rollback (1 = keep the paper's)
+logging:
+  backend: csv                   # torchrl.record.loggers (csv, tensorboard, wandb, mlflow)
+  log_interval: 25               # choice: iterations between log rows (train means + fixed test batch)
+  image_interval: 250            # choice: iterations between image grids
+  test_sequences: 16             # choice: fixed held-out windows for test metrics and images
+  image_sequences: 4             # choice: of which drawn in the grids (the paper shows four test images)
+  progress: true
+checkpoint:
+  interval: 250                  # choice: iterations between checkpoints (each is also the rollback point)
