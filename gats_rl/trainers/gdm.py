@@ -451,7 +451,7 @@ class GDMTrainer:
         g = self.cfg["guard"]
         for key in ("loss_generator", "loss_critic", "wasserstein"):
             if not torch.isfinite(out[key]).all():
-                return f"{key} is {float(out[key])}"
+                return f"{key} is {float(out[key].detach())}"
         if not torch.isfinite(rp_out["loss_reward"]):
             return f"loss_reward is {float(rp_out['loss_reward'])}"
         w, c = abs(float(out["wasserstein"].detach())), abs(float(out["loss_critic"].detach()))
@@ -490,8 +490,9 @@ class GDMTrainer:
         self.counters["lr_scale"] *= float(self.cfg["guard"].get("lr_factor", 1.0))
         self._apply_lr_scale()
         self._log({"guard/rollback": n, "guard/diverged_at": it}, it)
-        msg = (f"divergence at iteration {it}: {reason}; rolled back to the last good checkpoint "
-               f"(iteration {self._good['iteration']}), rollback {n}/{limit}")
+        good = self._good["iteration"]
+        where = f"the last good checkpoint (iteration {good})" if good else "the initial state (iteration 0)"
+        msg = f"divergence at iteration {it}: {reason}; rolled back to {where}, rollback {n}/{limit}"
         self._say(msg, bar)
         if n > limit:
             self.save_if_any()
