@@ -40,8 +40,10 @@ from gats_rl.models.gdm import (
 from gats_rl.planners import TreeSearchPolicy, tree_size
 
 
-def build(num_actions: int, device):
+def build(num_actions: int, device, compile_model: bool = False):
     gen = GDMGenerator(num_actions).eval().to(device)
+    if compile_model:
+        gen = torch.compile(gen, dynamic=True)
     rp = RewardPredictor(num_actions).eval().to(device)
     q = make_nature_q_network(OneHot(num_actions)).eval().to(device)
     env = GATSWorldModelEnv(
@@ -50,11 +52,6 @@ def build(num_actions: int, device):
         OneHot(num_actions), device=device,
     )
     return gen, rp, q, env
-
-
-def _sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize()
 
 
 def _chunks(n, chunk):
@@ -106,14 +103,20 @@ def node_by_node(stack, gen, rp, qnet, num_actions, depth, gamma, autocast):
 
 
 def timed(fn, device, repeats, budget_s):
-    fn()  # warm-up
+    fn()  # warm-up (and compilation, with --compile)
     times = []
     for _ in range(repeats):
-        _sync(device)
-        t0 = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - t0)
+        if device.type == "cuda":  # CUDA events: GPU time, not host launch time
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            fn()
+            end.record()
+            torch.cuda.synchronize()
+            times.append(start.elapsed_time(end) / 1e3)
+        else:
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
         if sum(times) > budget_s:
             break
     return statistics.median(times)
@@ -128,6 +131,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--node-budget-s", type=float, default=20.0, help="skip node-by-node where it would take longer")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--compile", action="store_true", help="torch.compile the generator (dynamic shapes)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "planner.json"))
     args = ap.parse_args()
     device = torch.device(args.device)
@@ -139,7 +143,7 @@ def main():
 
     rows = []
     for num_actions in args.actions:
-        gen, rp, q, env = build(num_actions, device)
+        gen, rp, q, env = build(num_actions, device, args.compile)
         qnet = q.module[0].module  # the bare NatureCNN inside the QValueActor
         root = env.reset(TensorDict({"pixels": torch.randint(0, 256, (1, 4, 84, 84), dtype=torch.uint8, device=device)},
                                     [1], device=device))
@@ -168,7 +172,7 @@ def main():
         machine=platform.platform(), processor=platform.processor(), torch=torch.__version__,
         threads=torch.get_num_threads(), device=str(device),
         gpu=torch.cuda.get_device_name(0) if device.type == "cuda" else None,
-        chunk=args.chunk, bf16=args.bf16, date=time.strftime("%Y-%m-%d %H:%M"), rows=rows,
+        chunk=args.chunk, bf16=args.bf16, compile=args.compile, date=time.strftime("%Y-%m-%d %H:%M"), rows=rows,
     )
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
