@@ -33,3 +33,4 @@ dyna:
   num: 4                     # per decision and seed
 eval_every: 10000            # e_Q and planner error vs Q* (value iteration)
 smooth: 50                   # episodes in the curves' moving mean
+workers: 2                   # processes (1 thread each); agents are split so each step costs about the same

@@ -1,6 +1,6 @@
 # The quick Goldfish study (README's main job): same agents and settings, fewer seeds and steps.
 base: goldfish_study
 seeds: 3
-steps: 40000
+steps: 25000
 eval_every: 5000
 smooth: 20

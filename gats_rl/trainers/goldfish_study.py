@@ -341,28 +341,41 @@ def summarize(results: list[dict], frac: float = 0.1) -> list[dict]:
     return rows
 
 
-def plot_curves(results: list[dict], path: Path, smooth: int = 50, title: str = "") -> None:
+def plot_curves(results: list[dict], path: Path, smooth: int = 50, title: str = "", steps: int | None = None) -> None:
+    """Return curves against env steps: each seed's moving mean over ``smooth`` episodes,
+    read at the step each episode ends and held until the next, averaged over seeds
+    with a 95% band (seeds finish different numbers of episodes, so episodes do not
+    line up across seeds; steps do)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 4.8))
+    last = steps or max((eps[-1][0] for res in results for eps in res["episodes"] if eps), default=1)
+    grid = np.linspace(0, last, 400)
     for res in results:
-        curves = [_smooth(np.array([r for _, r in eps], dtype=float), smooth) for eps in res["episodes"] if eps]
+        curves = []
+        for eps in res["episodes"]:
+            if not eps:
+                continue
+            ends = np.array([st for st, _ in eps], dtype=float)
+            sm = _smooth(np.array([r for _, r in eps], dtype=float), smooth)
+            idx = np.searchsorted(ends, grid, side="right") - 1
+            curves.append(np.where(idx >= 0, sm[np.clip(idx, 0, None)], np.nan))
         if not curves:
             continue
-        n = min(len(c) for c in curves)
-        arr = np.stack([c[:n] for c in curves])
-        mean = arr.mean(0)
-        half = 1.96 * arr.std(0, ddof=1) / math.sqrt(len(arr)) if len(arr) > 1 else np.zeros(n)
-        x = np.arange(1, n + 1)
+        arr = np.stack(curves)
+        with np.errstate(invalid="ignore"):
+            mean = np.nanmean(arr, 0)
+            n = np.sum(~np.isnan(arr), 0)
+            half = np.where(n > 1, 1.96 * np.nanstd(arr, 0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0)
         style = "--" if res["dyna"] else "-"
-        (line,) = ax.plot(x, mean, style, lw=1.6, label=f"{res['agent']} ({len(arr)} seeds)")
-        ax.fill_between(x, mean - half, mean + half, color=line.get_color(), alpha=0.15)
-    ax.set_xlabel("episode")
-    ax.set_ylabel(f"return (moving mean of {smooth} episodes)")
-    ax.set_title(title or "Goldfish and gold bucket: GATS with the true model")
+        (line,) = ax.plot(grid, mean, style, lw=1.6, label=f"{res['agent']} ({len(arr)} seeds)")
+        ax.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("env steps (per seed)")
+    ax.set_ylabel(f"episode return (moving mean of {smooth} episodes)")
+    ax.set_title(title or "Goldfish and gold bucket: GATS with the true model (mean, 95% band over seeds)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
@@ -410,6 +423,25 @@ def write_table(rows: list[dict], path: Path) -> str:
     return text
 
 
+def _split_agents(agents: list[StudyAgent], workers: int) -> list[list[StudyAgent]]:
+    """Groups for ``workers`` processes: the deepest agent alone sets a group's levels
+    per step, so agents go, deepest first, to the group with the fewest levels so far."""
+    workers = max(1, min(workers, len(agents)))
+    groups = [[] for _ in range(workers)]
+    cost = [0.0] * workers
+    for agent in sorted(agents, key=lambda a: -a.depth):
+        i = min(range(workers), key=lambda j: cost[j])
+        groups[i].append(agent)
+        # levels dominate a step; every member adds a little
+        cost[i] = max(cost[i], agent.depth + 1) + 0.5
+    return [g for g in groups if g]
+
+
+def _run_group(agents, cfg, seeds):
+    torch.set_num_threads(1)
+    return run_agents(agents, cfg, seeds, progress=False)
+
+
 def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
     """Runs every agent of ``cfg["agents"]`` over ``cfg["seeds"]`` seeds and writes
     ``returns.csv``, ``errors.csv``, ``returns.png``, ``errors.png``, ``table.md`` and
@@ -419,8 +451,19 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
     agents = parse_agents(cfg["agents"])
     seeds = list(range(int(cfg.get("seed", 0)), int(cfg.get("seed", 0)) + int(cfg["seeds"])))
     t0 = time.perf_counter()
-    # All agents in one batch: one tree search per step serves every depth.
-    results = run_agents(agents, cfg, seeds, progress=progress)
+    groups = _split_agents(agents, int(cfg.get("workers", 1)))
+    if len(groups) == 1:
+        # All agents in one batch: one tree search per step serves every depth.
+        results = run_agents(agents, cfg, seeds, progress=progress)
+    else:
+        # One process per group (each a batch of its agents), one thread each: the
+        # machine's cores run groups side by side.
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(len(groups)) as pool:
+            parts = pool.starmap(_run_group, [(g, cfg, seeds) for g in groups])
+        by_name = {r["agent"]: r for part in parts for r in part}
+        results = [by_name[a.name] for a in agents]
     wall = time.perf_counter() - t0
     with open(out / "returns.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -437,7 +480,7 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
                 for seed, a, b in zip(res["seeds"], e_q, e_plan):
                     w.writerow([res["agent"], seed, step, f"{a:.6g}", f"{b:.6g}", f"{cfg['gamma'] ** res['depth'] * a:.6g}"])
     rows = summarize(results)
-    plot_curves(results, out / "returns.png", smooth=int(cfg.get("smooth", 50)))
+    plot_curves(results, out / "returns.png", smooth=int(cfg.get("smooth", 50)), steps=int(cfg["steps"]))
     plot_errors(results, float(cfg["gamma"]), out / "errors.png")
     table = write_table(rows, out / "table.md")
     summary = {"wall_s": wall, "agents": rows, "config": copy.deepcopy(cfg)}
