@@ -108,3 +108,32 @@ def test_cli_gats_runs(tmp_path, capsys):
                  "collector.init_random_frames=512", "updates.learning_starts=512"]) == 0
     out = capsys.readouterr().out
     assert '"planner_depth": 1' in out and (run / "returns.png").exists()
+
+
+def test_gats_pong_with_the_learned_model_runs_end_to_end(tmp_path):
+    """Real ALE Pong, a reduced GDM: planning on GATSWorldModelEnv, GDM + RP updates in the loop, resume."""
+    small_gdm = ["gdm.model.generator_channels=[8,8,16,16,32,32,32]", "gdm.model.critic_channels=[8,16,16,8]",
+                 "gdm.model.critic_hidden=[32,18]", "gdm.model.rp_num_cells=[8,8,8]", "gdm.model.rp_hidden=[32]",
+                 "gdm.model.noise_dim=8", "gdm.batch_size=4", "gdm.update_every=16", "gdm.learning_starts=96"]
+    args = ["collector.total_frames=256", "collector.init_random_frames=96", "updates.learning_starts=96",
+            "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=128",
+            "logger.progress=false", "buffer.storage=tensor", *small_gdm]
+    from gats_rl.envs import GATSWorldModelEnv
+
+    trainer = GATSTrainer(load_config("gats_pong_cpu_short", args), tmp_path / "run")
+    assert isinstance(trainer.model_env, GATSWorldModelEnv) and trainer.planner.num_actions == 3
+    before = [p.detach().clone() for p in trainer.world_model.generator.parameters()]
+    summary = trainer.train()
+    assert summary["frames"] == 256 and summary["gdm_updates"] == (256 - 96) // 16
+    assert any(not torch.equal(a, b) for a, b in zip(before, trainer.world_model.generator.parameters()))
+    td = trainer.env.reset()
+    out = trainer.planner(td.clone())
+    assert out["plan_value"].shape == (1, 3) and torch.isfinite(out["plan_value"]).all()
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert state["world_model"]["updates"] == summary["gdm_updates"]
+    resumed = GATSTrainer(load_config("gats_pong_cpu_short", [*args, "collector.total_frames=320"]), tmp_path / "run",
+                          resume=True)
+    assert resumed.world_model.updates == summary["gdm_updates"]
+    for a, b in zip(resumed.world_model.generator.parameters(), trainer.world_model.generator.parameters()):
+        assert torch.equal(a, b)
+    assert resumed.train()["gdm_updates"] == (320 - 96) // 16

@@ -315,8 +315,8 @@ class DQNTrainer:
                 n = data.numel()
                 # The policy's outputs are recomputed by the loss: no need to store them.
                 self.buffer.extend(data.exclude(*self.policy_output_keys))
-                self._after_batch(data)
                 self.counters["frames"] += n
+                self._after_batch(data)
                 self.greedy.step(n)
                 frames = self.counters["frames"]
                 self._log_episodes(data, frames)

@@ -69,6 +69,18 @@ class DynaRecorder(TensorDictModuleBase):
         return out
 
 
+class PlanningSwitch(TensorDictModuleBase):
+    """Acts with ``q`` until ``ready()`` is true, then with ``planner`` (same keys)."""
+
+    def __init__(self, q, planner, ready):
+        super().__init__()
+        self.q, self.planner, self.ready = q, planner, ready
+        self.in_keys, self.out_keys = planner.in_keys, planner.out_keys
+
+    def forward(self, tensordict):
+        return self.planner(tensordict) if self.ready() else self.q(tensordict)
+
+
 class GATSTrainer(DQNTrainer):
     """DQN / Double DQN acting through the GATS planner (see the module docstring).
 
@@ -82,11 +94,23 @@ class GATSTrainer(DQNTrainer):
 
     def _make_actor(self):
         pcfg = self.cfg["planner"]
-        self.model_env = make_model_env(self.cfg, self.env)
+        self.world_model = None
+        if pcfg.get("model", "exact") == "gdm":
+            from gats_rl.planners.tree import num_actions_of
+            from gats_rl.trainers.gdm import WorldModelLearner
+
+            gcfg = self.cfg.get("gdm")
+            if not gcfg:
+                raise ValueError("planner.model='gdm' needs a 'gdm' config section (see examples/configs/gats_pong.yaml)")
+            self.world_model = WorldModelLearner(gcfg, num_actions_of(self.env.action_spec), device=self.device)
+            self.model_env = self.world_model.make_env(self.env.action_spec, device=self.device)
+        else:
+            self.model_env = make_model_env(self.cfg, self.env)
         self.planner = TreeSearchPolicy(
             self.model_env, self.q, depth=int(pcfg["depth"]), gamma=float(self.cfg["loss"]["gamma"]),
             transposition_key=pcfg.get("transposition_key"), chunk_size=pcfg.get("chunk_size"),
             max_tree_bytes=int(pcfg.get("max_tree_bytes", 2**30)),
+            model_dtype=getattr(torch, pcfg["model_dtype"]) if pcfg.get("model_dtype") else None,
         )
         self.eval_actor = self.planner
         dcfg = self.cfg.get("dyna") or {}
@@ -103,10 +127,36 @@ class GATSTrainer(DQNTrainer):
                 kwargs["eps"] = float(dcfg.get("eps", 0.1))
             self.dyna = DynaRecorder(self.planner, make_dyna_strategy(name, **kwargs), keys)
             self.generated = make_replay_buffer(int(dcfg.get("buffer_size", 100_000)), int(self.cfg["buffer"]["batch_size"]))
-            return self.dyna
-        return self.planner
+            actor = self.dyna
+        else:
+            actor = self.planner
+        start = int(pcfg.get("start_frames", 0) or 0)
+        if start > 0:
+            # The authors' code plans only after a warm-up: act greedily on Q before that.
+            actor = PlanningSwitch(self.q, actor, lambda: self.counters["frames"] >= start)
+        return actor
 
     def _after_batch(self, data) -> None:
+        self._store_generated()
+        if self.world_model is None:
+            return
+        gcfg = self.cfg["gdm"]
+        frames = self.counters["frames"]
+        fresh = frames - max(frames - data.numel(), int(gcfg.get("learning_starts", 0)))
+        if fresh <= 0:
+            return
+        # GDM + RP every `update_every` decision steps (paper: 16, 4x less often than Q).
+        self.counters["gdm_credit"] = self.counters.get("gdm_credit", 0.0) + fresh / float(gcfg["update_every"])
+        k = int(self.counters["gdm_credit"])
+        self.counters["gdm_credit"] -= k
+        for _ in range(k):
+            metrics = self.world_model.update(self.buffer)
+            if metrics is not None:
+                for name, value in metrics.items():
+                    self._log(name, value, frames)
+        self.counters["gdm_updates"] = self.world_model.updates
+
+    def _store_generated(self) -> None:
         if self.dyna is None or not self.dyna.pending:
             return
         self.generated.extend(torch.cat(self.dyna.pending, 0))
@@ -125,6 +175,12 @@ class GATSTrainer(DQNTrainer):
             gen = self.generated.sample(n_gen).select(*keys)
         return torch.cat([real, gen], 0).to(self.device)
 
+    def state_dict(self) -> dict:
+        state = super().state_dict()
+        if self.world_model is not None:
+            state["world_model"] = self.world_model.state_dict()
+        return state
+
     def save(self) -> None:
         if self.dyna is not None and self.cfg["checkpoint"].get("save_buffer", False):
             atomic_replace_dir(lambda d: self.generated.dumps(d), self.run_dir / "generated_buffer")
@@ -132,6 +188,10 @@ class GATSTrainer(DQNTrainer):
 
     def _load(self, path) -> None:
         super()._load(path)
+        if self.world_model is not None:
+            from gats_rl.trainers.checkpoint import load_checkpoint
+
+            self.world_model.load_state_dict(load_checkpoint(path)["world_model"])
         gen_dir = recover_dir(self.run_dir / "generated_buffer")
         if self.dyna is not None and self.cfg["checkpoint"].get("save_buffer", False) and gen_dir.exists():
             self.generated.loads(gen_dir)

@@ -33,6 +33,7 @@ from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_ty
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
+from gats_rl.envs.world_model import GATSWorldModelEnv
 from gats_rl.models.gdm import (
     REWARD_CLASSES,
     GDMCritic,
@@ -41,6 +42,8 @@ from gats_rl.models.gdm import (
     frames_from_gdm,
     frames_to_gdm,
     gdm_rollout,
+    make_gdm_generator_module,
+    make_reward_predictor_module,
 )
 from gats_rl.objectives.gdm import (
     GDMLoss,
@@ -60,6 +63,7 @@ from gats_rl.trainers.replay import make_replay_buffer
 from gats_rl.trainers.samplers import gdm_batch_from_sequences, sample_sequences
 
 __all__ = [
+    "WorldModelLearner",
     "collect_frames",
     "load_frame_buffer",
     "load_dqn_policy",
@@ -860,3 +864,91 @@ def plot_rollouts(run_dir: str | Path, data_dir: str | Path, out: str | Path, *,
     plt.close(fig)
     return {"path": str(out), "actions": actions.tolist(), "action_names": [names[i] for i in range(len(names))]}
 
+
+
+class WorldModelLearner:
+    """GDM + critic + RP with their losses and optimisers, trained online from a live
+    replay buffer (the GATS loop updates them every ``update_every`` decision steps).
+
+    ``cfg`` has the ``model``, ``loss``, ``optim`` and ``sampler`` sections of
+    ``gdm_pong.yaml`` plus ``batch_size``. The buffer must hold one env's transitions
+    in time order with ``("next", "done")`` (sequences never cross an episode end).
+    :meth:`make_env` wraps the current networks as a :class:`GATSWorldModelEnv`; the
+    networks plan in eval mode and are put in train mode only inside :meth:`update`.
+    """
+
+    def __init__(self, cfg: dict, num_actions: int, *, device: torch.device | str = "cpu"):
+        self.cfg = copy.deepcopy(cfg)
+        self.num_actions = num_actions
+        self.generator, self.critic, self.rp = (m.to(device) for m in build_world_model(self.cfg, num_actions))
+        lcfg, o = self.cfg["loss"], self.cfg["optim"]
+        self.gdm_loss = GDMLoss(self.generator, self.critic, rollout_steps=int(lcfg["rollout_steps"]),
+                                lambda_l1=float(lcfg["lambda_l1"]), lambda_l2=float(lcfg["lambda_l2"]),
+                                lambda_adv=float(lcfg.get("lambda_adv", 1.0)),
+                                detach_rollout=bool(lcfg.get("detach_rollout", False)))
+        self.rp_loss = RewardPredictorLoss(self.rp, class_weights=lcfg.get("rp_class_weights"))
+        self.opt_g, self.opt_c = make_gdm_optimizers(
+            self.generator, self.critic,
+            generator_lr=float(o["generator"]["lr"]), generator_betas=tuple(o["generator"]["betas"]),
+            generator_weight_decay=float(o["generator"]["weight_decay"]),
+            critic_lr=float(o["critic"]["lr"]), critic_momentum=float(o["critic"]["momentum"]),
+            critic_weight_decay=float(o["critic"]["weight_decay"]))
+        self.opt_rp = make_reward_predictor_optimizer(
+            self.rp, lr=float(o["reward_predictor"]["lr"]), betas=tuple(o["reward_predictor"]["betas"]),
+            weight_decay=float(o["reward_predictor"]["weight_decay"]))
+        self.history = int(self.cfg["model"]["action_seq_len"]) - 1
+        self.seq_len = self.gdm_loss.rollout_steps + self.history
+        self.updates = 0
+        self._eval()
+
+    def _eval(self):
+        for net in (self.generator, self.critic, self.rp):
+            net.eval()
+
+    def make_env(self, action_spec, device="cpu") -> GATSWorldModelEnv:
+        gen = make_gdm_generator_module(self.num_actions, generator=self.generator)
+        rp = make_reward_predictor_module(self.num_actions, predictor=self.rp,
+                                          in_keys=("pixels", "action", "next_frame"))
+        return GATSWorldModelEnv(gen, rp, action_spec, device=device)
+
+    def update(self, buffer) -> dict | None:
+        """One GDM + RP step on ``batch_size`` sequences; returns its metrics, or None
+        (nothing stepped) when the buffer has no valid window yet or the losses are not
+        finite."""
+        s = self.cfg["sampler"]
+        rec = s.get("type", "recency") == "recency"
+        try:
+            seqs = sample_sequences(buffer, int(self.cfg["batch_size"]), self.seq_len,
+                                    half_life=s.get("half_life") if rec else None,
+                                    power=s.get("power") if rec else None,
+                                    uniform_mix=float(s.get("uniform_mix", 0.0)) if rec else 0.0)
+        except (RuntimeError, ValueError):
+            return None  # not enough consecutive frames yet
+        for net in (self.generator, self.critic, self.rp):
+            net.train()
+        try:
+            out = self.gdm_loss(gdm_batch_from_sequences(seqs, history=self.history))
+            rp_out = self.rp_loss(seqs[:, self.history:].reshape(-1))
+            total = out["loss_generator"] + out["loss_critic"] + rp_out["loss_reward"]
+            if not torch.isfinite(total):
+                return None
+            for opt in (self.opt_g, self.opt_c, self.opt_rp):
+                opt.zero_grad(set_to_none=True)
+            total.backward()
+            for opt in (self.opt_g, self.opt_c, self.opt_rp):
+                opt.step()
+        finally:
+            self._eval()
+        self.updates += 1
+        return {"gdm/l2": float(out["l2"]), "gdm/wasserstein": float(out["wasserstein"]),
+                "gdm/loss_reward": float(rp_out["loss_reward"].detach()), "gdm/rp_accuracy": float(rp_out["accuracy"])}
+
+    def state_dict(self) -> dict:
+        return {name: getattr(self, name).state_dict()
+                for name in ("generator", "critic", "rp", "opt_g", "opt_c", "opt_rp")} | {"updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in ("generator", "critic", "rp", "opt_g", "opt_c", "opt_rp"):
+            getattr(self, name).load_state_dict(state[name])
+        self.updates = int(state["updates"])
+        self._eval()
