@@ -339,22 +339,12 @@ class GDMTrainer:
         torch.manual_seed(seed)
         np.random.seed(seed)
         self.num_actions = int(self.meta["num_actions"])
-        self.generator, self.critic, self.rp = build_world_model(self.cfg, self.num_actions)
-        lcfg = self.cfg["loss"]
-        self.gdm_loss = GDMLoss(self.generator, self.critic, rollout_steps=int(lcfg["rollout_steps"]),
-                                lambda_l1=float(lcfg["lambda_l1"]), lambda_l2=float(lcfg["lambda_l2"]),
-                                lambda_adv=float(lcfg["lambda_adv"]), detach_rollout=bool(lcfg["detach_rollout"]))
-        self.rp_loss = RewardPredictorLoss(self.rp, class_weights=lcfg.get("rp_class_weights"))
+        # Networks, losses and optimisers are built as for the online GATS loop.
+        parts = WorldModelLearner({**self.cfg, "batch_size": int(self.cfg["train"]["batch_size"])}, self.num_actions)
+        self.generator, self.critic, self.rp = parts.generator, parts.critic, parts.rp
+        self.gdm_loss, self.rp_loss = parts.gdm_loss, parts.rp_loss
+        self.opt_g, self.opt_c, self.opt_rp = parts.opt_g, parts.opt_c, parts.opt_rp
         o = self.cfg["optim"]
-        self.opt_g, self.opt_c = make_gdm_optimizers(
-            self.generator, self.critic,
-            generator_lr=float(o["generator"]["lr"]), generator_betas=tuple(o["generator"]["betas"]),
-            generator_weight_decay=float(o["generator"]["weight_decay"]),
-            critic_lr=float(o["critic"]["lr"]), critic_momentum=float(o["critic"]["momentum"]),
-            critic_weight_decay=float(o["critic"]["weight_decay"]))
-        self.opt_rp = make_reward_predictor_optimizer(
-            self.rp, lr=float(o["reward_predictor"]["lr"]), betas=tuple(o["reward_predictor"]["betas"]),
-            weight_decay=float(o["reward_predictor"]["weight_decay"]))
         self._base_lrs = [float(o[k]["lr"]) for k in ("generator", "critic", "reward_predictor")]
         self.history = int(self.cfg["model"]["action_seq_len"]) - 1
         self.seq_len = self.gdm_loss.rollout_steps + self.history
