@@ -137,3 +137,21 @@ def test_gats_pong_with_the_learned_model_runs_end_to_end(tmp_path):
     for a, b in zip(resumed.world_model.generator.parameters(), trainer.world_model.generator.parameters()):
         assert torch.equal(a, b)
     assert resumed.train()["gdm_updates"] == (320 - 96) // 16
+
+
+def test_q_prime_learns_in_the_loop_and_bootstraps_the_leaves(tmp_path):
+    small_gdm = ["gdm.model.generator_channels=[8,8,16,16,32,32,32]", "gdm.model.critic_channels=[8,16,16,8]",
+                 "gdm.model.critic_hidden=[32,18]", "gdm.model.rp_num_cells=[8,8,8]", "gdm.model.rp_hidden=[32]",
+                 "gdm.model.noise_dim=8", "gdm.batch_size=4", "gdm.learning_starts=96"]
+    args = ["collector.total_frames=192", "collector.init_random_frames=96", "updates.learning_starts=96",
+            "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=0",
+            "logger.progress=false", "buffer.storage=tensor", "q_prime.enabled=true", *small_gdm]
+    trainer = GATSTrainer(load_config("gats_pong_cpu_short", args), tmp_path / "run")
+    assert trainer.planner.value_module is trainer.q_prime
+    before = [p.detach().clone() for p in trainer.q_prime.parameters()]
+    trainer.train()
+    assert any(not torch.equal(a, b) for a, b in zip(before, trainer.q_prime.parameters()))
+    gaps = (tmp_path / "run" / "logs" / "scalars" / "q_prime" / "q_gap.csv").read_text().strip().splitlines()
+    assert len(gaps) == (192 - 96) // 16
+    with pytest.raises(ValueError, match="q_prime.enabled needs planner.model='gdm'"):
+        GATSTrainer(load_config("gats_goldfish", ["+q_prime.enabled=true"]), tmp_path / "gf")

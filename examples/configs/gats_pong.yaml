@@ -53,3 +53,7 @@ gdm:
     uniform_mix: 0.1         # choice
 logger:
   exp_name: gats_pong
+q_prime:
+  enabled: false             # paper appendix: Q' trained on generated frames to match Q on real ones
+  lr: 1.0e-4                 # paper appendix: Adam lr 1e-4
+  betas: [0.5, 0.999]        # paper appendix

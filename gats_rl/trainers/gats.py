@@ -106,8 +106,25 @@ class GATSTrainer(DQNTrainer):
             self.model_env = self.world_model.make_env(self.env.action_spec, device=self.device)
         else:
             self.model_env = make_model_env(self.cfg, self.env)
+        # Q' (paper appendix "Q function on generated frames"): a second Q network, fit
+        # to the DQN's values on generated frames, bootstraps the leaves (which are generated).
+        self.q_prime = None
+        leaf_value = self.q
+        if (self.cfg.get("q_prime") or {}).get("enabled", False):
+            if self.world_model is None:
+                raise ValueError("q_prime.enabled needs planner.model='gdm': Q' learns on generated frames")
+            from gats_rl.objectives.gdm import QPrimeLoss, make_q_prime_optimizer
+            from gats_rl.trainers.dqn import make_q_network
+
+            self.q_prime = make_q_network(self.cfg, self.env).to(self.device)
+            self.q_prime.load_state_dict(self.q.state_dict())  # start from the DQN's weights
+            self.q_prime_loss = QPrimeLoss(self.q_prime, self.q)
+            qcfg = self.cfg["q_prime"]
+            self.q_prime_opt = make_q_prime_optimizer(self.q_prime, lr=float(qcfg.get("lr", 1e-4)),
+                                                      betas=tuple(qcfg.get("betas", (0.5, 0.999))))
+            leaf_value = self.q_prime
         self.planner = TreeSearchPolicy(
-            self.model_env, self.q, depth=int(pcfg["depth"]), gamma=float(self.cfg["loss"]["gamma"]),
+            self.model_env, leaf_value, depth=int(pcfg["depth"]), gamma=float(self.cfg["loss"]["gamma"]),
             transposition_key=pcfg.get("transposition_key"), chunk_size=pcfg.get("chunk_size"),
             max_tree_bytes=int(pcfg.get("max_tree_bytes", 2**30)),
             model_dtype=getattr(torch, pcfg["model_dtype"]) if pcfg.get("model_dtype") else None,
@@ -154,7 +171,26 @@ class GATSTrainer(DQNTrainer):
             if metrics is not None:
                 for name, value in metrics.items():
                     self._log(name, value, frames)
+                if self.q_prime is not None:
+                    self._log("q_prime/q_gap", self._update_q_prime(), frames)
         self.counters["gdm_updates"] = self.world_model.updates
+
+    def _update_q_prime(self) -> float:
+        """One Q' step: real next stacks vs the same stacks with the newest frame generated."""
+        from gats_rl.envs.world_model import frames_to_uint8
+
+        batch = self.buffer.sample().to(self.device)
+        with torch.no_grad():
+            gen = self.world_model.generator(batch["pixels"], batch["action"])
+            stack = torch.cat([batch["pixels"][:, 1:], frames_to_uint8(gen).unsqueeze(1)], 1)
+        from tensordict import TensorDict
+
+        out = self.q_prime_loss(TensorDict({"pixels": batch["next", "pixels"], "generated_pixels": stack},
+                                           batch.batch_size))
+        self.q_prime_opt.zero_grad(set_to_none=True)
+        out["loss_q_prime"].backward()
+        self.q_prime_opt.step()
+        return float(out["q_gap"])
 
     def _store_generated(self) -> None:
         if self.dyna is None or not self.dyna.pending:
@@ -179,6 +215,8 @@ class GATSTrainer(DQNTrainer):
         state = super().state_dict()
         if self.world_model is not None:
             state["world_model"] = self.world_model.state_dict()
+        if self.q_prime is not None:
+            state["q_prime"] = {"net": self.q_prime.state_dict(), "optim": self.q_prime_opt.state_dict()}
         return state
 
     def save(self) -> None:
@@ -191,7 +229,11 @@ class GATSTrainer(DQNTrainer):
         if self.world_model is not None:
             from gats_rl.trainers.checkpoint import load_checkpoint
 
-            self.world_model.load_state_dict(load_checkpoint(path)["world_model"])
+            state = load_checkpoint(path)
+            self.world_model.load_state_dict(state["world_model"])
+            if self.q_prime is not None:
+                self.q_prime.load_state_dict(state["q_prime"]["net"])
+                self.q_prime_opt.load_state_dict(state["q_prime"]["optim"])
         gen_dir = recover_dir(self.run_dir / "generated_buffer")
         if self.dyna is not None and self.cfg["checkpoint"].get("save_buffer", False) and gen_dir.exists():
             self.generated.loads(gen_dir)
