@@ -155,3 +155,22 @@ def test_q_prime_learns_in_the_loop_and_bootstraps_the_leaves(tmp_path):
     assert len(gaps) == (192 - 96) // 16
     with pytest.raises(ValueError, match="q_prime.enabled needs planner.model='gdm'"):
         GATSTrainer(load_config("gats_goldfish", ["+q_prime.enabled=true"]), tmp_path / "gf")
+
+
+def test_wasserstein_optimism_in_the_loop(tmp_path):
+    small_gdm = ["gdm.model.generator_channels=[8,8,16,16,32,32,32]", "gdm.model.critic_channels=[8,16,16,8]",
+                 "gdm.model.critic_hidden=[32,18]", "gdm.model.rp_num_cells=[8,8,8]", "gdm.model.rp_hidden=[32]",
+                 "gdm.model.noise_dim=8", "gdm.batch_size=4", "gdm.learning_starts=96"]
+    args = ["collector.total_frames=160", "collector.init_random_frames=96", "updates.learning_starts=96",
+            "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=0",
+            "logger.progress=false", "buffer.storage=tensor", "optimism.enabled=true", *small_gdm]
+    trainer = GATSTrainer(load_config("gats_pong_cpu_short", args), tmp_path / "run")
+    assert float(trainer.greedy.eps) == 0.0  # optimism replaces epsilon-greedy
+    before = [p.detach().clone() for p in trainer.c_net.parameters()]
+    trainer.train()
+    assert any(not torch.equal(a, b) for a, b in zip(before, trainer.c_net.parameters()))
+    td = trainer.env.reset()
+    out = trainer.actor(td.clone())
+    torch.testing.assert_close(out["optimistic_value"], out["plan_value"] + trainer.c_net(td.clone())["action_value"])
+    assert int(out["action"]) == int(out["optimistic_value"].argmax(-1))
+    assert "optimism" in torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)

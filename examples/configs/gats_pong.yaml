@@ -57,3 +57,7 @@ q_prime:
   enabled: false             # paper appendix: Q' trained on generated frames to match Q on real ones
   lr: 1.0e-4                 # paper appendix: Adam lr 1e-4
   betas: [0.5, 0.999]        # paper appendix
+optimism:
+  enabled: false             # paper section 4: Wasserstein optimism instead of epsilon-greedy
+  c: 1.0                     # paper: scaling factor c (value not given; choice)
+  w_scale: 1.0               # choice: critic gap at which the bonus saturates at c (see gats_rl/planners/optimism.py)

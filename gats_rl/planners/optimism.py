@@ -84,9 +84,10 @@ class OptimisticPlanner(TensorDictModuleBase):
     """
 
     def __init__(self, planner, bonus_module, *, bonus_value_key="action_value",
-                 optimistic_value_key="optimistic_value"):
+                 optimistic_value_key="optimistic_value", inner=None):
         super().__init__()
-        self.planner, self.bonus_module = planner, bonus_module
+        # `inner` (e.g. a Dyna-Q recorder around `planner`) is what runs; `planner` gives the keys.
+        self.planner, self.bonus_module, self.inner = planner, bonus_module, inner
         self.bonus_value_key, self.optimistic_value_key = bonus_value_key, optimistic_value_key
         self.in_keys = list(planner.in_keys)
         self.out_keys = [*planner.out_keys, optimistic_value_key]
@@ -95,7 +96,7 @@ class OptimisticPlanner(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         from gats_rl.planners.tree import encode_actions
 
-        self.planner(tensordict)
+        (self.inner if self.inner is not None else self.planner)(tensordict)
         states = tensordict.select(*self.planner.state_keys).copy()
         bonus = self.bonus_module(states).get(self.bonus_value_key)
         total = tensordict.get(self.planner.plan_value_key) + bonus

@@ -264,7 +264,11 @@ class DQNTrainer:
             self.target_updater.step()
             losses.append(loss.detach())
             self.counters["updates"] += 1
+            self._after_update(batch)
         return float(torch.stack(losses).mean()) if losses else None
+
+    def _after_update(self, batch) -> None:
+        """Called after each Q update with its batch (GATS trains its optimism bonus here)."""
 
     def evaluate(self) -> float:
         """Mean return of ``eval.episodes`` greedy episodes (epsilon ``eval.eps``)."""

@@ -147,11 +147,56 @@ class GATSTrainer(DQNTrainer):
             actor = self.dyna
         else:
             actor = self.planner
+        self.bonus = None
+        ocfg = self.cfg.get("optimism") or {}
+        if ocfg.get("enabled", False):
+            actor = self._make_optimism(ocfg, actor)
         start = int(pcfg.get("start_frames", 0) or 0)
         if start > 0:
             # The authors' code plans only after a warm-up: act greedily on Q before that.
             actor = PlanningSwitch(self.q, actor, lambda: self.counters["frames"] >= start)
         return actor
+
+    def _make_optimism(self, ocfg, inner):
+        """Wasserstein optimism (paper section 4): a bonus network C trained like Q on the
+        critic-gap bonus, and actions by argmax Xi + C instead of epsilon-greedy."""
+        if self.world_model is None:
+            raise ValueError("optimism.enabled needs planner.model='gdm': the bonus comes from the GDM critic")
+        from torchrl.objectives import DQNLoss, HardUpdate
+
+        from gats_rl.models.gdm import make_gdm_critic_module, make_gdm_generator_module
+        from gats_rl.planners.optimism import OptimisticPlanner, WassersteinBonus
+        from gats_rl.trainers.dqn import make_optimizer, make_q_network
+
+        n = self.planner.num_actions
+        self.bonus = WassersteinBonus(
+            make_gdm_generator_module(n, generator=self.world_model.generator),
+            make_gdm_critic_module(n, critic=self.world_model.critic),
+            c=float(ocfg.get("c", 1.0)), w_scale=float(ocfg.get("w_scale", 1.0)))
+        self.c_net = make_q_network(self.cfg, self.env).to(self.device)
+        self.c_loss = DQNLoss(self.c_net, loss_function=self.cfg["loss"].get("loss_function", "smooth_l1"),
+                              delay_value=True, action_space=self.env.action_spec)
+        self.c_loss.make_value_estimator(gamma=float(self.cfg["loss"]["gamma"]))
+        self.c_target = HardUpdate(self.c_loss, value_network_update_interval=int(
+            self.cfg["updates"]["target_update_interval"]))
+        self.c_optim = make_optimizer(self.cfg, self.c_loss.parameters())
+        # The paper explores by optimism, not epsilon-greedy.
+        for name in ("eps", "eps_init", "eps_end"):
+            getattr(self.greedy, name).zero_()
+        return OptimisticPlanner(self.planner, self.c_net, inner=inner)
+
+    def _after_update(self, batch) -> None:
+        if self.bonus is None:
+            return
+        from gats_rl.planners.optimism import bonus_transitions
+
+        with torch.no_grad():
+            bonus = self.bonus(batch.select("pixels", "action", ("next", "pixels")).clone()).get("bonus")
+        loss = self.c_loss(bonus_transitions(batch, bonus))["loss"]
+        self.c_optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.c_optim.step()
+        self.c_target.step()
 
     def _after_batch(self, data) -> None:
         self._store_generated()
@@ -217,6 +262,9 @@ class GATSTrainer(DQNTrainer):
             state["world_model"] = self.world_model.state_dict()
         if self.q_prime is not None:
             state["q_prime"] = {"net": self.q_prime.state_dict(), "optim": self.q_prime_opt.state_dict()}
+        if self.bonus is not None:
+            state["optimism"] = {"loss": self.c_loss.state_dict(), "optim": self.c_optim.state_dict(),
+                                 "target_counter": getattr(self.c_target, "counter", 0)}
         return state
 
     def save(self) -> None:
@@ -234,6 +282,10 @@ class GATSTrainer(DQNTrainer):
             if self.q_prime is not None:
                 self.q_prime.load_state_dict(state["q_prime"]["net"])
                 self.q_prime_opt.load_state_dict(state["q_prime"]["optim"])
+            if self.bonus is not None:
+                self.c_loss.load_state_dict(state["optimism"]["loss"])
+                self.c_optim.load_state_dict(state["optimism"]["optim"])
+                self.c_target.counter = state["optimism"]["target_counter"]
         gen_dir = recover_dir(self.run_dir / "generated_buffer")
         if self.dyna is not None and self.cfg["checkpoint"].get("save_buffer", False) and gen_dir.exists():
             self.generated.loads(gen_dir)
