@@ -366,10 +366,13 @@ def plot_curves(results: list[dict], path: Path, smooth: int = 50, title: str = 
         if not curves:
             continue
         arr = np.stack(curves)
-        with np.errstate(invalid="ignore"):
-            mean = np.nanmean(arr, 0)
-            n = np.sum(~np.isnan(arr), 0)
-            half = np.where(n > 1, 1.96 * np.nanstd(arr, 0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0)
+        # Before a seed's first episode ends its curve is undefined (NaN): average what exists.
+        n = np.sum(~np.isnan(arr), 0)
+        filled = np.where(np.isnan(arr), 0.0, arr)
+        mean = np.where(n > 0, filled.sum(0) / np.maximum(n, 1), np.nan)
+        dev = np.where(np.isnan(arr), 0.0, arr - mean) ** 2
+        std = np.sqrt(dev.sum(0) / np.maximum(n - 1, 1))
+        half = np.where(n > 1, 1.96 * std / np.sqrt(np.maximum(n, 1)), 0.0)
         style = "--" if res["dyna"] else "-"
         (line,) = ax.plot(grid, mean, style, lw=1.6, label=f"{res['agent']} ({len(arr)} seeds)")
         ax.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.15)
