@@ -9,8 +9,13 @@ replay buffer, ``DQNLoss``, target updater); what changes:
   into a second replay buffer, and every update batch mixes real and generated
   transitions in the ratio ``dyna.generated_fraction``.
 
-The model env is the exact model for Goldfish (the paper's study gives GATS the true
-model); the learned GDM + RP world-model env for Atari comes with the GDM issue.
+The model env is the exact model for Goldfish (``planner.model: exact``; the paper's
+study gives GATS the true model) or, for Atari (``planner.model: gdm``), the GDM + RP
+world model, learned online: every ``gdm.update_every`` decision steps one GDM + RP
+step on recency-weighted sequences from the same replay buffer. Options: ``q_prime``
+(leaves bootstrapped by Q', fit on generated frames), ``optimism`` (Wasserstein bonus
+network, actions by ``argmax Xi + C`` instead of epsilon-greedy), ``planner.start_frames``
+(act on Q alone during a warm-up, as the authors' code does).
 """
 
 from __future__ import annotations
@@ -84,10 +89,12 @@ class PlanningSwitch(TensorDictModuleBase):
 class GATSTrainer(DQNTrainer):
     """DQN / Double DQN acting through the GATS planner (see the module docstring).
 
-    Config sections on top of the DQN ones (``examples/configs/gats_goldfish.yaml``):
-    ``planner`` (``depth``, ``model``, ``transposition_key``, ``chunk_size``,
-    ``max_tree_bytes``) and ``dyna`` (``enabled``, ``strategy``, ``num``, ``eps``,
-    ``p``, ``buffer_size``, ``generated_fraction``).
+    Config sections on top of the DQN ones (``examples/configs/gats_goldfish.yaml``,
+    ``gats_pong.yaml``): ``planner`` (``depth``, ``model``, ``start_frames``,
+    ``transposition_key``, ``chunk_size``, ``max_tree_bytes``, ``model_dtype``), ``dyna``
+    (``enabled``, ``strategy``, ``num``, ``eps``, ``p``, ``buffer_size``,
+    ``generated_fraction``), and for ``model: gdm`` the ``gdm``, ``q_prime`` and
+    ``optimism`` sections.
     """
 
     policy_output_keys = DQNTrainer.policy_output_keys + ("plan_value", "chosen_plan_value")
