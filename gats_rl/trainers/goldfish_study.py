@@ -407,7 +407,8 @@ def plot_errors(results: list[dict], gamma: float, path: Path) -> None:
     ax.set_yscale("log")
     ax.set_title("Proposition 1 with the true model (e_T = e_R = 0): bound vs measured planner error")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, ncol=2)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
