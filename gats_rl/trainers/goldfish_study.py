@@ -166,7 +166,8 @@ def run_agent(agent: StudyAgent, cfg: dict, seeds, *, progress: bool = True) -> 
     return run_agents([agent], cfg, seeds, progress=progress)[0]
 
 
-def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = True) -> list[dict]:
+def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = True,
+               progress_queue=None) -> list[dict]:
     """Trains every agent for every seed in one batch of ``len(agents) * len(seeds)``
     members (member ``m`` is agent ``m // K``, seed ``seeds[m % K]``; the same seed
     gives every agent the same initial Q). One tree search per step plans for all
@@ -285,6 +286,8 @@ def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = T
             measure(step)
         if step % 1000 == 0:
             bar.update(1000)
+            if progress_queue is not None:  # the parent process draws one bar for all groups
+                progress_queue.put(1000)
     bar.close()
     wall = time.perf_counter() - t0
     params = ensemble.params.detach().clone()
@@ -441,9 +444,9 @@ def _split_agents(agents: list[StudyAgent], workers: int) -> list[list[StudyAgen
     return [g for g in groups if g]
 
 
-def _run_group(agents, cfg, seeds):
+def _run_group(agents, cfg, seeds, progress_queue=None):
     torch.set_num_threads(1)
-    return run_agents(agents, cfg, seeds, progress=False)
+    return run_agents(agents, cfg, seeds, progress=False, progress_queue=progress_queue)
 
 
 def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
@@ -463,9 +466,23 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
         # One process per group (each a batch of its agents), one thread each: the
         # machine's cores run groups side by side.
         import multiprocessing as mp
+        import queue
 
-        with mp.get_context("spawn").Pool(len(groups)) as pool:
-            parts = pool.starmap(_run_group, [(g, cfg, seeds) for g in groups])
+        ctx = mp.get_context("spawn")
+        with ctx.Manager() as manager, ctx.Pool(len(groups)) as pool:
+            updates = manager.Queue()
+            jobs = [pool.apply_async(_run_group, (g, cfg, seeds, updates)) for g in groups]
+            # Steps per seed, averaged over the groups running side by side.
+            bar = tqdm(total=int(cfg["steps"]), desc=f"{len(agents)} agents x {len(seeds)} seeds",
+                       unit="step", disable=not progress, mininterval=1.0,
+                       bar_format="{l_bar}{bar}| {n:.0f}/{total} [{elapsed}<{remaining}]")
+            while not all(j.ready() for j in jobs):
+                try:
+                    bar.update(updates.get(timeout=0.5) / len(groups))
+                except queue.Empty:
+                    pass
+            bar.close()
+            parts = [j.get() for j in jobs]
         by_name = {r["agent"]: r for part in parts for r in part}
         results = [by_name[a.name] for a in agents]
     wall = time.perf_counter() - t0
