@@ -1,0 +1,25 @@
+# The paper's GDM domain-transfer study (appendix "GDM domain adaptation"): train GDM + RP on Pong
+# mode 0 / difficulty 0, then on 10k frames of mode 1 / difficulty 1, from the transferred
+# weights vs from re-initialised weights, ~3,000 iterations, train and test L1/L2 curves.
+# Full length needs a GPU (one full-width iteration at batch 128 is ~10 s on a 2-core CPU).
+game: Pong
+out_dir: runs/gdm_domain_transfer
+seed: 0
+source:                      # paper: the GDM trained on the default game
+  mode: 0
+  difficulty: 0
+  frames: 100000             # paper: "100k frames" for the GDM
+  test_frames: 10000
+  iterations: 3000
+target:                      # paper: mode 1 / difficulty 1, 10k frames
+  mode: 1
+  difficulty: 1
+  frames: 10000
+  test_frames: 2000
+  iterations: 3000           # paper: "approximately 3,000 training iterations"
+gdm_preset: gdm_pong         # networks, losses, optimisers, sampler (examples/configs/gdm_pong.yaml)
+gdm_overrides:               # key=value overrides of that preset, for both phases
+  - logging.log_interval=50
+  - logging.image_interval=0
+  - checkpoint.interval=500
+  - sampler.type=uniform     # a fixed offline data set: uniform sampling (see gdm_pong.yaml)
