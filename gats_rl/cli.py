@@ -26,6 +26,15 @@ from pathlib import Path
 __all__ = ["main", "build_parser"]
 
 
+def _add_run_args(p: argparse.ArgumentParser) -> None:
+    """The arguments every training command shares (dqn, gats)."""
+    p.add_argument("--run-dir", default=None, help="output folder (default: <logger.log_dir>/<exp_name>-<time>)")
+    p.add_argument("--resume", default=None, metavar="RUN_DIR",
+                   help="continue the run in RUN_DIR from its last checkpoint (same settings)")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gats-rl",
@@ -40,11 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("dqn", help="train DQN / Double DQN", description="Train DQN / Double DQN from a preset.")
     p.add_argument("--preset", default="dqn_goldfish", help="preset name or YAML path (default: dqn_goldfish)")
-    p.add_argument("--run-dir", default=None, help="output folder (default: <logger.log_dir>/<exp_name>-<time>)")
-    p.add_argument("--resume", default=None, metavar="RUN_DIR",
-                   help="continue the run in RUN_DIR from its last checkpoint (same settings)")
-    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    _add_run_args(p)
 
     p = sub.add_parser("gats", help="train GATS: DQN acting through the tree-search planner",
                        description="Train GATS (Algorithm 1): DQN / Double DQN whose actions come from a depth-H "
@@ -52,10 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default=None, help="preset name or YAML path (default: gats_<env>)")
     p.add_argument("--env", default="goldfish", help="shortcut for the preset gats_<env> (default: goldfish)")
     p.add_argument("--depth", type=int, default=None, help="tree depth H (planner.depth); 0 is plain DQN")
-    p.add_argument("--run-dir", default=None, help="output folder (default: <logger.log_dir>/<exp_name>-<time>)")
-    p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue the run in RUN_DIR")
-    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    _add_run_args(p)
 
     p = sub.add_parser("goldfish", help="the paper's Goldfish study (quick by default, --full for the whole)",
                        description="GATS with the true model on the Goldfish gridworld at several depths, with and "

@@ -110,11 +110,15 @@ def test_cli_gats_runs(tmp_path, capsys):
     assert '"planner_depth": 1' in out and (run / "returns.png").exists()
 
 
+# A reduced GDM (the full one costs ~10 s per update here).
+SMALL_GDM = ["gdm.model.generator_channels=[8,8,16,16,32,32,32]", "gdm.model.critic_channels=[8,16,16,8]",
+             "gdm.model.critic_hidden=[32,18]", "gdm.model.rp_num_cells=[8,8,8]", "gdm.model.rp_hidden=[32]",
+             "gdm.model.noise_dim=8", "gdm.batch_size=4"]
+
+
 def test_gats_pong_with_the_learned_model_runs_end_to_end(tmp_path):
     """Real ALE Pong, a reduced GDM: planning on GATSWorldModelEnv, GDM + RP updates in the loop, resume."""
-    small_gdm = ["gdm.model.generator_channels=[8,8,16,16,32,32,32]", "gdm.model.critic_channels=[8,16,16,8]",
-                 "gdm.model.critic_hidden=[32,18]", "gdm.model.rp_num_cells=[8,8,8]", "gdm.model.rp_hidden=[32]",
-                 "gdm.model.noise_dim=8", "gdm.batch_size=4", "gdm.update_every=16", "gdm.learning_starts=96"]
+    small_gdm = [*SMALL_GDM, "gdm.update_every=16", "gdm.learning_starts=96"]
     args = ["collector.total_frames=256", "collector.init_random_frames=96", "updates.learning_starts=96",
             "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=128",
             "logger.progress=false", "buffer.storage=tensor", *small_gdm]
@@ -140,9 +144,7 @@ def test_gats_pong_with_the_learned_model_runs_end_to_end(tmp_path):
 
 
 def test_q_prime_learns_in_the_loop_and_bootstraps_the_leaves(tmp_path):
-    small_gdm = ["gdm.model.generator_channels=[8,8,16,16,32,32,32]", "gdm.model.critic_channels=[8,16,16,8]",
-                 "gdm.model.critic_hidden=[32,18]", "gdm.model.rp_num_cells=[8,8,8]", "gdm.model.rp_hidden=[32]",
-                 "gdm.model.noise_dim=8", "gdm.batch_size=4", "gdm.learning_starts=96"]
+    small_gdm = [*SMALL_GDM, "gdm.learning_starts=96"]
     args = ["collector.total_frames=192", "collector.init_random_frames=96", "updates.learning_starts=96",
             "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=0",
             "logger.progress=false", "buffer.storage=tensor", "q_prime.enabled=true", *small_gdm]
@@ -158,9 +160,7 @@ def test_q_prime_learns_in_the_loop_and_bootstraps_the_leaves(tmp_path):
 
 
 def test_wasserstein_optimism_in_the_loop(tmp_path):
-    small_gdm = ["gdm.model.generator_channels=[8,8,16,16,32,32,32]", "gdm.model.critic_channels=[8,16,16,8]",
-                 "gdm.model.critic_hidden=[32,18]", "gdm.model.rp_num_cells=[8,8,8]", "gdm.model.rp_hidden=[32]",
-                 "gdm.model.noise_dim=8", "gdm.batch_size=4", "gdm.learning_starts=96"]
+    small_gdm = [*SMALL_GDM, "gdm.learning_starts=96"]
     args = ["collector.total_frames=160", "collector.init_random_frames=96", "updates.learning_starts=96",
             "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=0",
             "logger.progress=false", "buffer.storage=tensor", "optimism.enabled=true", *small_gdm]
