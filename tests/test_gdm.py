@@ -8,6 +8,7 @@ rate than the paper's 1e-4, so they finish in well under a CPU minute each.
 
 from __future__ import annotations
 
+import copy
 import pytest
 import torch
 from tensordict import TensorDict
@@ -286,7 +287,7 @@ def _seq_batch(b=4, k=3, one_hot=False):
 @pytest.mark.parametrize("one_hot", [False, True])
 def test_gdm_loss_outputs_and_gradient_routing(one_hot):
     g, c = GDMGenerator(NA, **SMALL_G), GDMCritic(NA, **SMALL_C)
-    loss = GDMLoss(g, c)
+    loss = GDMLoss(g, c, single_critic_pass=False)
     out = loss(_seq_batch(one_hot=one_hot))
     assert set(out.keys()) == {"loss_generator", "loss_critic", "l1", "l2", "l2_per_step", "wasserstein",
                                "l2_copy_last"}
@@ -302,6 +303,50 @@ def test_gdm_loss_outputs_and_gradient_routing(one_hot):
     out["loss_critic"].backward()
     assert all(p.grad is None for p in g.parameters()), "the critic loss must not train the generator"
     assert all(p.grad is not None for p in c.parameters())
+
+
+def _loss_grads(g, c, batch, rng_state, *, single, lambda_adv, critic_bn_eval):
+    g, c = copy.deepcopy(g), copy.deepcopy(c)
+    for m in c.modules():
+        # eval-mode spectral norm: both forms see the same sigma (the two-pass form would
+        # otherwise run one more power iteration before its second pass).
+        if hasattr(m, "parametrizations") or (critic_bn_eval and isinstance(m, torch.nn.BatchNorm2d)):
+            m.eval()
+    torch.set_rng_state(rng_state)  # same generator noise in both forms
+    out = GDMLoss(g, c, lambda_adv=lambda_adv, single_critic_pass=single)(batch)
+    (out["loss_generator"] + out["loss_critic"]).backward()
+    grads = {f"g.{n}": p.grad.clone() for n, p in g.named_parameters()}
+    grads |= {f"c.{n}": p.grad.clone() for n, p in c.named_parameters()}
+    return out.select("loss_generator", "loss_critic", "wasserstein", "l2"), grads
+
+
+@pytest.mark.parametrize("lambda_adv", [1.0, 2.5])
+def test_single_critic_pass_gradients_match_the_two_pass_form(lambda_adv):
+    """The default one-pass loss (gradient reversal) against the two-pass form with
+    detached critic parameters, backpropagating the sum of the two losses:
+
+    * same loss values, and the same critic gradients, always;
+    * the same generator gradients when the critic's BatchNorm does not couple real and
+      fake samples (eval mode). In train mode the one-pass generator gradient also
+      carries d D(real) / d fake through the shared batch statistics (it is the exact
+      gradient of the game value D(real) - D(fake)), so it differs, and must."""
+    torch.manual_seed(0)
+    g, c = GDMGenerator(NA, **SMALL_G), GDMCritic(NA, **SMALL_C)
+    batch = _seq_batch(b=3, k=3)
+    rng = torch.get_rng_state()
+    for bn_eval in (True, False):
+        (v1, g1), (v2, g2) = (_loss_grads(g, c, batch, rng, single=single, lambda_adv=lambda_adv,
+                                          critic_bn_eval=bn_eval) for single in (True, False))
+        for key in v1.keys():
+            torch.testing.assert_close(v1[key], v2[key])
+        assert g1.keys() == g2.keys()
+        for name in g1:
+            if bn_eval or name.startswith("c."):
+                torch.testing.assert_close(g1[name], g2[name], rtol=1e-4, atol=1e-7, msg=name)
+        assert all(g1[n].abs().sum() > 0 for n in g1 if n.startswith("g.") and "weight" in n)
+        if not bn_eval:
+            gen_gap = max(((g1[n] - g2[n]).norm() / g2[n].norm()).item() for n in g1 if n.startswith("g."))
+            assert gen_gap > 1e-3, "train-mode BatchNorm coupling should show in the generator gradient"
 
 
 def test_gdm_loss_set_keys_and_weights():
@@ -353,10 +398,11 @@ def _sn_sigmas(critic):
 @pytest.mark.parametrize("optim", ["paper", "adam_1e-3"])
 def test_critic_spectral_norm_stays_below_one(optim):
     torch.manual_seed(0)
-    # full-width critic. With one power iteration per forward (the default), sigma
-    # tracks the paper's slow SGD(1e-5) but lags Adam(1e-3) (measured 1.27 after 6
-    # steps); 5 iterations per forward keep up with it.
-    c = GDMCritic(NA) if optim == "paper" else GDMCritic(NA, n_power_iterations=5)
+    # full-width critic, one forward per step (GDMLoss's single critic pass). With one
+    # power iteration per forward (the default), sigma tracks the paper's slow
+    # SGD(1e-5) but lags Adam(1e-3) (measured 1.27 after 6 steps, 1.019 with 5
+    # iterations); 10 iterations per forward keep up with it.
+    c = GDMCritic(NA) if optim == "paper" else GDMCritic(NA, n_power_iterations=10)
     g = GDMGenerator(NA, **SMALL_G)
     loss = GDMLoss(g, c, rollout_steps=1)
     opt_g, opt_c = make_gdm_optimizers(loss)

@@ -26,6 +26,7 @@ gdm:
   update_every: 16           # paper: GDM and RP updated every 16 decision steps (4x less often than Q)
   learning_starts: 50000     # choice: with the DQN's replay start
   batch_size: 128            # paper: mini-batches of size 128
+  autocast: null             # choice: null = float32; bfloat16 halves the GDM update on CPUs with AMX (docs/benchmarks.md)
   model:
     generator_channels: [32, 32, 64, 128, 256, 512, 512]  # paper appendix
     noise_dim: 100           # paper appendix

@@ -30,6 +30,7 @@ train:
   batch_size: 128                # S5: mini-batches of size 128
   iterations: 3000               # A: domain transfer trained "over approximately 3,000 training iterations"
   rp_transitions: all            # choice: the RP trains on all k transitions of each window (`first`: one per window, batch 128)
+  autocast: null                 # choice: null = float32; bfloat16 = torch.autocast (2x faster steps on CPUs with AMX/AVX-512 BF16, docs/benchmarks.md)
 guard:
   max_abs_wasserstein: 1000.0    # choice: spectral norm keeps the critic's estimate O(1); 1000 means it has blown up
   max_abs_critic_loss: 1000.0    # choice

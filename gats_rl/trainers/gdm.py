@@ -17,6 +17,7 @@ commands (see ``docs/gdm.md``):
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import math
@@ -64,6 +65,7 @@ from gats_rl.trainers.samplers import gdm_batch_from_sequences, sample_sequences
 
 __all__ = [
     "WorldModelLearner",
+    "autocast_context",
     "collect_frames",
     "load_frame_buffer",
     "load_dqn_policy",
@@ -340,7 +342,11 @@ class GDMTrainer:
         np.random.seed(seed)
         self.num_actions = int(self.meta["num_actions"])
         # Networks, losses and optimisers are built as for the online GATS loop.
-        parts = WorldModelLearner({**self.cfg, "batch_size": int(self.cfg["train"]["batch_size"])}, self.num_actions)
+        self.device = torch.device(self.cfg.get("device") or "cpu")
+        parts = WorldModelLearner({**self.cfg, "batch_size": int(self.cfg["train"]["batch_size"]),
+                                   "autocast": self.cfg["train"].get("autocast")}, self.num_actions,
+                                  device=self.device)
+        self.autocast = parts.autocast
         self.generator, self.critic, self.rp = parts.generator, parts.critic, parts.rp
         self.gdm_loss, self.rp_loss = parts.gdm_loss, parts.rp_loss
         self.opt_g, self.opt_c, self.opt_rp = parts.opt_g, parts.opt_c, parts.opt_rp
@@ -354,8 +360,9 @@ class GDMTrainer:
         # The fixed test batch: same windows at every image/test log, and on resume.
         g = torch.Generator().manual_seed(seed + 1)
         n_test = int(self.cfg["logging"]["test_sequences"])
-        self.test_batch = sample_sequences(self.test_buffer, n_test, self.seq_len, generator=g)
-        self.test_noise = torch.randn(n_test, self.gdm_loss.rollout_steps, self.generator.noise_dim, generator=g)
+        self.test_batch = sample_sequences(self.test_buffer, n_test, self.seq_len, generator=g).to(self.device)
+        self.test_noise = torch.randn(n_test, self.gdm_loss.rollout_steps, self.generator.noise_dim,
+                                      generator=g).to(self.device)
         if state is not None:
             self._load_state(state)
             set_rng_state(state["rng"])
@@ -461,8 +468,10 @@ class GDMTrainer:
         for net in (self.generator, self.critic, self.rp):
             net.train()
         seqs, batch = self._sample()
-        out = self.gdm_loss(batch)
-        rp_out = self.rp_loss(self._rp_batch(seqs))
+        seqs, batch = seqs.to(self.device), batch.to(self.device)
+        with autocast_context(self.autocast, self.device):
+            out = self.gdm_loss(batch)
+            rp_out = self.rp_loss(self._rp_batch(seqs))
         if self.loss_hook is not None:
             self.loss_hook(self.counters["iteration"], out)
         reason = self._check(out, rp_out)
@@ -538,7 +547,7 @@ class GDMTrainer:
         fake, target, _ = self._rollout_test(batch)
         n = min(int(self.cfg["logging"]["image_sequences"]), fake.shape[0])
         path = self.run_dir / "images" / f"iter_{self.counters['iteration']:07d}.png"
-        _real_fake_grid(frames_from_gdm(target[:n]), frames_from_gdm(fake[:n]), path,
+        _real_fake_grid(frames_from_gdm(target[:n]).cpu(), frames_from_gdm(fake[:n]).cpu(), path,
                         title=f"iteration {self.counters['iteration']}: real (top) / generated (bottom)")
         return path
 
@@ -856,12 +865,27 @@ def plot_rollouts(run_dir: str | Path, data_dir: str | Path, out: str | Path, *,
 
 
 
+AUTOCAST_DTYPES = ("bfloat16", "float16")
+
+
+def autocast_context(dtype: str | None, device: torch.device | str = "cpu"):
+    """``torch.autocast`` in ``dtype`` (``"bfloat16"`` or ``"float16"``) on ``device``'s
+    type, or a no-op context for ``None``. On CPUs with AMX or AVX-512 BF16, bf16
+    autocast halves a GDM training step (``docs/benchmarks.md``)."""
+    if dtype is None:
+        return contextlib.nullcontext()
+    if dtype not in AUTOCAST_DTYPES:
+        raise ValueError(f"autocast must be null or one of {AUTOCAST_DTYPES}, got {dtype!r}")
+    return torch.autocast(torch.device(device).type, dtype=getattr(torch, dtype))
+
+
 class WorldModelLearner:
     """GDM + critic + RP with their losses and optimisers, trained online from a live
     replay buffer (the GATS loop updates them every ``update_every`` decision steps).
 
     ``cfg`` has the ``model``, ``loss``, ``optim`` and ``sampler`` sections of
-    ``gdm_pong.yaml`` plus ``batch_size``. The buffer must hold one env's transitions
+    ``gdm_pong.yaml`` plus ``batch_size`` and optionally ``autocast`` (``null``,
+    ``bfloat16`` or ``float16``: the losses' forward runs under ``torch.autocast``). The buffer must hold one env's transitions
     in time order with ``("next", "done")`` (sequences never cross an episode end).
     :meth:`make_env` wraps the current networks as a :class:`GATSWorldModelEnv`; the
     networks plan in eval mode and are put in train mode only inside :meth:`update`.
@@ -870,6 +894,9 @@ class WorldModelLearner:
     def __init__(self, cfg: dict, num_actions: int, *, device: torch.device | str = "cpu"):
         self.cfg = copy.deepcopy(cfg)
         self.num_actions = num_actions
+        self.device = torch.device(device)
+        self.autocast = self.cfg.get("autocast")
+        autocast_context(self.autocast, self.device)  # validates the name
         self.generator, self.critic, self.rp = (m.to(device) for m in build_world_model(self.cfg, num_actions))
         lcfg, o = self.cfg["loss"], self.cfg["optim"]
         self.gdm_loss = GDMLoss(self.generator, self.critic, rollout_steps=int(lcfg["rollout_steps"]),
@@ -917,8 +944,9 @@ class WorldModelLearner:
         for net in (self.generator, self.critic, self.rp):
             net.train()
         try:
-            out = self.gdm_loss(gdm_batch_from_sequences(seqs, history=self.history))
-            rp_out = self.rp_loss(seqs[:, self.history:].reshape(-1))
+            with autocast_context(self.autocast, self.device):
+                out = self.gdm_loss(gdm_batch_from_sequences(seqs, history=self.history))
+                rp_out = self.rp_loss(seqs[:, self.history:].reshape(-1))
             total = out["loss_generator"] + out["loss_critic"] + rp_out["loss_reward"]
             if not torch.isfinite(total):
                 return None
