@@ -3,11 +3,13 @@ training step (generator + critic, 3-step loss) through ``GDMLoss`` vs a bare Py
 
 Inference: samples/s at batch 1, 9, 27, 81, 243 for (a) ``make_gdm_generator_module`` on a
 TensorDict and (b) ``GDMGenerator.forward`` on tensors; ratio (a)/(b) time = overhead.
-Training: one step at batch 128 (``--train-batch``) for (a) ``GDMLoss`` + both optimisers
-and (b) the same arithmetic written bare (rollout, critic on real and fake, W + L1 + L2);
-peak RSS is read from the OS. Writes ``benchmarks/results/gdm.json``.
+Training: one step at batch 128 (``--train-batch``) of ``GDMLoss`` + both optimisers
+against the same arithmetic written bare (rollout, one critic pass on real + fake,
+W + L1 + L2): the overhead ratio. Also timed: ``GDMLoss(single_critic_pass=False)`` and
+the textbook bare form (three critic passes), and ``GDMLoss`` under bf16 autocast; peak RSS
+is read from the OS. Writes ``benchmarks/results/gdm.json``.
 
-    OMP_NUM_THREADS=1 python benchmarks/gdm.py [--batches 1 9 27 81 243] [--train-batch 128] [--channels-scale 1]
+    OMP_NUM_THREADS=1 python benchmarks/gdm.py [--batches 1 9 27 81 243] [--train-batch 128] [--device cuda]
 """
 
 from __future__ import annotations
@@ -26,13 +28,22 @@ from tensordict import TensorDict
 from gats_rl.models.gdm import GDMCritic, GDMGenerator, make_gdm_generator_module
 from gats_rl.objectives.gdm import GDMLoss, make_gdm_optimizers
 
+DEVICE = torch.device("cpu")
+
+
+def _sync():
+    if DEVICE.type == "cuda":
+        torch.cuda.synchronize()
+
 
 def timeit(fn, repeats):
     fn()
     times = []
     for _ in range(repeats):
+        _sync()
         t0 = time.perf_counter()
         fn()
+        _sync()  # wall time of the finished work, on GPUs too
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
 
@@ -42,9 +53,9 @@ def bench_inference(gen, num_actions, batches, repeats):
     module = make_gdm_generator_module(num_actions, generator=gen)
     rows = []
     for b in batches:
-        frames = torch.randint(0, 256, (b, 4, 84, 84), dtype=torch.uint8)
-        action = torch.randint(num_actions, (b,))
-        td = TensorDict({"pixels": frames, "action": action}, [b])
+        frames = torch.randint(0, 256, (b, 4, 84, 84), dtype=torch.uint8, device=DEVICE)
+        action = torch.randint(num_actions, (b,), device=DEVICE)
+        td = TensorDict({"pixels": frames, "action": action}, [b], device=DEVICE)
         t_mod = timeit(lambda td=td: module(td.copy()), repeats)
         t_bare = timeit(lambda f=frames, a=action: gen(f, a), repeats)
         rows.append({"batch": b, "module_samples_per_s": b / t_mod, "bare_samples_per_s": b / t_bare,
@@ -54,9 +65,7 @@ def bench_inference(gen, num_actions, batches, repeats):
     return rows
 
 
-def bare_step(gen, critic, opt_g, opt_c, pixels_seq, action_seq, k, l1w=10.0, l2w=90.0):
-    """The GDM step without GDMLoss: k-step rollout on its own frames, WGAN + L1 + L2."""
-    x = pixels_seq.float() / 127.5 - 1
+def _rollout(gen, x, action_seq, k):
     stack = x[:, :4]
     fakes, conds = [], []
     for i in range(k):
@@ -64,46 +73,93 @@ def bare_step(gen, critic, opt_g, opt_c, pixels_seq, action_seq, k, l1w=10.0, l2
         conds.append(stack)
         fakes.append(f)
         stack = torch.cat([stack[:, 1:], f.unsqueeze(1)], 1)
-    fake = torch.stack(fakes, 1)
+    return torch.stack(fakes, 1), conds
+
+
+class _Reverse(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x):
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, g):
+        return -g
+
+
+def bare_step(gen, critic, opt_g, opt_c, pixels_seq, action_seq, k, l1w=10.0, l2w=90.0, one_pass=True):
+    """The GDM step without GDMLoss: k-step rollout on its own frames, WGAN + L1 + L2.
+
+    ``one_pass``: GDMLoss's default arithmetic (one critic pass on real + reversed-gradient
+    fakes). Otherwise the textbook form: the critic on real, on detached fakes, and again
+    on fakes with frozen parameters for the generator (three passes, separate batches)."""
+    x = pixels_seq.float() / 127.5 - 1
+    fake, conds = _rollout(gen, x, action_seq, k)
     real = x[:, 4 : 4 + k]
+    real_cond = torch.cat([x[:, t:t + 4] for t in range(k)])
     cond = torch.cat(conds)
     acts = action_seq[:, :k].transpose(0, 1).reshape(-1)
-    d_real = critic(cond.detach(), real.transpose(0, 1).reshape(-1, 84, 84), acts)
-    d_fake_c = critic(cond.detach(), fake.detach().transpose(0, 1).reshape(-1, 84, 84), acts)
-    loss_c = -(d_real.mean() - d_fake_c.mean())
-    for p in critic.parameters():
-        p.requires_grad_(False)
-    d_fake_g = critic(cond, fake.transpose(0, 1).reshape(-1, 84, 84), acts)
-    for p in critic.parameters():
-        p.requires_grad_(True)
-    loss_g = -d_fake_g.mean() + l1w * (fake - real).abs().mean() + l2w * (fake - real).pow(2).mean()
+    real_next = real.transpose(0, 1).reshape(-1, 84, 84)
+    fake_next = fake.transpose(0, 1).reshape(-1, 84, 84)
+    pix = l1w * (fake - real).abs().mean() + l2w * (fake - real).pow(2).mean()
+    if one_pass:
+        d = critic(torch.cat([real_cond, _Reverse.apply(cond)]), torch.cat([real_next, _Reverse.apply(fake_next)]),
+                   torch.cat([acts, acts]))
+        d_real, d_fake = d.chunk(2)
+        total = pix - (d_real.mean() - d_fake.mean())
+    else:
+        d_real = critic(real_cond, real_next, acts)
+        d_fake_c = critic(cond.detach(), fake_next.detach(), acts)
+        loss_c = -(d_real.mean() - d_fake_c.mean())
+        for p in critic.parameters():
+            p.requires_grad_(False)
+        d_fake_g = critic(cond, fake_next, acts)
+        for p in critic.parameters():
+            p.requires_grad_(True)
+        total = loss_c - d_fake_g.mean() + pix
     opt_g.zero_grad(set_to_none=True)
     opt_c.zero_grad(set_to_none=True)
-    (loss_g + loss_c).backward()
+    total.backward()
     opt_g.step()
     opt_c.step()
 
 
 def bench_train(gen, critic, num_actions, batch, repeats, k=3):
-    seq = torch.randint(0, 256, (batch, 4 + k, 84, 84), dtype=torch.uint8)
-    acts = torch.randint(num_actions, (batch, k))
+    seq = torch.randint(0, 256, (batch, 4 + k, 84, 84), dtype=torch.uint8, device=DEVICE)
+    acts = torch.randint(num_actions, (batch, k), device=DEVICE)
     loss = GDMLoss(gen, critic, rollout_steps=k)
+    two_pass = GDMLoss(gen, critic, rollout_steps=k, single_critic_pass=False)
     opt_g, opt_c = make_gdm_optimizers(gen, critic)
-    td = TensorDict({"pixels_seq": seq, "action_seq": acts}, [batch])
+    td = TensorDict({"pixels_seq": seq, "action_seq": acts}, [batch], device=DEVICE)
 
-    def step_loss():
-        out = loss(td)
+    def step_loss(loss_module, dtype=None):
+        with torch.autocast(DEVICE.type, dtype=dtype, enabled=dtype is not None):
+            out = loss_module(td)
         opt_g.zero_grad(set_to_none=True)
         opt_c.zero_grad(set_to_none=True)
         (out["loss_generator"] + out["loss_critic"]).backward()
         opt_g.step()
         opt_c.step()
 
-    t_loss = timeit(step_loss, repeats)
-    t_bare = timeit(lambda: bare_step(gen, critic, opt_g, opt_c, seq, acts, k), repeats)
-    print(f"training step batch {batch}: GDMLoss {t_loss:.2f} s   bare {t_bare:.2f} s   ratio {t_loss / t_bare:.3f}",
-          flush=True)
-    return {"batch": batch, "rollout_steps": k, "gdmloss_s": t_loss, "bare_s": t_bare, "ratio": t_loss / t_bare}
+    times = {
+        "gdmloss_s": timeit(lambda: step_loss(loss), repeats),
+        "bare_one_pass_s": timeit(lambda: bare_step(gen, critic, opt_g, opt_c, seq, acts, k), repeats),
+        "gdmloss_two_pass_s": timeit(lambda: step_loss(two_pass), repeats),
+        "bare_textbook_s": timeit(lambda: bare_step(gen, critic, opt_g, opt_c, seq, acts, k, one_pass=False),
+                                  repeats),
+        "gdmloss_bf16_s": timeit(lambda: step_loss(loss, torch.bfloat16), repeats),
+    }
+    ratios = {
+        "gdmloss_over_bare": times["gdmloss_s"] / times["bare_one_pass_s"],
+        "two_pass_over_one_pass": times["gdmloss_two_pass_s"] / times["gdmloss_s"],
+        "textbook_over_one_pass": times["bare_textbook_s"] / times["bare_one_pass_s"],
+        "fp32_over_bf16": times["gdmloss_s"] / times["gdmloss_bf16_s"],
+    }
+    print(f"training step, batch {batch}, {k}-step loss (seconds, median of {repeats}):")
+    for name, v in times.items():
+        print(f"  {name[:-2]:<18} {v:6.2f}")
+    for name, v in ratios.items():
+        print(f"  {name:<24} {v:6.3f}")
+    return {"batch": batch, "rollout_steps": k, **times, **ratios}
 
 
 def main():
@@ -113,10 +169,13 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--train-repeats", type=int, default=2)
     ap.add_argument("--actions", type=int, default=6)
+    ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "gdm.json"))
     args = ap.parse_args()
+    global DEVICE
+    DEVICE = torch.device(args.device)
     torch.manual_seed(0)
-    gen, critic = GDMGenerator(args.actions), GDMCritic(args.actions)
+    gen, critic = GDMGenerator(args.actions).to(DEVICE), GDMCritic(args.actions).to(DEVICE)
     gen.eval()
     inf = bench_inference(gen, args.actions, args.batches, args.repeats)
     gen.train()
@@ -125,7 +184,11 @@ def main():
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS {peak_mb:.0f} MB")
     out = {"date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.platform(), "threads": torch.get_num_threads(),
-           "inference": inf, "train": train, "peak_rss_mb": peak_mb}
+           "device": str(DEVICE), "inference": inf, "train": train, "peak_rss_mb": peak_mb}
+    if DEVICE.type == "cuda":
+        out["gpu"] = torch.cuda.get_device_name(DEVICE)
+        out["peak_gpu_mb"] = torch.cuda.max_memory_allocated(DEVICE) / 2**20
+        print(f"{out['gpu']}: peak GPU memory {out['peak_gpu_mb']:.0f} MB")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
     print(f"wrote {args.out}")

@@ -9,6 +9,7 @@ rate than the paper's 1e-4, so they finish in well under a CPU minute each.
 from __future__ import annotations
 
 import copy
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -347,6 +348,27 @@ def test_single_critic_pass_gradients_match_the_two_pass_form(lambda_adv):
         if not bn_eval:
             gen_gap = max(((g1[n] - g2[n]).norm() / g2[n].norm()).item() for n in g1 if n.startswith("g."))
             assert gen_gap > 1e-3, "train-mode BatchNorm coupling should show in the generator gradient"
+
+
+def test_bf16_autocast_gradients_point_the_fp32_way():
+    """GDMLoss under CPU bf16 autocast (``train.autocast``): same losses to bf16 precision
+    and gradients aligned with float32's (cosine > 0.95 over each network)."""
+    torch.manual_seed(0)
+    g, c = GDMGenerator(NA, **SMALL_G), GDMCritic(NA, **SMALL_C)
+    batch = _seq_batch(b=4, k=3)
+    rng = torch.get_rng_state()
+    flat, vals = {}, {}
+    for dtype in (None, torch.bfloat16):
+        gg, cc = copy.deepcopy(g), copy.deepcopy(c)
+        torch.set_rng_state(rng)
+        with torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
+            out = GDMLoss(gg, cc)(batch)
+        (out["loss_generator"] + out["loss_critic"]).backward()
+        flat[dtype] = [torch.cat([p.grad.flatten() for p in net.parameters()]) for net in (gg, cc)]
+        vals[dtype] = out["l2"]
+    torch.testing.assert_close(vals[torch.bfloat16], vals[None], rtol=2e-2, atol=1e-3)
+    for a, b in zip(flat[None], flat[torch.bfloat16]):
+        assert torch.nn.functional.cosine_similarity(a, b, dim=0) > 0.95
 
 
 def test_gdm_loss_set_keys_and_weights():

@@ -268,3 +268,29 @@ def test_bad_inputs_exit_2_with_a_clear_message(data, tmp_path, capsys):
     assert "holds no checkpoint.pt" in capsys.readouterr().err
     assert main(["collect", "--game", "Pong", "--mode", "99", "--frames", "10", "--out", str(tmp_path / "y")]) == 2
     assert "mode 99 is not available" in capsys.readouterr().err
+    assert main(["gdm", "train", "--data", str(data["train"]), "--run-dir", str(tmp_path / "r2"),
+                 "train.autocast=fp8"]) == 2
+    assert "autocast must be null or one of ('bfloat16', 'float16'), got 'fp8'" in capsys.readouterr().err
+
+
+def test_bf16_autocast_training_runs_and_learns_like_fp32(data, tmp_path):
+    """``train.autocast=bfloat16``: the step runs under autocast (bf16 activations), the
+    checkpoint stays float32, and the training L2 falls as far as in float32."""
+    l2 = {}
+    for autocast in ("null", "bfloat16"):
+        seen = l2.setdefault(autocast, [])
+        trainer = GDMTrainer(_cfg("train.iterations=15", f"train.autocast={autocast}", "checkpoint.interval=0",
+                                  "logging.image_interval=0", "optim.generator.lr=2e-3"),
+                             tmp_path / autocast, data["train"], data["test"],
+                             loss_hook=lambda it, out, seen=seen: seen.append(float(out["l2"])))
+        calls = []
+        handle = trainer.generator.register_forward_hook(lambda m, i, o, calls=calls: calls.append(o.dtype))
+        trainer.train()
+        handle.remove()
+        assert (torch.bfloat16 in calls) == (autocast == "bfloat16")
+    state = load_checkpoint(tmp_path / "bfloat16" / "checkpoint.pt")
+    assert all(v.dtype == torch.float32 for v in state["generator"].values() if v.is_floating_point())
+    first, last = (sum(x[:3]) / 3 for x in l2.values()), (sum(x[-3:]) / 3 for x in l2.values())
+    (first32, first16), (last32, last16) = first, last
+    assert last16 < 0.7 * first16 and last32 < 0.7 * first32, l2
+    assert last16 < 1.5 * last32, l2

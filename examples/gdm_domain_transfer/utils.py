@@ -27,13 +27,14 @@ def make_trainer(cfg: dict, phase: str, name: str, *, init_from: Path | None = N
     weights (not its optimiser state: the new domain starts a new optimisation)."""
     gdm_cfg = load_config(cfg["gdm_preset"], [*cfg.get("gdm_overrides", []),
                                               f"train.iterations={int(cfg[phase]['iterations'])}",
-                                              f"seed={int(cfg['seed'])}"])
+                                              f"seed={int(cfg['seed'])}", f"device={cfg.get('device') or 'cpu'}",
+                                              f"train.autocast={cfg.get('autocast') or 'null'}"])
     run = Path(cfg["out_dir"]) / name
     resume = (run / "checkpoint.pt").exists()
     trainer = GDMTrainer(gdm_cfg, run, ensure_data(cfg, phase, "train"), ensure_data(cfg, phase, "test"),
                          resume=resume)
     if init_from is not None and not resume:
-        state = torch.load(init_from, weights_only=True)
+        state = torch.load(init_from, map_location=trainer.device, weights_only=True)
         for key in ("generator", "critic", "reward_predictor"):
             trainer._nets_and_optims()[key].load_state_dict(state[key])
         trainer._good = trainer._snapshot()
