@@ -117,8 +117,9 @@ SMALL_GDM = ["gdm.model.generator_channels=[8,8,16,16,32,32,32]", "gdm.model.cri
 
 
 def test_gats_pong_with_the_learned_model_runs_end_to_end(tmp_path):
-    """Real ALE Pong, a reduced GDM: planning on GATSWorldModelEnv, GDM + RP updates in the loop, resume."""
-    small_gdm = [*SMALL_GDM, "gdm.update_every=16", "gdm.learning_starts=96"]
+    """Real ALE Pong, a reduced GDM: planning on GATSWorldModelEnv, GDM + RP updates in the loop
+    (under bf16 autocast, planning in float32), resume."""
+    small_gdm = [*SMALL_GDM, "gdm.update_every=16", "gdm.learning_starts=96", "gdm.autocast=bfloat16"]
     args = ["collector.total_frames=256", "collector.init_random_frames=96", "updates.learning_starts=96",
             "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=128",
             "logger.progress=false", "buffer.storage=tensor", *small_gdm]
@@ -127,7 +128,11 @@ def test_gats_pong_with_the_learned_model_runs_end_to_end(tmp_path):
     trainer = GATSTrainer(load_config("gats_pong_cpu_short", args), tmp_path / "run")
     assert isinstance(trainer.model_env, GATSWorldModelEnv) and trainer.planner.num_actions == 3
     before = [p.detach().clone() for p in trainer.world_model.generator.parameters()]
+    dtypes = set()
+    hook = trainer.world_model.generator.register_forward_hook(lambda m, i, o: dtypes.add(o.dtype))
     summary = trainer.train()
+    hook.remove()
+    assert dtypes == {torch.float32, torch.bfloat16}, dtypes  # planning in fp32, updates in bf16
     assert summary["frames"] == 256 and summary["gdm_updates"] == (256 - 96) // 16
     assert any(not torch.equal(a, b) for a, b in zip(before, trainer.world_model.generator.parameters()))
     td = trainer.env.reset()
