@@ -178,6 +178,21 @@ def test_generator_architecture():
     assert 5.0e6 < n < 5.4e6
 
 
+def test_generator_final_skip_feeds_the_first_encoder_layer_to_the_last_deconv():
+    torch.manual_seed(0)
+    plain, skip = GDMGenerator(NA, **SMALL_G), GDMGenerator(NA, **SMALL_G, final_skip=True)
+    c0 = SMALL_G["channels"][0]
+    assert skip.decoder[6][0].in_channels == 2 * c0 and plain.decoder[6][0].in_channels == c0
+    n_plain, n_skip = (sum(p.numel() for p in g.parameters()) for g in (plain, skip))
+    assert n_skip - n_plain == c0 * 4 * 4  # the extra input channels of the 4x4, 1-output deconv
+    frames, action = torch.randint(0, 256, (2, 4, 84, 84), dtype=torch.uint8), torch.tensor([0, 1])
+    out = skip(frames, action)
+    assert out.shape == (2, 84, 84)
+    out.square().sum().backward()
+    # the last deconv's weights on the skip channels get a gradient (they are used)
+    assert skip.decoder[6][0].weight.grad[c0:].abs().sum() > 0
+
+
 @pytest.mark.parametrize("encoding", ["categorical", "one_hot"])
 def test_generator_module_keys(encoding):
     spec = Categorical(NA, shape=(5,)) if encoding == "categorical" else OneHot(NA, shape=(5, NA))

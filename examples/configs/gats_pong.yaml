@@ -29,6 +29,7 @@ gdm:
   autocast: null             # choice: null = float32; bfloat16 halves the GDM update on CPUs with AMX (docs/benchmarks.md)
   model:
     generator_channels: [32, 32, 64, 128, 256, 512, 512]  # paper appendix
+    generator_final_skip: false  # A: "the last layer of decoder is not concatenated"; true = pix2pix's outermost skip (42x42) too
     noise_dim: 100           # paper appendix
     action_seq_len: 1        # choice
     critic_channels: [64, 128, 256, 16]  # paper appendix

@@ -159,6 +159,11 @@ class GDMGenerator(nn.Module):
             cheaper models (the tests use one).
         frame_size: square frame side. Defaults to 84.
         strides, paddings: per-encoder-layer strides and paddings, for other frame sizes.
+        final_skip: also feed the first encoder layer's output (42x42) to the last deconv,
+            as pix2pix's outermost U-Net block does. Defaults to False: the paper's text
+            ("the last layer of decoder is not concatenated") read literally, so the
+            finest skip is the 21x21 one. The two readings of the paper differ only
+            here; which one learns Pong's 1-2 pixel ball faster is not measured yet.
 
     ``forward(frames, action, noise=None)``: ``frames`` ``[*B, frames, H, W]`` (uint8
     or float in [-1, 1]); ``action`` categorical ``[*B]``/``[*B, L]`` or one-hot
@@ -186,6 +191,7 @@ class GDMGenerator(nn.Module):
         paddings: Sequence[int] = (1, 1, 1, 1, 0, 0, 0),
         negative_slope: float = 0.2,
         action_encoding: str = "auto",
+        final_skip: bool = False,
     ):
         super().__init__()
         channels = tuple(int(c) for c in channels)
@@ -198,6 +204,7 @@ class GDMGenerator(nn.Module):
         self.channels = channels
         self.frame_size = frame_size
         self.action_encoding = action_encoding
+        self.final_skip = final_skip
         cond = noise_dim + action_seq_len * num_actions
 
         sizes = [frame_size]
@@ -227,8 +234,8 @@ class GDMGenerator(nn.Module):
                 c_in = channels[i] + cond  # bottleneck + noise + actions
             elif i > 0:
                 c_in = channels[i] + channels[i] + cond  # previous deconv + skip + noise + actions
-            else:
-                c_in = channels[0]  # the last layer is not concatenated
+            else:  # the last layer: no noise/action; the first encoder layer's skip if final_skip
+                c_in = channels[0] * (2 if final_skip else 1)
             c_out = channels[i - 1] if i > 0 else 1
             base = (sizes[i + 1] - 1) * s - 2 * p + k
             out_pad = sizes[i] - base
@@ -269,6 +276,8 @@ class GDMGenerator(nn.Module):
                 x = torch.cat([x, cond.expand(-1, -1, *x.shape[-2:])], 1)
             elif i > 0:
                 x = torch.cat([x, skips[i], cond.expand(-1, -1, *x.shape[-2:])], 1)
+            elif self.final_skip:
+                x = torch.cat([x, skips[0]], 1)
             x = layer(x)
         return x.reshape(*batch_shape, *x.shape[-2:])
 

@@ -257,7 +257,7 @@ def build_world_model(cfg: dict, num_actions: int) -> tuple[GDMGenerator, GDMCri
     """The generator, critic and RP described by ``cfg["model"]`` (see ``gdm_pong.yaml``)."""
     m = cfg["model"]
     gen = GDMGenerator(num_actions, noise_dim=int(m["noise_dim"]), action_seq_len=int(m["action_seq_len"]),
-                       channels=tuple(m["generator_channels"]))
+                       channels=tuple(m["generator_channels"]), final_skip=bool(m.get("generator_final_skip", False)))
     critic = GDMCritic(num_actions, action_seq_len=int(m["action_seq_len"]), channels=tuple(m["critic_channels"]),
                        hidden=tuple(m["critic_hidden"]), n_power_iterations=int(m["critic_power_iterations"]))
     rp = RewardPredictor(num_actions, num_cells=tuple(m["rp_num_cells"]), hidden=tuple(m["rp_hidden"]))
