@@ -24,6 +24,7 @@ from gats_rl.trainers.gdm import (
     collect_frames,
     load_dqn_policy,
     load_frame_buffer,
+    read_scalar_csv,
     rollout_grid_size,
 )
 from gats_rl.trainers.samplers import sample_sequences
@@ -112,6 +113,10 @@ def test_train_writes_logs_images_and_loadable_checkpoint(trained):
     for name in ("train/loss_generator", "train/loss_critic", "train/wasserstein", "train/loss_reward",
                  "test/l2", "test/l2_copy_last", "time/iteration_s"):
         assert (run / "logs" / "scalars" / f"{name}.csv").exists(), name
+    steps, values = read_scalar_csv(run, "test/l2")
+    assert steps == [2, 4] and all(v > 0 for v in values)
+    h, w = matplotlib.image.imread(run / "curves.png").shape[:2]
+    assert (w, h) == (1700, 360)  # the four training-curve panels
     for it in (2, 4):
         png = matplotlib.image.imread(run / "images" / f"iter_{it:07d}.png")
         assert png.shape[0] > png.shape[1] > 100  # 2 sequences x (real, generated) rows, 3 columns

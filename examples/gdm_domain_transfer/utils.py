@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import torch
 
 from gats_rl.config import load_config
-from gats_rl.trainers.gdm import GDMTrainer, collect_frames
+from gats_rl.trainers.gdm import GDMTrainer, collect_frames, read_scalar_csv
 
 
 def ensure_data(cfg: dict, phase: str, split: str) -> Path:
@@ -41,17 +40,6 @@ def make_trainer(cfg: dict, phase: str, name: str, *, init_from: Path | None = N
     return trainer
 
 
-def read_curve(run: Path, name: str) -> tuple[list[int], list[float]]:
-    path = run / "logs" / "scalars" / f"{name}.csv"
-    steps, values = [], []
-    with open(path) as f:
-        for row in csv.reader(f):
-            if row and row[0].lstrip("-").isdigit():
-                steps.append(int(row[0]))
-                values.append(float(row[1]))
-    return steps, values
-
-
 def plot_curves(runs: dict[str, Path], path: Path) -> None:
     import matplotlib
 
@@ -62,7 +50,7 @@ def plot_curves(runs: dict[str, Path], path: Path) -> None:
     for ax, metric in zip(axes, ("l1", "l2")):
         for (label, run), color in zip(runs.items(), ("tab:blue", "tab:orange")):
             for split, style in (("train", "--"), ("test", "-")):
-                steps, values = read_curve(run, f"{split}/{metric}")
+                steps, values = read_scalar_csv(run, f"{split}/{metric}")
                 ax.plot(steps, values, style, color=color, label=f"{label}, {split}")
         ax.set_xlabel("training iteration")
         ax.set_ylabel(metric.upper())

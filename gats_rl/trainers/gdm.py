@@ -65,6 +65,8 @@ from gats_rl.trainers.samplers import gdm_batch_from_sequences, sample_sequences
 
 __all__ = [
     "WorldModelLearner",
+    "plot_training_curves",
+    "read_scalar_csv",
     "autocast_context",
     "collect_frames",
     "load_frame_buffer",
@@ -591,6 +593,8 @@ class GDMTrainer:
                 if img_every and (it % img_every == 0 or it == total):
                     self.write_images()
                 if (ckpt_every and it % ckpt_every == 0) or it == total:
+                    if self.cfg["logging"].get("backend", "csv") == "csv":
+                        plot_training_curves(self.run_dir)
                     self.save()
                     self._good = self._snapshot()
                     self.counters["last_good_iteration"] = it
@@ -620,6 +624,58 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def read_scalar_csv(run_dir: str | Path, name: str) -> tuple[list[int], list[float]]:
+    """``(steps, values)`` of scalar ``name`` (e.g. ``"test/l2"``) from a run's torchrl CSV
+    logs (``RUN/logs/scalars/NAME.csv``, rows ``step,value``); empty lists if absent."""
+    path = Path(run_dir) / "logs" / "scalars" / f"{name}.csv"
+    steps, values = [], []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            parts = line.split(",")
+            if len(parts) == 2 and parts[0].lstrip("-").isdigit():
+                steps.append(int(parts[0]))
+                values.append(float(parts[1]))
+    return steps, values
+
+
+def plot_training_curves(run_dir: str | Path, out: str | Path | None = None) -> Path | None:
+    """``RUN/curves.png`` from a :class:`GDMTrainer` run's CSV logs: train and test L1/L2
+    of the rollout against the copy-last-frame baseline (log scale), the Wasserstein
+    estimate, and the RP's mistakes per 1,000 transitions, against the iteration.
+    Returns the path, or None when the run has no CSV logs yet."""
+    run = Path(run_dir)
+    if not read_scalar_csv(run, "train/l2")[0]:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.6))
+    for ax, metric in zip(axes[:2], ("l1", "l2")):
+        for name, style, label in ((f"train/{metric}", "--", "train"), (f"test/{metric}", "-", "test"),
+                                   (f"test/{metric}_copy_last", ":", "test, copy last frame")):
+            steps, values = read_scalar_csv(run, name)
+            if steps:
+                ax.plot(steps, values, style, label=label)
+        ax.set_yscale("log")
+        ax.set_title(f"{metric.upper()} of the rollout (pixels in [-1, 1])", fontsize=9)
+    for ax, name, title in ((axes[2], "wasserstein", "Wasserstein estimate D(real) - D(fake)"),
+                            (axes[3], "rp_mistakes_per_1000", "RP mistakes per 1,000 transitions (test: the fixed test windows)")):
+        for split in ("train", "test"):
+            steps, values = read_scalar_csv(run, f"{split}/{name}")
+            if steps:
+                ax.plot(steps, values, "-" if split == "test" else "--", label=split)
+        ax.set_title(title, fontsize=9)
+    for ax in axes:
+        ax.set_xlabel("iteration")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(out) if out is not None else run / "curves.png"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def _real_fake_grid(real: torch.Tensor, fake: torch.Tensor, path: Path, title: str = "") -> None:
