@@ -13,10 +13,13 @@ RUN_DIR="${RUN_DIR:-runs/gdm_domain_transfer_gpu}"
 TIME_BUDGET_S="${TIME_BUDGET_S:-480}"
 mkdir -p "$OUT_DIR"
 python -c "import torch; assert torch.cuda.is_available(), 'no CUDA device'; print(torch.cuda.get_device_name(0))"
-if [ ! -f "$OUT_DIR/gdm_gpu.json" ] && [ "${SKIP_BENCH:-0}" != 1 ]; then
+mkdir -p "$RUN_DIR"
+# $OUT is emptied before every device call: the benchmark's copy under $RUN_DIR says it ran.
+if [ ! -f "$RUN_DIR/gdm_gpu.json" ] && [ "${SKIP_BENCH:-0}" != 1 ]; then
   echo "== benchmarks/gdm.py --device cuda"
-  python benchmarks/gdm.py --device cuda --batches 1 9 27 81 243 729 --train-repeats 5 --out "$OUT_DIR/gdm_gpu.json"
+  python benchmarks/gdm.py --device cuda --batches 1 9 27 81 243 729 --train-repeats 5 --out "$RUN_DIR/gdm_gpu.json"
 fi
+[ -f "$RUN_DIR/gdm_gpu.json" ] && cp "$RUN_DIR/gdm_gpu.json" "$OUT_DIR/"
 echo "== domain transfer (stops after ${TIME_BUDGET_S}s; run again to resume)"
 set +e
 timeout --signal=INT "$TIME_BUDGET_S" python examples/gdm_domain_transfer/main.py out_dir="$RUN_DIR" device=cuda \
@@ -31,4 +34,5 @@ done
 for run in source target_transfer target_scratch; do
   [ -f "$RUN_DIR/$run/summary.json" ] && cp "$RUN_DIR/$run/summary.json" "$OUT_DIR/${run}_summary.json"
 done
-echo "domain transfer exit status $rc (124/130: stopped at the time budget; run again to resume)"
+echo "domain transfer exit status $rc (124: stopped at the time budget; run again to resume)"
+[ "$rc" = 0 ] || [ "$rc" = 124 ] || exit "$rc"

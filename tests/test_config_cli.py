@@ -50,6 +50,25 @@ def test_config_mismatch_names_differing_keys():
     check_config_compatible(a, load_config("dqn_goldfish", ["collector.total_frames=5"]), mutable=RESUMABLE_CHANGES)  # extending is fine
 
 
+def test_settings_added_later_resume_old_checkpoints_at_their_old_meaning():
+    """A checkpoint written before ``train.autocast`` existed resumes when the config
+    keeps the old behaviour, and not when it asks for a new one."""
+    from gats_rl.trainers.gdm import ADDED_SETTINGS
+    from gats_rl.trainers.gdm import RESUMABLE_CHANGES as GDM_RESUMABLE
+
+    current = load_config("gdm_pong")
+    old = load_config("gdm_pong")
+    del old["train"]["autocast"], old["model"]["generator_final_skip"]
+    with pytest.raises(ValueError, match="train.autocast: checkpoint has '<missing>'"):
+        check_config_compatible(old, current, mutable=GDM_RESUMABLE)
+    check_config_compatible(old, current, mutable=GDM_RESUMABLE, added=ADDED_SETTINGS)
+    with pytest.raises(ValueError, match="model.generator_final_skip: checkpoint has False, config has True"):
+        check_config_compatible(old, load_config("gdm_pong", ["model.generator_final_skip=true"]),
+                                mutable=GDM_RESUMABLE, added=ADDED_SETTINGS)
+    # an added setting whose section the old config lacks is not invented
+    check_config_compatible({"a": 1}, {"a": 1}, mutable=(), added={"gdm.autocast": None})
+
+
 def test_atomic_save_leaves_old_file_on_failure(tmp_path):
     path = tmp_path / "ckpt.pt"
     atomic_save({"x": torch.ones(2)}, path)

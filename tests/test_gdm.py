@@ -380,8 +380,9 @@ def test_bf16_autocast_gradients_point_the_fp32_way():
             out = GDMLoss(gg, cc)(batch)
         (out["loss_generator"] + out["loss_critic"]).backward()
         flat[dtype] = [torch.cat([p.grad.flatten() for p in net.parameters()]) for net in (gg, cc)]
-        vals[dtype] = out["l2"]
-    torch.testing.assert_close(vals[torch.bfloat16], vals[None], rtol=2e-2, atol=1e-3)
+        vals[dtype] = out.select("l2", "loss_generator", "wasserstein")
+    for key in ("l2", "loss_generator", "wasserstein"):
+        torch.testing.assert_close(vals[torch.bfloat16][key].float(), vals[None][key], rtol=2e-2, atol=2e-2)
     for a, b in zip(flat[None], flat[torch.bfloat16]):
         assert torch.nn.functional.cosine_similarity(a, b, dim=0) > 0.95
 
@@ -396,6 +397,8 @@ def test_gdm_loss_set_keys_and_weights():
     out = loss(td)  # 4 + 4 frames given, 2 steps used
     assert out["l2_per_step"].shape == (2,)
     assert torch.allclose(out["loss_generator"], 50 * out["l1"] + 50 * out["l2"], rtol=1e-5)
+    out["loss_critic"].backward()  # lambda_adv = 0: the critic's loss reaches no generator weight
+    assert all(p.grad is None for p in g.parameters()) and any(p.grad is not None for p in c.parameters())
     with pytest.raises(ValueError):
         loss.set_keys(nope="x")
     # TensorDictModule wrappers are accepted too

@@ -5,7 +5,7 @@
 game: Pong
 out_dir: runs/gdm_domain_transfer
 seed: 0
-device: cpu                  # cuda for the paper's length (benchmarks/gpu_gdm_transfer.sh)
+device: cpu                  # cuda for the paper's length (benchmarks/gpu_gdm.sh)
 autocast: null               # bfloat16: 2x faster steps on GPUs and on CPUs with AMX (docs/benchmarks.md)
 source:                      # paper: the GDM trained on the default game
   mode: 0

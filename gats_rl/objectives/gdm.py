@@ -81,11 +81,10 @@ class GDMLoss(LossModule):
     the real ``f(5+t)`` with the real stack; so the whole generated trajectory is judged,
     as in the paper's depth-3 training on self-generated samples. Then:
 
-    * ``loss_critic = -(mean D(real) - mean D(fake))`` (the critic maximises the
-      Wasserstein estimate), with the fakes detached: it sends no gradient to G.
+    * ``loss_critic = -(mean D(real) - mean D(fake))``: the critic maximises the
+      Wasserstein estimate.
     * ``loss_generator = -lambda_adv * mean D(fake) + lambda_l1 * L1 + lambda_l2 * L2``
-      with L1/L2 the mean absolute/squared pixel errors in [-1, 1] over all ``k`` steps;
-      computed with detached critic parameters: it sends no gradient to the critic.
+      with L1/L2 the mean absolute/squared pixel errors in [-1, 1] over all ``k`` steps.
 
     Backpropagate the **sum** ``loss_generator + loss_critic``: it fills both networks'
     gradients correctly and each optimiser then steps its own network. By default
@@ -208,10 +207,15 @@ class GDMLoss(LossModule):
             # One critic pass serves both players. The fakes enter through a gradient
             # reversal scaled by lambda_adv, so the critic's loss sends the generator
             # d(-lambda_adv * D(fake)) -- its adversarial gradient -- while the critic's
-            # own gradient is unchanged. Same gradients as the two-pass form below, for
-            # one critic pass fewer (that pass was about a third of the step's FLOPs).
-            fake_cond_in = _ReverseGrad.apply(fake_cond, self.lambda_adv)
-            fake_next_in = _ReverseGrad.apply(fake_next, self.lambda_adv)
+            # own gradient is unchanged. With eval-mode BatchNorm these are the two-pass
+            # form's gradients; in train mode the generator's also carries
+            # d D(real) / d fake through the shared batch statistics. One critic pass
+            # fewer (that pass was about a third of the step's FLOPs).
+            if self.lambda_adv:
+                fake_cond_in = _ReverseGrad.apply(fake_cond, self.lambda_adv)
+                fake_next_in = _ReverseGrad.apply(fake_next, self.lambda_adv)
+            else:  # no adversarial gradient: skip the generator's backward through the critic
+                fake_cond_in, fake_next_in = fake_cond.detach(), fake_next.detach()
             scores = critic(torch.cat([real_cond, fake_cond_in], 0), torch.cat([real_next, fake_next_in], 0), act2)
             d_real, d_fake = scores.split(k * b, 0)
             wasserstein = d_real.mean() - d_fake.mean()

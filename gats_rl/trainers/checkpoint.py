@@ -7,6 +7,7 @@ either the old or the new checkpoint, never a torn one.
 
 from __future__ import annotations
 
+import copy
 import os
 import random
 import shutil
@@ -108,10 +109,24 @@ def set_rng_state(state: dict) -> None:
     random.setstate(_to_tuples(state["python"]))
 
 
-def check_config_compatible(saved: dict, current: dict, *, mutable: tuple[str, ...], prefix: str = "") -> None:
+def check_config_compatible(saved: dict, current: dict, *, mutable: tuple[str, ...], prefix: str = "",
+                            added: dict | None = None) -> None:
     """Raises a ValueError naming every setting that differs between a checkpoint's
     config and the current one, except those under ``mutable`` dotted prefixes
-    (e.g. ``collector.total_frames``: extending a run is allowed)."""
+    (e.g. ``collector.total_frames``: extending a run is allowed).
+
+    ``added``: dotted settings introduced after older checkpoints were written, with the
+    value that their absence means (the behaviour those checkpoints were trained with);
+    a saved config that lacks one is compared as if it held that value."""
+    if added:
+        saved = copy.deepcopy(saved)
+        for dotted, value in added.items():
+            *parents, leaf = dotted.split(".")
+            node = saved
+            for part in parents:
+                node = node.get(part) if isinstance(node, dict) else None
+            if isinstance(node, dict) and leaf not in node:
+                node[leaf] = value
     diffs = _diff(saved, current, prefix)
     diffs = [d for d in diffs if not any(d[0] == m or d[0].startswith(m + ".") for m in mutable)]
     if diffs:

@@ -119,6 +119,10 @@ class DQNTrainer:
     when ``checkpoint.save_buffer``), ``episode_returns.csv`` and ``returns.png``.
     """
 
+    #: Settings added after older checkpoints were written, and what their absence means
+    #: (see ``check_config_compatible``).
+    added_settings: dict = {}
+
     def __init__(self, cfg: dict, run_dir: str | Path, *, resume: bool = False,
                  stop_hook: Callable[[dict], None] | None = None):
         self.cfg = copy.deepcopy(cfg)
@@ -191,7 +195,7 @@ class DQNTrainer:
 
     def _load(self, path: Path) -> None:
         state = load_checkpoint(path)
-        check_config_compatible(state["config"], self.cfg, mutable=RESUMABLE_CHANGES)
+        check_config_compatible(state["config"], self.cfg, mutable=RESUMABLE_CHANGES, added=self.added_settings)
         self.loss.load_state_dict(state["loss"])
         self.greedy.load_state_dict(state["greedy"])
         self.optim.load_state_dict(state["optim"])

@@ -97,6 +97,9 @@ class GATSTrainer(DQNTrainer):
     ``optimism`` sections.
     """
 
+    #: Settings added after the first checkpoints were written, and what their absence means.
+    added_settings = {"gdm.autocast": None, "gdm.model.generator_final_skip": False}
+
     policy_output_keys = DQNTrainer.policy_output_keys + ("plan_value", "chosen_plan_value")
 
     def _make_actor(self):

@@ -87,6 +87,8 @@ STORED_KEYS = ("pixels", "action", ("next", "pixels"), ("next", "reward"), ("nex
 
 #: Settings that may change between a GDM checkpoint and its resumed run.
 RESUMABLE_CHANGES = ("train.iterations", "logging", "checkpoint", "guard", "device")
+#: Settings added after the first checkpoints were written, and what their absence means.
+ADDED_SETTINGS = {"model.generator_final_skip": False, "train.autocast": None}
 
 METADATA_FILE = "metadata.json"
 BUFFER_DIR = "buffer"
@@ -324,7 +326,7 @@ class GDMTrainer:
             raise FileExistsError(f"{self.run_dir} already holds a checkpoint; resume it or choose another run dir")
         state = load_checkpoint(ckpt) if resume else None
         if state is not None:
-            check_config_compatible(state["config"], self.cfg, mutable=RESUMABLE_CHANGES)
+            check_config_compatible(state["config"], self.cfg, mutable=RESUMABLE_CHANGES, added=ADDED_SETTINGS)
             data_dir = data_dir or state["data"]["train"]
             test_data_dir = test_data_dir or state["data"]["test"]
         if data_dir is None:
@@ -437,7 +439,7 @@ class GDMTrainer:
         seqs = sample_sequences(self.buffer, int(self.cfg["train"]["batch_size"]), self.seq_len,
                                 half_life=s.get("half_life") if rec else None,
                                 power=s.get("power") if rec else None,
-                                uniform_mix=float(s.get("uniform_mix", 0.0)) if rec else 0.0)
+                                uniform_mix=float(s.get("uniform_mix", 0.0)) if rec else 0.0).to(self.device)
         return seqs, gdm_batch_from_sequences(seqs, history=self.history)
 
     def _rp_batch(self, seqs: TensorDict) -> TensorDict:
@@ -470,7 +472,6 @@ class GDMTrainer:
         for net in (self.generator, self.critic, self.rp):
             net.train()
         seqs, batch = self._sample()
-        seqs, batch = seqs.to(self.device), batch.to(self.device)
         with autocast_context(self.autocast, self.device):
             out = self.gdm_loss(batch)
             rp_out = self.rp_loss(self._rp_batch(seqs))
@@ -628,16 +629,18 @@ def _plt():
 
 def read_scalar_csv(run_dir: str | Path, name: str) -> tuple[list[int], list[float]]:
     """``(steps, values)`` of scalar ``name`` (e.g. ``"test/l2"``) from a run's torchrl CSV
-    logs (``RUN/logs/scalars/NAME.csv``, rows ``step,value``); empty lists if absent."""
+    logs (``RUN/logs/scalars/NAME.csv``, rows ``step,value``), sorted by step, one value
+    per step (the last logged); empty lists if absent."""
     path = Path(run_dir) / "logs" / "scalars" / f"{name}.csv"
-    steps, values = [], []
+    by_step: dict[int, float] = {}
     if path.exists():
         for line in path.read_text().splitlines():
             parts = line.split(",")
             if len(parts) == 2 and parts[0].lstrip("-").isdigit():
-                steps.append(int(parts[0]))
-                values.append(float(parts[1]))
-    return steps, values
+                # after a rollback or resume a step is logged again: the last row wins
+                by_step[int(parts[0])] = float(parts[1])
+    steps = sorted(by_step)
+    return steps, [by_step[k] for k in steps]
 
 
 def plot_training_curves(run_dir: str | Path, out: str | Path | None = None) -> Path | None:
@@ -921,11 +924,12 @@ def plot_rollouts(run_dir: str | Path, data_dir: str | Path, out: str | Path, *,
 
 
 
-AUTOCAST_DTYPES = ("bfloat16", "float16")
+# float16 is left out: without a GradScaler its gradients underflow.
+AUTOCAST_DTYPES = ("bfloat16",)
 
 
 def autocast_context(dtype: str | None, device: torch.device | str = "cpu"):
-    """``torch.autocast`` in ``dtype`` (``"bfloat16"`` or ``"float16"``) on ``device``'s
+    """``torch.autocast`` in ``dtype`` (``"bfloat16"``) on ``device``'s
     type, or a no-op context for ``None``. On CPUs with AMX or AVX-512 BF16, bf16
     autocast halves a GDM training step (``docs/benchmarks.md``)."""
     if dtype is None:
@@ -940,9 +944,9 @@ class WorldModelLearner:
     replay buffer (the GATS loop updates them every ``update_every`` decision steps).
 
     ``cfg`` has the ``model``, ``loss``, ``optim`` and ``sampler`` sections of
-    ``gdm_pong.yaml`` plus ``batch_size`` and optionally ``autocast`` (``null``,
-    ``bfloat16`` or ``float16``: the losses' forward runs under ``torch.autocast``). The buffer must hold one env's transitions
-    in time order with ``("next", "done")`` (sequences never cross an episode end).
+    ``gdm_pong.yaml`` plus ``batch_size`` and optionally ``autocast`` (``null`` or
+    ``bfloat16``: the losses' forward runs under ``torch.autocast``). The buffer must
+    hold one env's transitions in time order with ``("next", "done")`` (sequences never cross an episode end).
     :meth:`make_env` wraps the current networks as a :class:`GATSWorldModelEnv`; the
     networks plan in eval mode and are put in train mode only inside :meth:`update`.
     """
@@ -959,7 +963,7 @@ class WorldModelLearner:
                                 lambda_l1=float(lcfg["lambda_l1"]), lambda_l2=float(lcfg["lambda_l2"]),
                                 lambda_adv=float(lcfg.get("lambda_adv", 1.0)),
                                 detach_rollout=bool(lcfg.get("detach_rollout", False)))
-        self.rp_loss = RewardPredictorLoss(self.rp, class_weights=lcfg.get("rp_class_weights"))
+        self.rp_loss = RewardPredictorLoss(self.rp, class_weights=lcfg.get("rp_class_weights")).to(device)
         self.opt_g, self.opt_c = make_gdm_optimizers(
             self.generator, self.critic,
             generator_lr=float(o["generator"]["lr"]), generator_betas=tuple(o["generator"]["betas"]),
@@ -997,6 +1001,7 @@ class WorldModelLearner:
                                     uniform_mix=float(s.get("uniform_mix", 0.0)) if rec else 0.0)
         except (RuntimeError, ValueError):
             return None  # not enough consecutive frames yet
+        seqs = seqs.to(self.device)
         for net in (self.generator, self.critic, self.rp):
             net.train()
         try:
