@@ -661,9 +661,10 @@ def plot_training_curves(run_dir: str | Path, out: str | Path | None = None) -> 
                 ax.plot(steps, values, style, label=label)
         ax.set_yscale("log")
         ax.set_title(f"{metric.upper()} of the rollout (pixels in [-1, 1])", fontsize=9)
+    # RP: train batches only (the fixed test windows hold too few reward events to count).
     for ax, name, title in ((axes[2], "wasserstein", "Wasserstein estimate D(real) - D(fake)"),
-                            (axes[3], "rp_mistakes_per_1000", "RP mistakes per 1,000 transitions (test: the fixed test windows)")):
-        for split in ("train", "test"):
+                            (axes[3], "rp_mistakes_per_1000", "RP mistakes per 1,000 transitions")):
+        for split in ("train",):
             steps, values = read_scalar_csv(run, f"{split}/{name}")
             if steps:
                 ax.plot(steps, values, "-" if split == "test" else "--", label=split)
