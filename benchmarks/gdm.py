@@ -25,8 +25,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from gats_rl.models.gdm import GDMCritic, GDMGenerator, make_gdm_generator_module
-from gats_rl.objectives.gdm import GDMLoss, make_gdm_optimizers
+from gats_rl.models import GDMCritic, GDMGenerator, make_gdm_generator_module
+from gats_rl.objectives import GDMLoss, make_gdm_optimizers
 
 DEVICE = torch.device("cpu")
 

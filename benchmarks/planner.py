@@ -30,11 +30,11 @@ from tensordict import TensorDict
 from torchrl.data import OneHot
 
 from gats_rl.envs import GATSWorldModelEnv, frames_to_uint8
-from gats_rl.models import make_nature_q_network
-from gats_rl.models.gdm import (
+from gats_rl.models import (
     GDMGenerator,
     RewardPredictor,
     make_gdm_generator_module,
+    make_nature_q_network,
     make_reward_predictor_module,
 )
 from gats_rl.planners import TreeSearchPolicy, tree_size

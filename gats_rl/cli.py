@@ -176,7 +176,8 @@ def _cmd_goldfish(args) -> int:
 
     preset = args.preset or ("goldfish_study" if args.full else "goldfish_study_quick")
     cfg = load_config(preset, args.overrides)
-    agents = [str(a).lower() for a in cfg["agents"]]
+    scfg = cfg["study"]
+    agents = [str(a).lower() for a in scfg["agents"]]
     for depths, dyna in ((args.depths, False), (args.dyna_depths, True)):
         if depths is None:
             continue
@@ -186,11 +187,11 @@ def _cmd_goldfish(args) -> int:
         agents = [a for a in agents if a.endswith("+dyna") != dyna]
         agents += [("dqn" if d == 0 else f"gats-{d}") + ("+dyna" if dyna else "") for d in depths]
     parse_agents(agents)  # fail before running
-    cfg["agents"] = agents
+    scfg["agents"] = agents
     if args.seeds is not None:
-        cfg["seeds"] = args.seeds
+        scfg["seeds"] = args.seeds
     if args.steps is not None:
-        cfg["steps"] = args.steps
+        scfg["steps"] = args.steps
     if args.print_config:
         print(yaml.safe_dump(cfg, sort_keys=False))
         return 0
@@ -201,7 +202,7 @@ def _cmd_goldfish(args) -> int:
     # Small networks: intra-op threads only add synchronisation (and thrash on a shared machine).
     torch.set_num_threads(1)
     out = Path(args.out or Path("runs") / f"{Path(preset).stem}-{time.strftime('%Y%m%d-%H%M%S')}")
-    print(f"gats-rl goldfish: {len(agents)} agents x {cfg['seeds']} seeds x {cfg['steps']} steps -> {out}", flush=True)
+    print(f"gats-rl goldfish: {len(agents)} agents x {scfg['seeds']} seeds x {scfg['steps']} steps -> {out}", flush=True)
     result = run_study(cfg, out)
     print(result["table"])
     print(f"wall time: {result['summary']['wall_s']:.0f} s")
@@ -240,7 +241,7 @@ def _cmd_atari_info(args) -> int:
 
 
 def _cmd_collect(args) -> int:
-    from gats_rl.trainers.gdm import collect_frames
+    from gats_rl.data.frames import collect_frames
 
     atari = {"action_set": args.action_set} if args.action_set else None
     meta = collect_frames(args.game, args.frames, args.out, mode=args.mode, difficulty=args.difficulty,
@@ -276,7 +277,7 @@ def _cmd_gdm(args) -> int:
         print(f"logs: {run_dir / 'logs'}\nimages: {run_dir / 'images'}")
         return 0
     if args.gdm_command == "eval":
-        from gats_rl.trainers.gdm import evaluate_gdm
+        from gats_rl.world_model import evaluate_gdm
 
         res = evaluate_gdm(args.run_dir, args.data, dqn=args.dqn, steps=args.steps, sequences=args.sequences,
                            rp_transitions=args.rp_transitions, seed=args.seed, out_dir=args.out)
@@ -285,7 +286,7 @@ def _cmd_gdm(args) -> int:
         print(json.dumps(res["reward_predictor"]))
         print(f"written: {out / 'eval.json'}, {out / 'l1_l2.png'}, {out / 'confusion.png'}")
         return 0
-    from gats_rl.trainers.gdm import plot_rollouts
+    from gats_rl.world_model import plot_rollouts
 
     res = plot_rollouts(args.run_dir, args.data, args.out, sequences=args.sequences, length=args.length,
                         seed=args.seed)

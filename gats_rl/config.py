@@ -1,11 +1,24 @@
-"""YAML experiment presets with Hydra-style ``key.sub=value`` overrides.
+"""YAML experiment presets with Hydra-style composition and ``key.sub=value`` overrides.
 
-A preset is a YAML file under ``examples/configs/`` (or any path). A preset may
-name a ``base:`` preset whose values it updates, so that e.g. a short CPU run is
-the full-length preset plus a few changes. Overrides are ``dotted.key=value``;
-values are parsed as YAML (``1e-4``, ``[1, 2]``, ``null``, ``true``). An override
-of a key the config does not have is an error (a typo would otherwise be silently
-ignored) unless it is prefixed with ``+``, as in Hydra.
+A preset is a YAML file in ``gats_rl/configs/`` (package data, so any install has
+them) or any path. One schema holds across the DQN, GATS, GDM and Goldfish-study
+presets: ``seed``, ``device``, ``env``, ``network``, ``collector``, ``exploration``,
+``buffer``, ``loss``, ``optim``, ``updates``, ``eval``, ``logger``, ``checkpoint``, and
+per job ``planner``, ``dyna``, ``world_model``, ``q_prime``, ``optimism``, ``train``,
+``guard``, ``study``.
+
+A preset builds on others through a Hydra-style ``defaults:`` list, merged in order
+before the preset's own values:
+
+* ``- dqn_pong``: another preset, merged at the top level;
+* ``- world_model: pong``: the fragment ``configs/world_model/pong.yaml``, merged under
+  the ``world_model`` key (Hydra's config groups), so that ``gdm_pong`` and
+  ``gats_pong`` share one world-model definition.
+
+(``base: NAME``, the older form, still reads as ``defaults: [NAME]``.) Overrides are
+``dotted.key=value``; values are parsed as YAML (``1e-4``, ``[1, 2]``, ``null``,
+``true``). An override of a key the config does not have is an error (a typo would
+otherwise be silently ignored) unless it is prefixed with ``+``, as in Hydra.
 """
 
 from __future__ import annotations
@@ -18,7 +31,7 @@ from typing import Any
 
 import yaml
 
-__all__ = ["CONFIG_DIR", "available_presets", "load_config", "apply_overrides", "config_get"]
+__all__ = ["CONFIG_DIR", "available_presets", "load_config", "apply_overrides", "migrate_config"]
 
 
 class _Loader(yaml.SafeLoader):
@@ -43,8 +56,8 @@ def parse_yaml(text):
     return yaml.load(text, Loader=_Loader)
 
 
-#: Presets shipped with the repository.
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "examples" / "configs"
+#: Presets shipped with the package.
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 
 def available_presets() -> list[str]:
@@ -74,18 +87,47 @@ def _merge(base: dict, update: dict) -> dict:
     return out
 
 
-def _load_preset(preset: str | Path, seen: tuple = ()) -> dict:
-    path = _preset_path(preset)
-    if path in seen:
-        raise ValueError(f"preset {path} includes itself through 'base:'")
+def _read_yaml(path: Path) -> dict:
     with open(path) as f:
         cfg = parse_yaml(f) or {}
     if not isinstance(cfg, dict):
         raise ValueError(f"preset {path} must hold a mapping, got {type(cfg).__name__}")
-    base = cfg.pop("base", None)
-    if base is not None:
-        cfg = _merge(_load_preset(base, (*seen, path)), cfg)
     return cfg
+
+
+def _group_path(group: str, option: str) -> Path:
+    path = CONFIG_DIR / group / f"{option}.yaml"
+    if not path.exists():
+        options = sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
+        raise ValueError(f"unknown {group} config {option!r} in 'defaults:'; the {group} configs are {options} "
+                         f"(in {CONFIG_DIR / group})")
+    return path
+
+
+def _load_preset(preset: str | Path, seen: tuple = ()) -> dict:
+    path = _preset_path(preset)
+    if path in seen:
+        raise ValueError(f"preset {path} includes itself through 'defaults:'")
+    cfg = _read_yaml(path)
+    defaults = cfg.pop("defaults", None)
+    base = cfg.pop("base", None)
+    if base is not None:  # the older form of a one-entry defaults list
+        defaults = [base, *(defaults or [])]
+    if defaults is None:
+        return cfg
+    if not isinstance(defaults, list):
+        raise ValueError(f"preset {path}: 'defaults' must be a list, got {defaults!r}")
+    merged: dict = {}
+    for entry in defaults:
+        if isinstance(entry, str):
+            merged = _merge(merged, _load_preset(entry, (*seen, path)))
+        elif isinstance(entry, dict) and len(entry) == 1:
+            (group, option), = entry.items()
+            part = _read_yaml(_group_path(str(group), str(option)))
+            merged = _merge(merged, {group: part})
+        else:
+            raise ValueError(f"preset {path}: a 'defaults' entry is a preset name or 'group: option', got {entry!r}")
+    return _merge(merged, cfg)
 
 
 def apply_overrides(cfg: dict, overrides: Iterable[str]) -> dict:
@@ -117,14 +159,63 @@ def apply_overrides(cfg: dict, overrides: Iterable[str]) -> dict:
 
 
 def load_config(preset: str | Path, overrides: Iterable[str] = ()) -> dict:
-    """Loads a preset (name or path), resolves ``base:`` and applies overrides."""
-    return apply_overrides(_load_preset(preset), overrides)
+    """Loads a preset (name or path), resolves ``defaults:``, brings a config of an older
+    schema up to date (:func:`migrate_config`) and applies overrides."""
+    return apply_overrides(migrate_config(_load_preset(preset)), overrides)
 
 
-def config_get(cfg: dict, dotted: str, default: Any = None) -> Any:
-    node: Any = cfg
-    for part in dotted.split("."):
-        if not isinstance(node, dict) or part not in node:
-            return default
+#: Keys renamed when the presets moved to one schema: (old dotted key, new dotted key),
+#: applied in order. A run folder or checkpoint written before then still loads.
+_RENAMED = {
+    "gdm": [("gdm", "world_model")],  # GATS loop
+    "train": [  # `gats-rl gdm train`
+        ("model", "world_model.model"), ("loss", "world_model.loss"), ("optim", "world_model.optim"),
+        ("sampler", "world_model.sampler"), ("train.batch_size", "world_model.batch_size"),
+        ("train.autocast", "world_model.autocast"), ("train.rp_transitions", "world_model.rp_transitions"),
+        ("logging", "logger"), ("checkpoint.interval", "checkpoint.every_iterations"),
+    ],
+    "agents": [  # the Goldfish study's flat preset
+        ("agents", "study.agents"), ("seeds", "study.seeds"), ("steps", "study.steps"),
+        ("eval_every", "study.eval_every"), ("smooth", "study.smooth"), ("workers", "study.workers"),
+        ("gamma", "loss.gamma"), ("batch_size", "buffer.batch_size"), ("buffer_size", "buffer.size"),
+        ("update_every", "updates.update_every"), ("learning_starts", "updates.learning_starts"),
+        ("target_update_steps", "updates.target_update_steps"), ("eps", "exploration.eps"),
+    ],
+}
+
+
+def _pop(cfg: dict, dotted: str) -> tuple[bool, Any]:
+    *parents, last = dotted.split(".")
+    node = cfg
+    for part in parents:
+        if not isinstance(node.get(part), dict):
+            return False, None
         node = node[part]
-    return node
+    if last not in node:
+        return False, None
+    return True, node.pop(last)
+
+
+def _put(cfg: dict, dotted: str, value: Any) -> None:
+    *parents, last = dotted.split(".")
+    node = cfg
+    for part in parents:
+        node = node.setdefault(part, {})
+    node[last] = value
+
+
+def migrate_config(cfg: dict) -> dict:
+    """A copy of ``cfg`` in the current schema: keys of the older GDM (``model``,
+    ``train.batch_size``, ``logging``, ``checkpoint.interval``), GATS (``gdm``) and
+    Goldfish-study (flat) presets move to their new places; anything else is kept."""
+    cfg = copy.deepcopy(cfg)
+    for marker, moves in _RENAMED.items():
+        if marker not in cfg or (marker == "train" and "world_model" in cfg):
+            continue
+        if marker == "train" and "model" not in cfg:
+            continue
+        for old, new in moves:
+            found, value = _pop(cfg, old)
+            if found:
+                _put(cfg, new, value)
+    return cfg

@@ -5,11 +5,11 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from gats_rl.checkpoint import atomic_save, check_config_compatible, load_checkpoint
 from gats_rl.cli import main
 from gats_rl.config import available_presets, load_config
-from gats_rl.trainers.checkpoint import atomic_save, check_config_compatible, load_checkpoint
+from gats_rl.data.replay import make_replay_buffer
 from gats_rl.trainers.dqn import RESUMABLE_CHANGES
-from gats_rl.trainers.replay import make_replay_buffer
 
 
 def test_presets_resolve_base_and_overrides():
@@ -51,22 +51,22 @@ def test_config_mismatch_names_differing_keys():
 
 
 def test_settings_added_later_resume_old_checkpoints_at_their_old_meaning():
-    """A checkpoint written before ``train.autocast`` existed resumes when the config
+    """A checkpoint written before ``world_model.autocast`` existed resumes when the config
     keeps the old behaviour, and not when it asks for a new one."""
     from gats_rl.trainers.gdm import ADDED_SETTINGS
     from gats_rl.trainers.gdm import RESUMABLE_CHANGES as GDM_RESUMABLE
 
     current = load_config("gdm_pong")
     old = load_config("gdm_pong")
-    del old["train"]["autocast"], old["model"]["generator_final_skip"]
-    with pytest.raises(ValueError, match="train.autocast: checkpoint has '<missing>'"):
+    del old["world_model"]["autocast"], old["world_model"]["model"]["generator_final_skip"]
+    with pytest.raises(ValueError, match="world_model.autocast: checkpoint has '<missing>'"):
         check_config_compatible(old, current, mutable=GDM_RESUMABLE)
     check_config_compatible(old, current, mutable=GDM_RESUMABLE, added=ADDED_SETTINGS)
-    with pytest.raises(ValueError, match="model.generator_final_skip: checkpoint has False, config has True"):
-        check_config_compatible(old, load_config("gdm_pong", ["model.generator_final_skip=true"]),
+    with pytest.raises(ValueError, match="world_model.model.generator_final_skip: checkpoint has False, config has True"):
+        check_config_compatible(old, load_config("gdm_pong", ["world_model.model.generator_final_skip=true"]),
                                 mutable=GDM_RESUMABLE, added=ADDED_SETTINGS)
     # an added setting whose section the old config lacks is not invented
-    check_config_compatible({"a": 1}, {"a": 1}, mutable=(), added={"gdm.autocast": None})
+    check_config_compatible({"a": 1}, {"a": 1}, mutable=(), added={"world_model.autocast": None})
 
 
 def test_atomic_save_leaves_old_file_on_failure(tmp_path):

@@ -3,9 +3,9 @@ import time
 import pytest
 import torch
 
+from gats_rl.checkpoint import load_checkpoint
 from gats_rl.config import load_config
 from gats_rl.envs import GoldfishLayout
-from gats_rl.trainers.checkpoint import load_checkpoint
 from gats_rl.trainers.dqn import DQNTrainer, TrainingInterrupted
 
 SMALL = [

@@ -111,15 +111,15 @@ def test_cli_gats_runs(tmp_path, capsys):
 
 
 # A reduced GDM (the full one costs ~10 s per update here).
-SMALL_GDM = ["gdm.model.generator_channels=[8,8,16,16,32,32,32]", "gdm.model.critic_channels=[8,16,16,8]",
-             "gdm.model.critic_hidden=[32,18]", "gdm.model.rp_num_cells=[8,8,8]", "gdm.model.rp_hidden=[32]",
-             "gdm.model.noise_dim=8", "gdm.batch_size=4"]
+SMALL_GDM = ["world_model.model.generator_channels=[8,8,16,16,32,32,32]", "world_model.model.critic_channels=[8,16,16,8]",
+             "world_model.model.critic_hidden=[32,18]", "world_model.model.rp_num_cells=[8,8,8]", "world_model.model.rp_hidden=[32]",
+             "world_model.model.noise_dim=8", "world_model.batch_size=4"]
 
 
 def test_gats_pong_with_the_learned_model_runs_end_to_end(tmp_path):
     """Real ALE Pong, a reduced GDM: planning on GATSWorldModelEnv, GDM + RP updates in the loop
     (under bf16 autocast, planning in float32), resume."""
-    small_gdm = [*SMALL_GDM, "gdm.update_every=16", "gdm.learning_starts=96", "gdm.autocast=bfloat16"]
+    small_gdm = [*SMALL_GDM, "world_model.update_every=16", "world_model.learning_starts=96", "world_model.autocast=bfloat16"]
     args = ["collector.total_frames=256", "collector.init_random_frames=96", "updates.learning_starts=96",
             "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=128",
             "logger.progress=false", "buffer.storage=tensor", *small_gdm]
@@ -149,15 +149,15 @@ def test_gats_pong_with_the_learned_model_runs_end_to_end(tmp_path):
 
 
 def test_q_prime_learns_in_the_loop_and_bootstraps_the_leaves(tmp_path):
-    small_gdm = [*SMALL_GDM, "gdm.learning_starts=96"]
+    small_gdm = [*SMALL_GDM, "world_model.learning_starts=96"]
     args = ["collector.total_frames=192", "collector.init_random_frames=96", "updates.learning_starts=96",
             "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=0",
             "logger.progress=false", "buffer.storage=tensor", "q_prime.enabled=true", *small_gdm]
     trainer = GATSTrainer(load_config("gats_pong_cpu_short", args), tmp_path / "run")
-    assert trainer.planner.value_module is trainer.q_prime
-    before = [p.detach().clone() for p in trainer.q_prime.parameters()]
+    assert trainer.planner.value_module is trainer.q_prime.network
+    before = [p.detach().clone() for p in trainer.q_prime.network.parameters()]
     trainer.train()
-    assert any(not torch.equal(a, b) for a, b in zip(before, trainer.q_prime.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(before, trainer.q_prime.network.parameters()))
     gaps = (tmp_path / "run" / "logs" / "scalars" / "q_prime" / "q_gap.csv").read_text().strip().splitlines()
     assert len(gaps) == (192 - 96) // 16
     with pytest.raises(ValueError, match="q_prime.enabled needs planner.model='gdm'"):
@@ -165,7 +165,7 @@ def test_q_prime_learns_in_the_loop_and_bootstraps_the_leaves(tmp_path):
 
 
 def test_wasserstein_optimism_in_the_loop(tmp_path):
-    small_gdm = [*SMALL_GDM, "gdm.learning_starts=96"]
+    small_gdm = [*SMALL_GDM, "world_model.learning_starts=96"]
     args = ["collector.total_frames=160", "collector.init_random_frames=96", "updates.learning_starts=96",
             "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=0",
             "logger.progress=false", "buffer.storage=tensor", "optimism.enabled=true", *small_gdm]

@@ -15,6 +15,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import Categorical, LazyTensorStorage, OneHot, TensorDictReplayBuffer
 
+from gats_rl.data import RecencySampler, gdm_batch_from_sequences, sample_sequences
+from gats_rl.data.replay import make_replay_buffer
 from gats_rl.models import (
     GDMCritic,
     GDMGenerator,
@@ -38,8 +40,6 @@ from gats_rl.objectives import (
     make_reward_predictor_optimizer,
     reward_metrics,
 )
-from gats_rl.trainers import RecencySampler, gdm_batch_from_sequences, sample_sequences
-from gats_rl.trainers.replay import make_replay_buffer
 
 NA = 3
 SMALL_G = dict(channels=(8, 8, 16, 16, 32, 32, 32))

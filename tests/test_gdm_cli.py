@@ -15,25 +15,20 @@ import matplotlib.image
 import pytest
 import torch
 
+from gats_rl.checkpoint import load_checkpoint
 from gats_rl.cli import main
 from gats_rl.config import load_config
-from gats_rl.trainers.checkpoint import load_checkpoint
-from gats_rl.trainers.gdm import (
-    GDMDivergenceError,
-    GDMTrainer,
-    collect_frames,
-    load_dqn_policy,
-    load_frame_buffer,
-    read_scalar_csv,
-    rollout_grid_size,
-)
-from gats_rl.trainers.samplers import sample_sequences
+from gats_rl.data.frames import collect_frames, load_frame_buffer
+from gats_rl.data.samplers import sample_sequences
+from gats_rl.trainers.gdm import GDMDivergenceError, GDMTrainer
+from gats_rl.value.dqn import load_dqn_policy
+from gats_rl.world_model import read_scalar_csv, rollout_grid_size
 
 SMALL = [
-    "model.generator_channels=[8,8,16,16,32,32,32]", "model.critic_channels=[8,16,16,8]",
-    "model.critic_hidden=[32,18]", "model.rp_num_cells=[8,8,8]", "model.rp_hidden=[16]",
-    "train.batch_size=8", "logging.log_interval=2", "logging.image_interval=2", "logging.test_sequences=4",
-    "logging.image_sequences=2", "logging.progress=false", "checkpoint.interval=2",
+    "world_model.model.generator_channels=[8,8,16,16,32,32,32]", "world_model.model.critic_channels=[8,16,16,8]",
+    "world_model.model.critic_hidden=[32,18]", "world_model.model.rp_num_cells=[8,8,8]", "world_model.model.rp_hidden=[16]",
+    "world_model.batch_size=8", "logger.log_interval=2", "logger.image_interval=2", "logger.test_sequences=4",
+    "logger.image_sequences=2", "logger.progress=false", "checkpoint.every_iterations=2",
 ]
 TRAIN_FRAMES, TEST_FRAMES = 300, 200
 
@@ -122,7 +117,7 @@ def test_train_writes_logs_images_and_loadable_checkpoint(trained):
         assert png.shape[0] > png.shape[1] > 100  # 2 sequences x (real, generated) rows, 3 columns
     state = torch.load(run / "checkpoint.pt", weights_only=True)
     assert state["counters"]["iteration"] == 4
-    assert state["data"]["num_actions"] == 6 and state["config"]["model"]["generator_channels"][0] == 8
+    assert state["data"]["num_actions"] == 6 and state["config"]["world_model"]["model"]["generator_channels"][0] == 8
     for key, value in trainer.generator.state_dict().items():
         assert torch.equal(state["generator"][key], value), key
 
@@ -139,7 +134,7 @@ def test_resume_continues_the_iteration_count(trained, tmp_path):
     assert (run / "images" / "iter_0000006.png").exists()
     # Another architecture cannot resume this run.
     assert main(["gdm", "train", "--run-dir", str(run), "--resume", "train.iterations=8",
-                 "model.noise_dim=10"]) == 2
+                 "world_model.model.noise_dim=10"]) == 2
 
 
 # ----------------------------------------------------------------------- guard
@@ -160,7 +155,7 @@ def test_nan_loss_rolls_back_to_last_good_checkpoint(data, tmp_path, capsys):
         rollback(reason, bar)
         seen["after_rollback"] = {k: v.clone() for k, v in trainer.generator.state_dict().items()}
         seen["critic_after"] = {k: v.clone() for k, v in trainer.critic.state_dict().items()}
-        seen["opt_after"] = copy.deepcopy(trainer.opt_g.state_dict())
+        seen["opt_after"] = copy.deepcopy(trainer.learner.opt_generator.state_dict())
         seen["iteration_after"] = trainer.counters["iteration"]
 
     trainer.loss_hook, trainer._rollback = hook, spy
@@ -182,7 +177,7 @@ def test_exploding_critic_stops_after_max_rollbacks(data, tmp_path, capsys):
     run = tmp_path / "run"
     # A critic learning rate of 1e6 blows the (unconstrained) BatchNorm scales up at once.
     args = ["gdm", "train", "--data", str(data["train"]), "--run-dir", str(run), *SMALL, "train.iterations=6",
-            "optim.critic.lr=1e6", "guard.max_rollbacks=2", "guard.max_abs_wasserstein=100"]
+            "world_model.optim.critic.lr=1e6", "guard.max_rollbacks=2", "guard.max_abs_wasserstein=100"]
     assert main(args) == 1
     err = capsys.readouterr()
     assert "training diverged 3 times (guard.max_rollbacks = 2)" in err.err
@@ -192,7 +187,7 @@ def test_exploding_critic_stops_after_max_rollbacks(data, tmp_path, capsys):
     state = load_checkpoint(run / "checkpoint.pt")
     assert state["counters"]["rollbacks"] == 3
     with pytest.raises(GDMDivergenceError):
-        GDMTrainer(load_config("gdm_pong", [*SMALL, "train.iterations=6", "optim.critic.lr=1e6",
+        GDMTrainer(load_config("gdm_pong", [*SMALL, "train.iterations=6", "world_model.optim.critic.lr=1e6",
                                             "guard.max_rollbacks=0", "guard.max_abs_wasserstein=100"]),
                    tmp_path / "run2", data["train"]).train()
 
@@ -274,18 +269,18 @@ def test_bad_inputs_exit_2_with_a_clear_message(data, tmp_path, capsys):
     assert main(["collect", "--game", "Pong", "--mode", "99", "--frames", "10", "--out", str(tmp_path / "y")]) == 2
     assert "mode 99 is not available" in capsys.readouterr().err
     assert main(["gdm", "train", "--data", str(data["train"]), "--run-dir", str(tmp_path / "r2"),
-                 "train.autocast=fp8"]) == 2
+                 "world_model.autocast=fp8"]) == 2
     assert "autocast must be null or one of ('bfloat16',), got 'fp8'" in capsys.readouterr().err
 
 
 def test_bf16_autocast_training_runs_and_learns_like_fp32(data, tmp_path):
-    """``train.autocast=bfloat16``: the step runs under autocast (bf16 activations), the
+    """``world_model.autocast=bfloat16``: the step runs under autocast (bf16 activations), the
     checkpoint stays float32, and the training L2 falls as far as in float32."""
     l2 = {}
     for autocast in ("null", "bfloat16"):
         seen = l2.setdefault(autocast, [])
-        trainer = GDMTrainer(_cfg("train.iterations=15", f"train.autocast={autocast}", "checkpoint.interval=0",
-                                  "logging.image_interval=0", "optim.generator.lr=2e-3"),
+        trainer = GDMTrainer(_cfg("train.iterations=15", f"world_model.autocast={autocast}", "checkpoint.every_iterations=0",
+                                  "logger.image_interval=0", "world_model.optim.generator.lr=2e-3"),
                              tmp_path / autocast, data["train"], data["test"],
                              loss_hook=lambda it, out, seen=seen: seen.append(float(out["l2"])))
         calls = []

@@ -13,10 +13,10 @@ from gats_rl.config import load_config  # noqa: E402
 
 TINY = ["source.frames=300", "source.test_frames=200", "target.frames=300", "target.test_frames=200",
         "source.iterations=4", "target.iterations=4",
-        "gdm_overrides=[logging.log_interval=2, logging.image_interval=0, checkpoint.interval=2, sampler.type=uniform,"
-        " 'model.generator_channels=[8,8,16,16,32,32,32]', 'model.critic_channels=[8,16,16,8]',"
-        " 'model.critic_hidden=[32,18]', 'model.rp_num_cells=[8,8,8]', 'model.rp_hidden=[32]', train.batch_size=4,"
-        " logging.test_sequences=4]"]
+        "gdm_overrides=[logger.log_interval=2, logger.image_interval=0, checkpoint.every_iterations=2, world_model.sampler.type=uniform,"
+        " 'world_model.model.generator_channels=[8,8,16,16,32,32,32]', 'world_model.model.critic_channels=[8,16,16,8]',"
+        " 'world_model.model.critic_hidden=[32,18]', 'world_model.model.rp_num_cells=[8,8,8]', 'world_model.model.rp_hidden=[32]', world_model.batch_size=4,"
+        " logger.test_sequences=4]"]
 
 
 def test_domain_transfer_example_runs_and_transfers_the_weights(tmp_path):

@@ -83,8 +83,8 @@ def test_parse_agents():
         parse_agents(["dqn+dyna"])
 
 
-TINY = ["steps=1200", "seeds=2", "agents=[dqn, gats-2, gats-1+dyna]", "learning_starts=200", "eval_every=600",
-        "target_update_steps=300", "env.goldfish.width=4", "env.goldfish.height=4", "env.goldfish.bucket=[3,0]"]
+TINY = ["study.steps=1200", "study.seeds=2", "study.agents=[dqn, gats-2, gats-1+dyna]", "updates.learning_starts=200",
+        "study.eval_every=600", "updates.target_update_steps=300", "env.goldfish.width=4", "env.goldfish.height=4", "env.goldfish.bucket=[3,0]"]
 
 
 def test_study_writes_curves_table_and_csv_and_repeats_exactly(tmp_path):
@@ -108,7 +108,7 @@ def test_study_writes_curves_table_and_csv_and_repeats_exactly(tmp_path):
 
 def test_cli_goldfish_quick(tmp_path, capsys):
     out = tmp_path / "study"
-    assert main(["goldfish", "learning_starts=200", "eval_every=0", "--out", str(out), "--steps", "600", "--seeds", "1",
+    assert main(["goldfish", "updates.learning_starts=200", "study.eval_every=0", "--out", str(out), "--steps", "600", "--seeds", "1",
                  "--depths", "0", "1"]) == 0
     printed = capsys.readouterr().out
     assert "returns.png" in printed and (out / "table.md").exists()

@@ -1,13 +1,13 @@
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from test_planner import TableModelEnv, q_module, random_mdp
 from torchrl.data import Categorical
 from torchrl.modules import QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 
 from gats_rl.planners import TreeSearchPolicy, tree_search
-from gats_rl.planners.optimism import OptimisticPlanner, WassersteinBonus, bonus_transitions
+from gats_rl.planners.optimism import OptimisticAction, WassersteinBonus, bonus_transitions
 
 
 def test_wasserstein_bonus_follows_the_critic_gap():
@@ -32,13 +32,13 @@ def test_optimistic_planner_acts_on_xi_plus_c():
     planner = TreeSearchPolicy(env, q_module(q), depth=2, gamma=0.9)
     bonus = torch.zeros(6, 3)
     bonus[:, 2] = 100.0  # a huge bonus on action 2 everywhere
-    opt = OptimisticPlanner(planner, q_module(bonus))
+    opt = TensorDictSequential(planner, OptimisticAction.after(planner, q_module(bonus)))
     root = TensorDict({"state": torch.arange(6).unsqueeze(-1)}, [6])
     out = opt(root.clone())
     xi = tree_search(root, env, q_module(q), depth=2, gamma=0.9).values
     torch.testing.assert_close(out["optimistic_value"], xi + bonus)
     assert (out["action"] == 2).all()
-    opt_zero = OptimisticPlanner(planner, q_module(torch.zeros(6, 3)))(root.clone())
+    opt_zero = TensorDictSequential(planner, OptimisticAction.after(planner, q_module(torch.zeros(6, 3))))(root.clone())
     assert torch.equal(opt_zero["action"], xi.argmax(-1))
 
 

@@ -19,9 +19,9 @@ target:                      # paper: mode 1 / difficulty 1, 10k frames
   frames: 10000
   test_frames: 2000
   iterations: 3000           # paper: "approximately 3,000 training iterations"
-gdm_preset: gdm_pong         # networks, losses, optimisers, sampler (examples/configs/gdm_pong.yaml)
+gdm_preset: gdm_pong         # networks, losses, optimisers, sampler (gats_rl/configs/gdm_pong.yaml + world_model/pong.yaml)
 gdm_overrides:               # key=value overrides of that preset, for both phases
-  - logging.log_interval=50
-  - logging.image_interval=0
-  - checkpoint.interval=500
-  - sampler.type=uniform     # a fixed offline data set: uniform sampling (see gdm_pong.yaml)
+  - logger.log_interval=50
+  - logger.image_interval=0
+  - checkpoint.every_iterations=500
+  - world_model.sampler.type=uniform     # a fixed offline data set: uniform sampling (see gdm_pong.yaml)

@@ -30,7 +30,7 @@ def main(argv=None):
     for name, init in (("target_transfer", out / "source" / "checkpoint.pt"), ("target_scratch", None)):
         trainer = make_trainer(cfg, "target", name, init_from=init)
         trainer.train()
-        trainer.cfg["logging"]["image_sequences"] = 4
+        trainer.cfg["logger"]["image_sequences"] = 4
         grid = trainer.write_images()
         runs["transferred" if init else "re-initialised"] = out / name
         print(f"{name}: predicted vs real frames in {grid}")

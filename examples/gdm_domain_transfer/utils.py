@@ -7,7 +7,9 @@ from pathlib import Path
 import torch
 
 from gats_rl.config import load_config
-from gats_rl.trainers.gdm import GDMTrainer, collect_frames, read_scalar_csv
+from gats_rl.data.frames import collect_frames
+from gats_rl.trainers.gdm import GDMTrainer
+from gats_rl.world_model import read_scalar_csv
 
 
 def ensure_data(cfg: dict, phase: str, split: str) -> Path:
@@ -27,7 +29,7 @@ def make_trainer(cfg: dict, phase: str, name: str, *, init_from: Path | None = N
     gdm_cfg = load_config(cfg["gdm_preset"], [*cfg.get("gdm_overrides", []),
                                               f"train.iterations={int(cfg[phase]['iterations'])}",
                                               f"seed={int(cfg['seed'])}", f"device={cfg.get('device') or 'cpu'}",
-                                              f"train.autocast={cfg.get('autocast') or 'null'}"])
+                                              f"world_model.autocast={cfg.get('autocast') or 'null'}"])
     run = Path(cfg["out_dir"]) / name
     resume = (run / "checkpoint.pt").exists()
     trainer = GDMTrainer(gdm_cfg, run, ensure_data(cfg, phase, "train"), ensure_data(cfg, phase, "test"),

@@ -1,4 +1,6 @@
-"""Environments: Atari games with DQN preprocessing and the Goldfish gridworld."""
+"""Environments: the real ones (Atari with DQN preprocessing, the Goldfish gridworld)
+and the two model envs the planner searches on (:class:`TrueModelEnv`, any exact
+deterministic model; :class:`GATSWorldModelEnv`, the learned GDM + RP)."""
 
 from gats_rl.envs.atari import (
     REDUCED_ACTION_SETS,
@@ -7,9 +9,9 @@ from gats_rl.envs.atari import (
     available_games,
     make_atari_env,
 )
+from gats_rl.envs.gdm_env import GATSWorldModelEnv, frames_to_uint8
 from gats_rl.envs.goldfish import ACTION_DELTAS, ACTION_NAMES, GoldfishEnv, GoldfishLayout
-from gats_rl.envs.model_based import GoldfishTrueModel, TrueModelEnv
-from gats_rl.envs.world_model import GATSWorldModelEnv, frames_to_uint8
+from gats_rl.envs.true_model import GoldfishTrueModel, TrueModelEnv
 
 __all__ = [
     "AtariEnv",

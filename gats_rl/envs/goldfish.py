@@ -23,6 +23,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
+from gats_rl.planners.search import decode_actions
+
 __all__ = ["GoldfishLayout", "GoldfishEnv", "ACTION_NAMES", "ACTION_DELTAS"]
 
 #: Action index -> name. ``down`` moves towards the default shark row.
@@ -248,9 +250,7 @@ class GoldfishEnv(EnvBase):
 
     def action_index(self, action: torch.Tensor) -> torch.Tensor:
         """Categorical index of an action in this env's encoding."""
-        if self.action_encoding == "one_hot":
-            return action.to(torch.uint8).argmax(-1)
-        return action.long()
+        return decode_actions(action, self.action_spec_unbatched)
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         bs = self.batch_size

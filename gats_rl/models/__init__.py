@@ -1,35 +1,45 @@
-"""Networks: Q networks now; the GDM generator, critic and reward predictor later."""
+"""Networks: Q networks (:mod:`q_networks`), stacked ensembles of small ones
+(:mod:`ensemble`), the GDM generator and critic (:mod:`dynamics`) and the reward
+predictor (:mod:`reward`)."""
 
-from gats_rl.models.gdm import (
-    REWARD_CLASSES,
+from gats_rl.models.dynamics import (
     GDMCritic,
     GDMGenerator,
-    RewardPredictor,
     action_to_one_hot,
-    class_to_reward,
     frames_from_gdm,
     frames_to_gdm,
     gdm_rollout,
     make_gdm_critic_module,
     make_gdm_generator_module,
+)
+from gats_rl.models.ensemble import EnsembleQValues, StackedEnsemble
+from gats_rl.models.q_networks import NatureCNN, make_mlp_q_network, make_nature_q_network, q_actor
+from gats_rl.models.reward import (
+    REWARD_CLASSES,
+    RewardPredictor,
+    class_to_reward,
     make_reward_predictor_module,
     reward_to_class,
 )
-from gats_rl.models.q_networks import NatureCNN, make_mlp_q_network, make_nature_q_network, q_actor
 
-__all__ = ["NatureCNN", "make_mlp_q_network", "make_nature_q_network", "q_actor"]
-__all__ += [
-    "REWARD_CLASSES",
+__all__ = [
+    "NatureCNN",
+    "make_mlp_q_network",
+    "make_nature_q_network",
+    "q_actor",
+    "StackedEnsemble",
+    "EnsembleQValues",
     "GDMCritic",
     "GDMGenerator",
-    "RewardPredictor",
     "action_to_one_hot",
-    "class_to_reward",
     "frames_from_gdm",
     "frames_to_gdm",
     "gdm_rollout",
     "make_gdm_critic_module",
     "make_gdm_generator_module",
+    "REWARD_CLASSES",
+    "RewardPredictor",
+    "class_to_reward",
     "make_reward_predictor_module",
     "reward_to_class",
 ]

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.data import Composite, TensorSpec
+from torchrl.data import Composite, OneHot, TensorSpec
 from torchrl.modules import MLP, ConvNet, QValueActor
 
 __all__ = ["NatureCNN", "make_nature_q_network", "make_mlp_q_network", "q_actor"]
@@ -60,7 +60,7 @@ def q_actor(
     decides the action's encoding.
     """
     spec = action_spec
-    space = "one_hot" if spec.__class__.__name__ == "OneHot" else "categorical"
+    space = "one_hot" if isinstance(spec, OneHot) else "categorical"
     module = TensorDictModule(net, in_keys=list(in_keys), out_keys=[action_value_key])
     return QValueActor(
         module,
@@ -74,7 +74,7 @@ def q_actor(
 
 def _unbatched(spec: TensorSpec) -> TensorSpec:
     """The spec of one env's action (no batch dims), as Q modules expect."""
-    if spec.__class__.__name__ == "OneHot":
+    if isinstance(spec, OneHot):
         return spec[(0,) * (spec.ndim - 1)] if spec.ndim > 1 else spec
     return spec[(0,) * spec.ndim] if spec.ndim > 0 else spec
 

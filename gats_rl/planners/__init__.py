@@ -1,11 +1,8 @@
-"""Tree-search planners on TorchRL model-based envs (the GATS planner)."""
+"""Planning on a TorchRL model env: the batched full-tree search (:mod:`search`), the
+policy that wraps it (:mod:`policy`), and the stages that read its tree: Dyna-Q
+(:mod:`dyna`) and Wasserstein optimism (:mod:`optimism`)."""
 
-from gats_rl.planners.tree import (
-    TreeSearchPolicy,
-    TreeSearchResult,
-    encode_actions,
-    tree_search,
-    tree_size,
-)
+from gats_rl.planners.policy import TreeSearchPolicy
+from gats_rl.planners.search import TreeSearchResult, encode_actions, tree_search, tree_size
 
 __all__ = ["TreeSearchPolicy", "TreeSearchResult", "encode_actions", "tree_search", "tree_size"]

@@ -9,6 +9,12 @@ transitions that :func:`gats_rl.planners.tree_search` returns with
 node ``j``'s transitions are rows ``j*A .. j*A+A-1``; ``"child"`` is the index of
 the reached node in the next level, ``-1`` when terminal). Pick one by name with
 :func:`make_dyna_strategy`.
+
+:class:`DynaQStage` is the strategy as a policy stage: placed after a
+:class:`~gats_rl.planners.TreeSearchPolicy` built with ``return_tree=True`` in a
+``TensorDictSequential``, it reads the tree the planner wrote, hands the picked
+transitions to a replay buffer (or any callable), and removes the tree from the
+tensordict so that it never reaches the collector's batch.
 """
 
 from __future__ import annotations
@@ -17,6 +23,8 @@ from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 
 __all__ = [
     "DYNA_STRATEGIES",
@@ -27,6 +35,7 @@ __all__ = [
     "GeometricDepth",
     "make_dyna_strategy",
     "transition_keys",
+    "DynaQStage",
 ]
 
 
@@ -186,3 +195,46 @@ def make_dyna_strategy(name: str, **kwargs):
     if name not in DYNA_STRATEGIES:
         raise ValueError(f"unknown Dyna-Q strategy {name!r}; choose one of {sorted(DYNA_STRATEGIES)}")
     return DYNA_STRATEGIES[name](**kwargs)
+
+
+class DynaQStage(TensorDictModuleBase):
+    """Dyna-Q as a policy stage after the planner.
+
+    Reads ``tree_key`` (the per-level transitions a ``TreeSearchPolicy`` with
+    ``return_tree=True`` writes), lets ``strategy`` pick transitions from it, and passes
+    them (restricted to ``keys``) to ``sink``: a replay buffer (``sink.extend``) or a
+    callable. Then deletes ``tree_key``, so the tree goes no further than this stage.
+    Writes nothing else. Set ``recording = False`` to drop trees without storing
+    (evaluation episodes).
+
+    Args:
+        strategy: a Dyna-Q strategy (see :data:`DYNA_STRATEGIES`).
+        sink: where the picked transitions go.
+        value_module: the Q module that path strategies follow (the planner's).
+        keys: the transition keys to keep (default: all the tree holds).
+        tree_key: the planner's ``tree`` key.
+    """
+
+    def __init__(self, strategy, sink, *, value_module=None, keys: Sequence | None = None,
+                 tree_key: NestedKey = "search_tree"):
+        super().__init__()
+        self.strategy, self.sink, self.value_module = strategy, sink, value_module
+        self.keys = list(keys) if keys is not None else None
+        self.tree_key = tree_key
+        self.in_keys, self.out_keys = [tree_key], []
+        self.recording = True
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.tree_key not in tensordict.keys(True):
+            return tensordict
+        levels = tensordict.get_non_tensor(self.tree_key)
+        del tensordict[self.tree_key]
+        if self.recording and levels:
+            picked = self.strategy(levels, self.value_module)
+            if picked is not None and picked.numel():
+                picked = picked.select(*self.keys) if self.keys is not None else picked
+                if hasattr(self.sink, "extend"):
+                    self.sink.extend(picked.clone())
+                else:
+                    self.sink(picked)
+        return tensordict

@@ -19,7 +19,8 @@ critic's estimate and is at most ``c``. ``w_scale`` sets where it saturates.
 * :class:`WassersteinBonus` computes ``W``, ``Ñ`` and the bonus on real transitions.
 * :func:`bonus_transitions` swaps the reward of a batch for the bonus, so TorchRL's
   ``DQNLoss`` trains ``C`` "the same way we learn Q".
-* :class:`OptimisticPlanner` acts by ``argmax_a Xi(x, a) + C(x, a)``.
+* :class:`OptimisticAction`, a policy stage after the planner, acts by
+  ``argmax_a Xi(x, a) + C(x, a)``.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["WassersteinBonus", "bonus_transitions", "OptimisticPlanner"]
+__all__ = ["WassersteinBonus", "bonus_transitions", "OptimisticAction"]
 
 
 class WassersteinBonus(TensorDictModuleBase):
@@ -74,35 +75,40 @@ def bonus_transitions(batch: TensorDictBase, bonus: torch.Tensor, reward_key=("n
     return out
 
 
-class OptimisticPlanner(TensorDictModuleBase):
-    """Acts by ``argmax_a [Xi(x, a) + C(x, a)]``.
+class OptimisticAction(TensorDictModuleBase):
+    """Acts by ``argmax_a [Xi(x, a) + C(x, a)]``: a policy stage after the planner.
 
-    Runs ``planner`` (writes ``plan_value_key``) and ``bonus_module`` (a Q-style
-    network over the same state, writing ``bonus_value_key`` ``[B, A]``), then writes
-    ``optimistic_value_key`` (their sum) and ``action_key`` (its argmax in the
-    planner's action encoding). Use it without epsilon-greedy, as the paper does.
+    Reads ``plan_value_key`` (the planner's ``Xi``, ``[B, A]``) and what
+    ``bonus_module`` reads (a Q-style network over the same state writing
+    ``bonus_value_key`` ``[B, A]``); writes ``optimistic_value_key`` (their sum) and
+    ``action_key`` (its argmax in ``action_spec``'s encoding). Use it instead of
+    epsilon-greedy, as the paper does. :meth:`after` takes the keys and the action
+    spec from a :class:`~gats_rl.planners.TreeSearchPolicy`.
     """
 
-    def __init__(self, planner, bonus_module, *, bonus_value_key="action_value",
-                 optimistic_value_key="optimistic_value", inner=None):
+    def __init__(self, bonus_module: TensorDictModuleBase, action_spec, *, plan_value_key="plan_value",
+                 bonus_value_key="action_value", optimistic_value_key="optimistic_value", action_key="action"):
         super().__init__()
-        # `inner` (e.g. a Dyna-Q recorder around `planner`) is what runs; `planner` gives the keys.
-        self.planner, self.bonus_module, self.inner = planner, bonus_module, inner
-        self.bonus_value_key, self.optimistic_value_key = bonus_value_key, optimistic_value_key
-        self.in_keys = list(planner.in_keys)
-        self.out_keys = [*planner.out_keys, optimistic_value_key]
+        self.bonus_module, self.action_spec = bonus_module, action_spec
+        self.plan_value_key, self.bonus_value_key = plan_value_key, bonus_value_key
+        self.optimistic_value_key, self.action_key = optimistic_value_key, action_key
+        self.in_keys = [plan_value_key, *[k for k in bonus_module.in_keys if k != plan_value_key]]
+        self.out_keys = [optimistic_value_key, action_key]
+
+    @classmethod
+    def after(cls, planner, bonus_module: TensorDictModuleBase, **kwargs) -> OptimisticAction:
+        k = planner.tensor_keys
+        return cls(bonus_module, planner.action_spec, plan_value_key=k.plan_value, action_key=k.action, **kwargs)
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        from gats_rl.planners.tree import encode_actions
+        from gats_rl.planners.search import encode_actions
 
-        (self.inner if self.inner is not None else self.planner)(tensordict)
-        states = tensordict.select(*self.planner.state_keys).copy()
+        states = tensordict.select(*self.bonus_module.in_keys).copy()
         bonus = self.bonus_module(states).get(self.bonus_value_key)
-        total = tensordict.get(self.planner.plan_value_key) + bonus
+        total = tensordict.get(self.plan_value_key) + bonus
         tensordict.set(self.optimistic_value_key, total)
-        idx = total.argmax(-1)
-        spec = self.planner.action_spec
-        action = encode_actions(idx.reshape(-1), spec).reshape(*tensordict.batch_size, *spec.shape)
-        tensordict.set(self.planner.action_key, action)
+        spec = self.action_spec
+        action = encode_actions(total.argmax(-1).reshape(-1), spec).reshape(*tensordict.batch_size, *spec.shape)
+        tensordict.set(self.action_key, action)
         return tensordict

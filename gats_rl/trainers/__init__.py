@@ -1,7 +1,10 @@
-"""Training loops: DQN / Double DQN now; GDM + RP and the GATS loop later."""
+"""Training loops: DQN / Double DQN (:mod:`dqn`), GATS, Algorithm 1 (:mod:`gats`), the
+world model offline (:mod:`gdm`) and the Goldfish study (:mod:`goldfish_study`)."""
 
-from gats_rl.trainers.dqn import DQNTrainer, make_env, make_q_network, train_dqn
-from gats_rl.trainers.samplers import RecencySampler, gdm_batch_from_sequences, sample_sequences
+from gats_rl.trainers.dqn import DQNTrainer, train_dqn
+from gats_rl.trainers.gats import GATSTrainer, train_gats
+from gats_rl.trainers.gdm import GDMDivergenceError, GDMTrainer, train_gdm
+from gats_rl.trainers.goldfish_study import run_study
 
-__all__ = ["DQNTrainer", "make_env", "make_q_network", "train_dqn"]
-__all__ += ["RecencySampler", "gdm_batch_from_sequences", "sample_sequences"]
+__all__ = ["DQNTrainer", "GATSTrainer", "GDMDivergenceError", "GDMTrainer", "run_study", "train_dqn", "train_gats",
+           "train_gdm"]

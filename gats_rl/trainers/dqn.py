@@ -24,16 +24,12 @@ import numpy as np
 import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import EnvBase, RewardSum, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import EGreedyModule, QValueActor
-from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
+from torchrl.modules import EGreedyModule
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
-from gats_rl.envs import GoldfishEnv, GoldfishLayout, make_atari_env
-from gats_rl.models import make_mlp_q_network, make_nature_q_network
-from gats_rl.trainers.checkpoint import (
+from gats_rl.checkpoint import (
     atomic_replace_dir,
     atomic_save,
     check_config_compatible,
@@ -42,9 +38,14 @@ from gats_rl.trainers.checkpoint import (
     rng_state,
     set_rng_state,
 )
-from gats_rl.trainers.replay import make_replay_buffer
+from gats_rl.config import migrate_config
+from gats_rl.data.replay import make_replay_buffer
+from gats_rl.envs.factory import make_env
+from gats_rl.value.dqn import DQNLearner, load_dqn_policy, make_optimizer, make_q_network
 
-__all__ = ["DQNTrainer", "make_env", "make_q_network", "train_dqn"]
+__all__ = ["DQNTrainer", "train_dqn", "TrainingInterrupted", "RESUMABLE_CHANGES",
+           # re-exported builders (their home is gats_rl.value / gats_rl.envs.factory)
+           "make_env", "make_q_network", "make_optimizer", "load_dqn_policy"]
 
 #: Settings that may change between a checkpoint and its resumed run.
 RESUMABLE_CHANGES = ("collector.total_frames", "logger", "checkpoint", "eval", "run_dir", "device")
@@ -54,64 +55,13 @@ class TrainingInterrupted(RuntimeError):
     """Raised by a ``stop_hook`` to simulate a crash (used by the resume tests)."""
 
 
-# --------------------------------------------------------------------------- builders
-def make_env(cfg: dict, *, num_envs: int | None = None, seed: int | None = None) -> EnvBase:
-    """The env named by ``cfg["env"]``, with an ``"episode_reward"`` entry for logging."""
-    ecfg = cfg["env"]
-    name = ecfg["name"]
-    n = int(num_envs if num_envs is not None else ecfg.get("num_envs", 1))
-    if name == "goldfish":
-        g = dict(ecfg.get("goldfish") or {})
-        for key in ("start", "bucket"):
-            if key in g and g[key] is not None:
-                g[key] = tuple(g[key])
-        if g.get("sharks") is not None:
-            g["sharks"] = tuple(tuple(s) for s in g["sharks"])
-        g.setdefault("gamma", cfg["loss"]["gamma"])
-        env = GoldfishEnv(GoldfishLayout(**g), batch_size=[n], action_encoding=ecfg.get("action_encoding", "categorical"))
-        env = TransformedEnv(env, RewardSum())
-    else:
-        atari = dict(ecfg.get("atari") or {})
-        env = make_atari_env(name, num_envs=n, **atari)
-    if seed is not None:
-        env.set_seed(seed)
-    return env
-
-
-def make_q_network(cfg: dict, env: EnvBase) -> QValueActor:
-    ncfg = cfg["network"]
-    if ncfg["type"] == "nature_cnn":
-        return make_nature_q_network(env.action_spec, in_keys=(ncfg.get("in_key", "pixels"),))
-    if ncfg["type"] == "mlp":
-        key = ncfg.get("in_key", "observation")
-        in_features = env.observation_spec[key].shape[-1]
-        return make_mlp_q_network(env.action_spec, in_features=in_features, num_cells=ncfg.get("num_cells", [50]),
-                                  activation=ncfg.get("activation", "relu"), in_keys=(key,))
-    raise ValueError(f"network.type must be 'nature_cnn' or 'mlp', got {ncfg['type']!r}")
-
-
-def make_optimizer(cfg: dict, params) -> torch.optim.Optimizer:
-    ocfg = cfg["optim"]
-    name = ocfg["name"].lower()
-    if name == "adam":
-        return torch.optim.Adam(params, lr=ocfg["lr"], eps=ocfg.get("eps", 1e-8),
-                                weight_decay=ocfg.get("weight_decay", 0.0))
-    if name == "rmsprop":
-        return torch.optim.RMSprop(params, lr=ocfg["lr"], alpha=ocfg.get("alpha", 0.95),
-                                   eps=ocfg.get("eps", 0.01), centered=ocfg.get("centered", True),
-                                   momentum=ocfg.get("momentum", 0.0))
-    if name == "sgd":
-        return torch.optim.SGD(params, lr=ocfg["lr"], momentum=ocfg.get("momentum", 0.0))
-    raise ValueError(f"optim.name must be 'adam', 'rmsprop' or 'sgd', got {ocfg['name']!r}")
-
-
 def _pixel_key(cfg: dict) -> str | None:
     return cfg["network"].get("in_key", "pixels") if cfg["network"]["type"] == "nature_cnn" else None
 
 
 # --------------------------------------------------------------------------- trainer
 class DQNTrainer:
-    """Runs DQN / Double DQN as configured by a preset (see ``examples/configs/dqn_*.yaml``).
+    """Runs DQN / Double DQN as configured by a preset (``gats-rl presets``: ``dqn_goldfish``, ``dqn_pong``, ...).
 
     Writes, under ``run_dir``: ``config.yaml``, the logger's files (CSV scalars by
     default: ``train/episode_return``, ``train/episode_return_raw``, ``train/loss``,
@@ -145,18 +95,7 @@ class DQNTrainer:
         # What picks the greedy action: Q itself here, a tree-search planner in GATS.
         self.actor = self._make_actor()
         self.policy = TensorDictSequential(self.actor, self.greedy)
-        lcfg = cfg["loss"]
-        self.loss = DQNLoss(self.q, loss_function=lcfg.get("loss_function", "smooth_l1"), delay_value=True,
-                            double_dqn=bool(lcfg.get("double_dqn", False)), action_space=self.env.action_spec)
-        self.loss.make_value_estimator(gamma=lcfg["gamma"])
-        ucfg = cfg["updates"]
-        if ucfg.get("target_update", "hard") == "hard":
-            self.target_updater = HardUpdate(self.loss, value_network_update_interval=int(ucfg["target_update_interval"]))
-        elif ucfg["target_update"] == "soft":
-            self.target_updater = SoftUpdate(self.loss, tau=float(ucfg["tau"]))
-        else:
-            raise ValueError(f"updates.target_update must be 'hard' or 'soft', got {ucfg['target_update']!r}")
-        self.optim = make_optimizer(cfg, self.loss.parameters())
+        self.learner = DQNLearner(self.q, self.env.action_spec, cfg)
         bcfg = cfg["buffer"]
         scratch = bcfg.get("scratch_dir") or (self.run_dir / "buffer_storage")
         self.buffer = make_replay_buffer(int(bcfg["size"]), int(bcfg["batch_size"]), storage=bcfg.get("storage", "tensor"),
@@ -178,10 +117,8 @@ class DQNTrainer:
     def state_dict(self) -> dict:
         return {
             "config": self.cfg,
-            "loss": self.loss.state_dict(),
+            **self.learner.state_dict(),  # "loss", "optim", "target_updater"
             "greedy": self.greedy.state_dict(),
-            "optim": self.optim.state_dict(),
-            "target_updater": {"counter": getattr(self.target_updater, "counter", 0)},
             "counters": dict(self.counters),
             "episode_log": [list(e) for e in self.episode_log],
             "eval_log": [list(e) for e in self.eval_log],
@@ -195,12 +132,10 @@ class DQNTrainer:
 
     def _load(self, path: Path) -> None:
         state = load_checkpoint(path)
+        state["config"] = migrate_config(state["config"])
         check_config_compatible(state["config"], self.cfg, mutable=RESUMABLE_CHANGES, added=self.added_settings)
-        self.loss.load_state_dict(state["loss"])
+        self.learner.load_state_dict(state)
         self.greedy.load_state_dict(state["greedy"])
-        self.optim.load_state_dict(state["optim"])
-        if hasattr(self.target_updater, "counter"):
-            self.target_updater.counter = state["target_updater"]["counter"]
         self.counters.update(state["counters"])
         self.episode_log = [tuple(e) for e in state["episode_log"]]
         self.eval_log = [tuple(e) for e in state["eval_log"]]
@@ -256,17 +191,9 @@ class DQNTrainer:
 
     def _update(self, num_updates: int) -> float | None:
         losses = []
-        max_norm = self.cfg["updates"].get("max_grad_norm")
         for _ in range(num_updates):
             batch = self._sample_batch()
-            loss = self.loss(batch)["loss"]
-            self.optim.zero_grad(set_to_none=True)
-            loss.backward()
-            if max_norm:
-                torch.nn.utils.clip_grad_norm_(self.loss.parameters(), float(max_norm))
-            self.optim.step()
-            self.target_updater.step()
-            losses.append(loss.detach())
+            losses.append(self.learner.update(batch))
             self.counters["updates"] += 1
             self._after_update(batch)
         return float(torch.stack(losses).mean()) if losses else None

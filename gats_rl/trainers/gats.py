@@ -1,21 +1,24 @@
 """GATS (Algorithm 1 of the paper) on TorchRL: DQN whose actions come from a tree search.
 
 The loop is :class:`~gats_rl.trainers.dqn.DQNTrainer`'s (a TorchRL ``Collector``,
-replay buffer, ``DQNLoss``, target updater); what changes:
+replay buffer, ``DQNLoss``, target updater); what changes is the policy, a
+``TensorDictSequential`` of stages that talk through tensordict keys:
 
-* the collector's policy is ``TreeSearchPolicy(model_env, Q)`` followed by
-  ``EGreedyModule``, so every real action is the argmax of the planner's ``Xi``;
-* with ``dyna.enabled``, a Dyna-Q strategy picks transitions from each search tree
-  into a second replay buffer, and every update batch mixes real and generated
-  transitions in the ratio ``dyna.generated_fraction``.
+    TreeSearchPolicy (writes "action", "plan_value", and "search_tree" for Dyna)
+    -> DynaQStage        (dyna.enabled: reads "search_tree", stores generated transitions, drops the tree)
+    -> OptimisticAction  (optimism.enabled: reads "plan_value", writes "action" = argmax Xi + C)
+    -> EGreedyModule     (DQNTrainer's; its epsilon is 0 under optimism)
 
 The model env is the exact model for Goldfish (``planner.model: exact``; the paper's
 study gives GATS the true model) or, for Atari (``planner.model: gdm``), the GDM + RP
-world model, learned online: every ``gdm.update_every`` decision steps one GDM + RP
-step on recency-weighted sequences from the same replay buffer. Options: ``q_prime``
-(leaves bootstrapped by Q', fit on generated frames), ``optimism`` (Wasserstein bonus
-network, actions by ``argmax Xi + C`` instead of epsilon-greedy), ``planner.start_frames``
-(act on Q alone during a warm-up, as the authors' code does).
+world model, learned online by :class:`~gats_rl.world_model.WorldModelLearner` (the
+update step of ``gats-rl gdm train``): every ``world_model.update_every`` decision
+steps, one step on recency-weighted windows of the same replay buffer. Options:
+``q_prime`` (leaves bootstrapped by Q', fit on generated frames), ``optimism``
+(Wasserstein bonus network ``C``, learned like Q by :class:`~gats_rl.value.DQNLearner`),
+``planner.start_frames`` (act on Q alone during a warm-up, as the authors' code does).
+Every update batch mixes real and generated transitions in the ratio
+``dyna.generated_fraction`` when Dyna-Q is on.
 """
 
 from __future__ import annotations
@@ -23,55 +26,47 @@ from __future__ import annotations
 import warnings
 
 import torch
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
+from gats_rl.checkpoint import atomic_replace_dir, load_checkpoint, recover_dir
+from gats_rl.data.replay import make_replay_buffer
 from gats_rl.envs import GoldfishEnv, TrueModelEnv
 from gats_rl.planners import TreeSearchPolicy
-from gats_rl.planners.dyna import make_dyna_strategy, transition_keys
-from gats_rl.trainers.checkpoint import atomic_replace_dir, recover_dir
+from gats_rl.planners.dyna import DynaQStage, make_dyna_strategy, transition_keys
+from gats_rl.planners.search import num_actions_of
 from gats_rl.trainers.dqn import DQNTrainer
-from gats_rl.trainers.replay import make_replay_buffer
+from gats_rl.value import DQNLearner, QPrimeLearner, make_q_network
 
-__all__ = ["GATSTrainer", "DynaRecorder", "make_model_env", "train_gats"]
+__all__ = ["GATSTrainer", "PlanningSwitch", "make_model_env", "make_dyna_stage", "train_gats"]
 
 
 def make_model_env(cfg: dict, env) -> TrueModelEnv:
-    """The env the planner searches on, for ``cfg["planner"]["model"]``."""
+    """The exact model env the planner searches on (``planner.model: exact``)."""
     kind = cfg["planner"].get("model", "exact")
+    if kind != "exact":
+        raise ValueError(f"planner.model must be 'exact' or 'gdm', got {kind!r}")
     base = getattr(env, "base_env", env)
-    if kind == "exact":
-        if isinstance(base, GoldfishEnv):
-            return TrueModelEnv.from_goldfish(base, device=cfg.get("device", "cpu"))
-        raise ValueError(
-            f"planner.model='exact' needs an env with a known model (goldfish); env.name is {cfg['env']['name']!r}. "
-            f"Atari planning uses the learned GDM world model, which lands with the GDM issue."
-        )
-    raise ValueError(f"planner.model must be 'exact' for now, got {kind!r}")
+    if isinstance(base, GoldfishEnv):
+        return TrueModelEnv.from_goldfish(base, device=cfg.get("device", "cpu"))
+    raise ValueError(
+        f"planner.model='exact' needs an env with a known model (goldfish); env.name is {cfg['env']['name']!r}. "
+        f"For Atari use planner.model='gdm', the learned GDM + RP world model (preset gats_pong)."
+    )
 
 
-class DynaRecorder(TensorDictModuleBase):
-    """Runs a :class:`TreeSearchPolicy` and keeps the Dyna-Q ``strategy``'s picks from
-    each search tree in ``self.pending`` (a list of transition tensordicts).
-
-    Reads and writes what the planner does. ``recording = False`` turns the
-    bookkeeping off (evaluation)."""
-
-    def __init__(self, planner: TreeSearchPolicy, strategy, keys):
-        super().__init__()
-        planner.return_tree = True
-        self.planner, self.strategy, self.keys = planner, strategy, list(keys)
-        self.in_keys, self.out_keys = planner.in_keys, planner.out_keys
-        self.pending = []
-        self.recording = True
-
-    def forward(self, tensordict):
-        out = self.planner(tensordict)
-        if self.recording and self.planner.last_tree:
-            picked = self.strategy(self.planner.last_tree, self.planner.value_module)
-            if picked is not None and picked.numel():
-                self.pending.append(picked.select(*self.keys).clone())
-        self.planner.last_tree = None
-        return out
+def make_dyna_stage(dcfg: dict, planner: TreeSearchPolicy, sink) -> DynaQStage:
+    """The ``dyna`` section's strategy as a stage after ``planner`` (built with ``return_tree=True``)."""
+    keys = transition_keys(planner.state_keys)
+    name = dcfg.get("strategy", "leaves")
+    kwargs = {"keys": keys}
+    if name in ("leaves", "random", "geometric"):
+        kwargs["num"] = int(dcfg.get("num", 4))
+    if name == "geometric":
+        kwargs["p"] = float(dcfg.get("p", 0.5))
+    if name == "eps_greedy_path":
+        kwargs["eps"] = float(dcfg.get("eps", 0.1))
+    return DynaQStage(make_dyna_strategy(name, **kwargs), sink, value_module=planner.value_module, keys=keys,
+                      tree_key=planner.tensor_keys.tree)
 
 
 class PlanningSwitch(TensorDictModuleBase):
@@ -89,30 +84,30 @@ class PlanningSwitch(TensorDictModuleBase):
 class GATSTrainer(DQNTrainer):
     """DQN / Double DQN acting through the GATS planner (see the module docstring).
 
-    Config sections on top of the DQN ones (``examples/configs/gats_goldfish.yaml``,
-    ``gats_pong.yaml``): ``planner`` (``depth``, ``model``, ``start_frames``,
-    ``transposition_key``, ``chunk_size``, ``max_tree_bytes``, ``model_dtype``), ``dyna``
-    (``enabled``, ``strategy``, ``num``, ``eps``, ``p``, ``buffer_size``,
-    ``generated_fraction``), and for ``model: gdm`` the ``gdm``, ``q_prime`` and
-    ``optimism`` sections.
+    Config sections on top of the DQN ones (presets ``gats_goldfish``, ``gats_pong``):
+    ``planner`` (``depth``, ``model``, ``start_frames``, ``transposition_key``,
+    ``chunk_size``, ``max_tree_bytes``, ``model_dtype``), ``dyna`` (``enabled``,
+    ``strategy``, ``num``, ``eps``, ``p``, ``buffer_size``, ``generated_fraction``), and
+    for ``model: gdm`` the ``world_model`` (the GDM preset's section plus
+    ``update_every``, ``learning_starts``), ``q_prime`` and ``optimism`` sections.
     """
 
     #: Settings added after the first checkpoints were written, and what their absence means.
-    added_settings = {"gdm.autocast": None, "gdm.model.generator_final_skip": False}
+    added_settings = {"world_model.autocast": None, "world_model.model.generator_final_skip": False,
+                      "world_model.rp_transitions": "all"}
 
-    policy_output_keys = DQNTrainer.policy_output_keys + ("plan_value", "chosen_plan_value")
+    policy_output_keys = DQNTrainer.policy_output_keys + ("plan_value", "chosen_plan_value", "optimistic_value")
 
     def _make_actor(self):
         pcfg = self.cfg["planner"]
         self.world_model = None
         if pcfg.get("model", "exact") == "gdm":
-            from gats_rl.planners.tree import num_actions_of
-            from gats_rl.trainers.gdm import WorldModelLearner
+            from gats_rl.world_model import WorldModelLearner
 
-            gcfg = self.cfg.get("gdm")
-            if not gcfg:
-                raise ValueError("planner.model='gdm' needs a 'gdm' config section (see examples/configs/gats_pong.yaml)")
-            self.world_model = WorldModelLearner(gcfg, num_actions_of(self.env.action_spec), device=self.device)
+            wcfg = self.cfg.get("world_model")
+            if not wcfg:
+                raise ValueError("planner.model='gdm' needs a 'world_model' config section (see preset gats_pong)")
+            self.world_model = WorldModelLearner(wcfg, num_actions_of(self.env.action_spec), device=self.device)
             self.model_env = self.world_model.make_env(self.env.action_spec, device=self.device)
         else:
             self.model_env = make_model_env(self.cfg, self.env)
@@ -120,63 +115,50 @@ class GATSTrainer(DQNTrainer):
         # to the DQN's values on generated frames, bootstraps the leaves (which are generated).
         self.q_prime = None
         leaf_value = self.q
-        if (self.cfg.get("q_prime") or {}).get("enabled", False):
+        qcfg = self.cfg.get("q_prime") or {}
+        if qcfg.get("enabled", False):
             if self.world_model is None:
                 raise ValueError("q_prime.enabled needs planner.model='gdm': Q' learns on generated frames")
-            from gats_rl.objectives.gdm import QPrimeLoss, make_q_prime_optimizer
-            from gats_rl.trainers.dqn import make_q_network
-
-            self.q_prime = make_q_network(self.cfg, self.env).to(self.device)
-            self.q_prime.load_state_dict(self.q.state_dict())  # start from the DQN's weights
-            self.q_prime_loss = QPrimeLoss(self.q_prime, self.q)
-            qcfg = self.cfg["q_prime"]
-            self.q_prime_opt = make_q_prime_optimizer(self.q_prime, lr=float(qcfg.get("lr", 1e-4)),
-                                                      betas=tuple(qcfg.get("betas", (0.5, 0.999))))
-            leaf_value = self.q_prime
+            self.q_prime = QPrimeLearner(make_q_network(self.cfg, self.env).to(self.device), self.q,
+                                         self.world_model.generator, lr=float(qcfg.get("lr", 1e-4)),
+                                         betas=tuple(qcfg.get("betas", (0.5, 0.999))))
+            leaf_value = self.q_prime.network
+        dcfg = self.cfg.get("dyna") or {}
+        use_dyna = bool(dcfg.get("enabled", False)) and int(pcfg["depth"]) > 0
         self.planner = TreeSearchPolicy(
             self.model_env, leaf_value, depth=int(pcfg["depth"]), gamma=float(self.cfg["loss"]["gamma"]),
             transposition_key=pcfg.get("transposition_key"), chunk_size=pcfg.get("chunk_size"),
-            max_tree_bytes=int(pcfg.get("max_tree_bytes", 2**30)),
+            max_tree_bytes=int(pcfg.get("max_tree_bytes", 2**30)), return_tree=use_dyna,
             model_dtype=getattr(torch, pcfg["model_dtype"]) if pcfg.get("model_dtype") else None,
         )
-        self.eval_actor = self.planner
-        dcfg = self.cfg.get("dyna") or {}
+        stages = [self.planner]
         self.dyna = None
-        if dcfg.get("enabled", False) and self.planner.depth > 0:
-            keys = transition_keys(self.planner.state_keys)
-            name = dcfg.get("strategy", "leaves")
-            kwargs = {"keys": keys}
-            if name in ("leaves", "random", "geometric"):
-                kwargs["num"] = int(dcfg.get("num", 4))
-            if name == "geometric":
-                kwargs["p"] = float(dcfg.get("p", 0.5))
-            if name == "eps_greedy_path":
-                kwargs["eps"] = float(dcfg.get("eps", 0.1))
-            self.dyna = DynaRecorder(self.planner, make_dyna_strategy(name, **kwargs), keys)
-            self.generated = make_replay_buffer(int(dcfg.get("buffer_size", 100_000)), int(self.cfg["buffer"]["batch_size"]))
-            actor = self.dyna
-        else:
-            actor = self.planner
+        if use_dyna:
+            self.generated = make_replay_buffer(int(dcfg.get("buffer_size", 100_000)),
+                                                int(self.cfg["buffer"]["batch_size"]))
+            self.dyna = make_dyna_stage(dcfg, self.planner, self.generated)
+            stages.append(self.dyna)
         self.bonus = None
         ocfg = self.cfg.get("optimism") or {}
         if ocfg.get("enabled", False):
-            actor = self._make_optimism(ocfg, actor)
+            stages.append(self._make_optimism(ocfg))
+        actor = TensorDictSequential(*stages) if len(stages) > 1 else self.planner
+        # Evaluation acts greedily on Xi: no optimism bonus, and the Dyna stage (recording
+        # off during evaluate) only drops the tree.
+        self.eval_actor = TensorDictSequential(self.planner, self.dyna) if self.dyna is not None else self.planner
         start = int(pcfg.get("start_frames", 0) or 0)
         if start > 0:
             # The authors' code plans only after a warm-up: act greedily on Q before that.
             actor = PlanningSwitch(self.q, actor, lambda: self.counters["frames"] >= start)
         return actor
 
-    def _make_optimism(self, ocfg, inner):
+    def _make_optimism(self, ocfg):
         """Wasserstein optimism (paper section 4): a bonus network C trained like Q on the
         critic-gap bonus, and actions by argmax Xi + C instead of epsilon-greedy."""
         if self.world_model is None:
             raise ValueError("optimism.enabled needs planner.model='gdm': the bonus comes from the GDM critic")
-        from torchrl.objectives import DQNLoss, HardUpdate
-
-        from gats_rl.models.gdm import make_gdm_critic_module, make_gdm_generator_module
-        from gats_rl.planners.optimism import OptimisticPlanner, WassersteinBonus
-        from gats_rl.trainers.dqn import make_optimizer, make_q_network
+        from gats_rl.models import make_gdm_critic_module, make_gdm_generator_module
+        from gats_rl.planners.optimism import OptimisticAction, WassersteinBonus
 
         n = self.planner.num_actions
         self.bonus = WassersteinBonus(
@@ -184,16 +166,12 @@ class GATSTrainer(DQNTrainer):
             make_gdm_critic_module(n, critic=self.world_model.critic),
             c=float(ocfg.get("c", 1.0)), w_scale=float(ocfg.get("w_scale", 1.0)))
         self.c_net = make_q_network(self.cfg, self.env).to(self.device)
-        self.c_loss = DQNLoss(self.c_net, loss_function=self.cfg["loss"].get("loss_function", "smooth_l1"),
-                              delay_value=True, action_space=self.env.action_spec)
-        self.c_loss.make_value_estimator(gamma=float(self.cfg["loss"]["gamma"]))
-        self.c_target = HardUpdate(self.c_loss, value_network_update_interval=int(
-            self.cfg["updates"]["target_update_interval"]))
-        self.c_optim = make_optimizer(self.cfg, self.c_loss.parameters())
+        # "the same way we learn Q": DQNLoss on the bonus reward (plain DQN, no clipping).
+        self.c_learner = DQNLearner(self.c_net, self.env.action_spec, self.cfg, double_dqn=False, max_grad_norm=None)
         # The paper explores by optimism, not epsilon-greedy.
         for name in ("eps", "eps_init", "eps_end"):
             getattr(self.greedy, name).zero_()
-        return OptimisticPlanner(self.planner, self.c_net, inner=inner)
+        return OptimisticAction.after(self.planner, self.c_net)
 
     def _after_update(self, batch) -> None:
         if self.bonus is None:
@@ -202,23 +180,18 @@ class GATSTrainer(DQNTrainer):
 
         with torch.no_grad():
             bonus = self.bonus(batch.select("pixels", "action", ("next", "pixels")).clone()).get("bonus")
-        loss = self.c_loss(bonus_transitions(batch, bonus))["loss"]
-        self.c_optim.zero_grad(set_to_none=True)
-        loss.backward()
-        self.c_optim.step()
-        self.c_target.step()
+        self.c_learner.update(bonus_transitions(batch, bonus))
 
     def _after_batch(self, data) -> None:
-        self._store_generated()
         if self.world_model is None:
             return
-        gcfg = self.cfg["gdm"]
+        wcfg = self.cfg["world_model"]
         frames = self.counters["frames"]
-        fresh = frames - max(frames - data.numel(), int(gcfg.get("learning_starts", 0)))
+        fresh = frames - max(frames - data.numel(), int(wcfg.get("learning_starts", 0)))
         if fresh <= 0:
             return
         # GDM + RP every `update_every` decision steps (paper: 16, 4x less often than Q).
-        self.counters["gdm_credit"] = self.counters.get("gdm_credit", 0.0) + fresh / float(gcfg["update_every"])
+        self.counters["gdm_credit"] = self.counters.get("gdm_credit", 0.0) + fresh / float(wcfg["update_every"])
         k = int(self.counters["gdm_credit"])
         self.counters["gdm_credit"] -= k
         for _ in range(k):
@@ -227,31 +200,8 @@ class GATSTrainer(DQNTrainer):
                 for name, value in metrics.items():
                     self._log(name, value, frames)
                 if self.q_prime is not None:
-                    self._log("q_prime/q_gap", self._update_q_prime(), frames)
+                    self._log("q_prime/q_gap", self.q_prime.update(self.buffer.sample().to(self.device)), frames)
         self.counters["gdm_updates"] = self.world_model.updates
-
-    def _update_q_prime(self) -> float:
-        """One Q' step: real next stacks vs the same stacks with the newest frame generated."""
-        from gats_rl.envs.world_model import frames_to_uint8
-
-        batch = self.buffer.sample().to(self.device)
-        with torch.no_grad():
-            gen = self.world_model.generator(batch["pixels"], batch["action"])
-            stack = torch.cat([batch["pixels"][:, 1:], frames_to_uint8(gen).unsqueeze(1)], 1)
-        from tensordict import TensorDict
-
-        out = self.q_prime_loss(TensorDict({"pixels": batch["next", "pixels"], "generated_pixels": stack},
-                                           batch.batch_size))
-        self.q_prime_opt.zero_grad(set_to_none=True)
-        out["loss_q_prime"].backward()
-        self.q_prime_opt.step()
-        return float(out["q_gap"])
-
-    def _store_generated(self) -> None:
-        if self.dyna is None or not self.dyna.pending:
-            return
-        self.generated.extend(torch.cat(self.dyna.pending, 0))
-        self.dyna.pending.clear()
 
     def _sample_batch(self):
         if self.dyna is None or len(self.generated) == 0:
@@ -271,10 +221,9 @@ class GATSTrainer(DQNTrainer):
         if self.world_model is not None:
             state["world_model"] = self.world_model.state_dict()
         if self.q_prime is not None:
-            state["q_prime"] = {"net": self.q_prime.state_dict(), "optim": self.q_prime_opt.state_dict()}
+            state["q_prime"] = self.q_prime.state_dict()
         if self.bonus is not None:
-            state["optimism"] = {"loss": self.c_loss.state_dict(), "optim": self.c_optim.state_dict(),
-                                 "target_counter": getattr(self.c_target, "counter", 0)}
+            state["optimism"] = self.c_learner.state_dict()
         return state
 
     def save(self) -> None:
@@ -285,17 +234,12 @@ class GATSTrainer(DQNTrainer):
     def _load(self, path) -> None:
         super()._load(path)
         if self.world_model is not None:
-            from gats_rl.trainers.checkpoint import load_checkpoint
-
             state = load_checkpoint(path)
             self.world_model.load_state_dict(state["world_model"])
             if self.q_prime is not None:
-                self.q_prime.load_state_dict(state["q_prime"]["net"])
-                self.q_prime_opt.load_state_dict(state["q_prime"]["optim"])
+                self.q_prime.load_state_dict(state["q_prime"])
             if self.bonus is not None:
-                self.c_loss.load_state_dict(state["optimism"]["loss"])
-                self.c_optim.load_state_dict(state["optimism"]["optim"])
-                self.c_target.counter = state["optimism"]["target_counter"]
+                self.c_learner.load_state_dict(state["optimism"])
         gen_dir = recover_dir(self.run_dir / "generated_buffer")
         if self.dyna is not None and self.cfg["checkpoint"].get("save_buffer", False) and gen_dir.exists():
             self.generated.loads(gen_dir)

@@ -29,16 +29,20 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictSequential
 from torch import nn
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
+from gats_rl.data.ensemble_replay import EnsembleReplay
 from gats_rl.envs import GoldfishEnv, GoldfishLayout, TrueModelEnv
+from gats_rl.envs.factory import goldfish_layout
 from gats_rl.models.ensemble import EnsembleQValues, StackedEnsemble
 from gats_rl.planners import TreeSearchPolicy, tree_search
-from gats_rl.planners.dyna import make_dyna_strategy
+from gats_rl.planners.dyna import DynaQStage, make_dyna_strategy
+from gats_rl.value.ensemble import EnsembleDQN
 
-__all__ = ["StudyAgent", "EnsembleReplay", "EnsembleDQN", "run_agent", "run_agents", "run_study", "parse_agents"]
+__all__ = ["StudyAgent", "run_agent", "run_agents", "run_study", "parse_agents"]
 
 
 @dataclass(frozen=True)
@@ -71,86 +75,8 @@ def parse_agents(specs) -> list[StudyAgent]:
     return out
 
 
-class EnsembleReplay:
-    """``K`` ring buffers in one set of tensors ``[K, capacity, ...]``.
-
-    ``add(member, data)`` appends rows to their members' rings (any number per
-    member, vectorised); ``sample(batch)`` draws ``[K, batch]`` with independent
-    uniform indices per member. Hand-written because TorchRL's buffers sample over the
-    whole storage, and the study needs ``K`` independent memories sampled in one gather.
-    """
-
-    def __init__(self, num_members: int, capacity: int, example: TensorDict, generator: torch.Generator):
-        self.K, self.capacity, self.generator = num_members, capacity, generator
-        self.data = example[:1].expand(num_members, capacity).clone().zero_()
-        self.ptr = torch.zeros(num_members, dtype=torch.long)
-        self.size = torch.zeros(num_members, dtype=torch.long)
-
-    def add(self, member: torch.Tensor, rows: TensorDict) -> None:
-        member = member.reshape(-1)
-        if member.numel() == 0:
-            return
-        order = torch.argsort(member, stable=True)
-        member, rows = member[order], rows[order]
-        counts = torch.bincount(member, minlength=self.K)
-        starts = torch.cumsum(counts, 0) - counts
-        rank = torch.arange(member.numel()) - starts[member]
-        slot = (self.ptr[member] + rank) % self.capacity
-        self.data[member, slot] = rows
-        self.ptr = (self.ptr + counts) % self.capacity
-        self.size = torch.clamp(self.size + counts, max=self.capacity)
-
-    def sample(self, batch: int) -> TensorDict:
-        u = torch.rand(self.K, batch, generator=self.generator)
-        idx = (u * self.size.unsqueeze(-1)).long()
-        return self.data[torch.arange(self.K).unsqueeze(-1), idx]
-
-
-class EnsembleDQN:
-    """DQN for ``K`` members at once: Huber TD loss (TD error clipped to +-1), a target
-    copy synced every ``target_every`` updates' worth of steps, and SGD with momentum on
-    the stacked parameters (elementwise, so each member's step is its own)."""
-
-    def __init__(self, ensemble: StackedEnsemble, *, gamma: float, lr: float, momentum: float, optim: str = "sgd"):
-        self.ensemble, self.gamma = ensemble, gamma
-        self.target = ensemble.frozen_params()
-        params = list(ensemble.parameters())
-        if optim == "sgd":
-            self.opt = torch.optim.SGD(params, lr=lr, momentum=momentum)
-        elif optim == "adam":
-            self.opt = torch.optim.Adam(params, lr=lr)
-        else:
-            raise ValueError(f"optim must be 'sgd' or 'adam', got {optim!r}")
-
-    def loss(self, batch: TensorDict) -> torch.Tensor:
-        """Per-member mean Huber loss ``[K]`` on a ``[K, B]`` batch."""
-        q = self.ensemble(batch["observation"])  # [K, B, A]
-        q_sa = q.gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)
-        with torch.no_grad():
-            q_next = self.ensemble(batch["next", "observation"], self.target).max(-1).values
-            target = batch["next", "reward"].squeeze(-1) + self.gamma * (~batch["next", "terminated"].squeeze(-1)) * q_next
-        return nn.functional.smooth_l1_loss(q_sa, target, reduction="none").mean(-1)
-
-    def update(self, batch: TensorDict) -> torch.Tensor:
-        per_member = self.loss(batch)
-        self.opt.zero_grad(set_to_none=True)
-        per_member.sum().backward()
-        self.opt.step()
-        return per_member.detach()
-
-    def sync_target(self) -> None:
-        self.target = self.ensemble.frozen_params()
-
-
 def _make_layout(cfg: dict) -> GoldfishLayout:
-    g = dict(cfg["env"]["goldfish"])
-    for key in ("start", "bucket"):
-        if g.get(key) is not None:
-            g[key] = tuple(g[key])
-    if g.get("sharks") is not None:
-        g["sharks"] = tuple(tuple(s) for s in g["sharks"])
-    g["gamma"] = cfg["gamma"]
-    return GoldfishLayout(**g)
+    return goldfish_layout(cfg["env"]["goldfish"], cfg["loss"]["gamma"])
 
 
 def _all_cells(layout: GoldfishLayout):
@@ -175,8 +101,8 @@ def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = T
     layout = _make_layout(cfg)
     K = len(seeds)
     M = len(agents) * K
-    steps = int(cfg["steps"])
-    gamma = float(cfg["gamma"])
+    steps = int(cfg["study"]["steps"])
+    gamma = float(cfg["loss"]["gamma"])
     base_seed = int(seeds[0])
     torch.manual_seed(base_seed * 7919 + 1)
     gen = torch.Generator().manual_seed(base_seed + 17)
@@ -218,8 +144,17 @@ def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = T
     member = torch.arange(M).unsqueeze(-1)
     td = env.reset()
     td["member"] = member.clone()
-    replay = EnsembleReplay(M, int(cfg["buffer_size"]), example, gen)
-    eps = float(cfg["eps"])
+    replay = EnsembleReplay(M, int(cfg["buffer"]["size"]), example, gen)
+    policy = planner
+    if strategy is not None:
+        def store_generated(picked):
+            # Only the Dyna agents' members learn from generated transitions.
+            owner = picked["member"].reshape(-1)
+            mine = dyna_member[owner]
+            replay.add(owner[mine], picked[mine].select(*example.keys(True, True)))
+
+        policy = TensorDictSequential(planner, DynaQStage(strategy, store_generated, value_module=planner.value_module))
+    eps = float(cfg["exploration"]["eps"])
     cells = _all_cells(layout)
     q_star = layout.q_star(gamma)
     q_star_cells = q_star[cells[:, 0], cells[:, 1]]  # [C, 4]
@@ -227,9 +162,10 @@ def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = T
     episodes = [[] for _ in range(M)]  # (step, return)
     running = torch.zeros(M)
     errors = []  # (step, e_Q per member, planner error per member)
-    learning_starts, update_every = int(cfg["learning_starts"]), int(cfg["update_every"])
-    target_every, eval_every = int(cfg["target_update_steps"]), int(cfg.get("eval_every", 0) or 0)
-    batch_size = int(cfg["batch_size"])
+    ucfg = cfg["updates"]
+    learning_starts, update_every = int(ucfg["learning_starts"]), int(ucfg["update_every"])
+    target_every, eval_every = int(ucfg["target_update_steps"]), int(cfg["study"].get("eval_every", 0) or 0)
+    batch_size = int(cfg["buffer"]["batch_size"])
     names = ", ".join(a.name for a in agents)
     bar = tqdm(total=steps, desc=names if len(agents) == 1 else f"{len(agents)} agents x {K} seeds", unit="step",
                disable=not progress, mininterval=1.0)
@@ -250,14 +186,7 @@ def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = T
     t0 = time.perf_counter()
     for step in range(1, steps + 1):
         with torch.no_grad():
-            planner(td)
-        if strategy is not None and planner.last_tree:
-            picked = strategy(planner.last_tree, planner.value_module)
-            if picked is not None and picked.numel():
-                owner = picked["member"].reshape(-1)
-                mine = dyna_member[owner]
-                replay.add(owner[mine], picked[mine].select(*example.keys(True, True)))
-            planner.last_tree = None
+            policy(td)
         explore = torch.rand(M, generator=gen) < eps
         td["action"] = torch.where(explore, torch.randint(4, (M,), generator=gen), td["action"])
         td = env.step(td)
@@ -450,15 +379,16 @@ def _run_group(agents, cfg, seeds, progress_queue=None):
 
 
 def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
-    """Runs every agent of ``cfg["agents"]`` over ``cfg["seeds"]`` seeds and writes
+    """Runs every agent of ``cfg["study"]["agents"]`` over ``cfg["study"]["seeds"]`` seeds and writes
     ``returns.csv``, ``errors.csv``, ``returns.png``, ``errors.png``, ``table.md`` and
     ``summary.json`` under ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    agents = parse_agents(cfg["agents"])
-    seeds = list(range(int(cfg.get("seed", 0)), int(cfg.get("seed", 0)) + int(cfg["seeds"])))
+    scfg = cfg["study"]
+    agents = parse_agents(scfg["agents"])
+    seeds = list(range(int(cfg.get("seed", 0)), int(cfg.get("seed", 0)) + int(scfg["seeds"])))
     t0 = time.perf_counter()
-    groups = _split_agents(agents, int(cfg.get("workers", 1)))
+    groups = _split_agents(agents, int(scfg.get("workers", 1)))
     if len(groups) == 1:
         # All agents in one batch: one tree search per step serves every depth.
         results = run_agents(agents, cfg, seeds, progress=progress)
@@ -473,7 +403,7 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
             updates = manager.Queue()
             jobs = [pool.apply_async(_run_group, (g, cfg, seeds, updates)) for g in groups]
             # Steps per seed, averaged over the groups running side by side.
-            bar = tqdm(total=int(cfg["steps"]), desc=f"{len(agents)} agents x {len(seeds)} seeds",
+            bar = tqdm(total=int(scfg["steps"]), desc=f"{len(agents)} agents x {len(seeds)} seeds",
                        unit="step", disable=not progress, mininterval=1.0,
                        bar_format="{l_bar}{bar}| {n:.0f}/{total} [{elapsed}<{remaining}]")
             while not all(j.ready() for j in jobs):
@@ -499,10 +429,10 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
         for res in results:
             for step, e_q, e_plan in res["errors"]:
                 for seed, a, b in zip(res["seeds"], e_q, e_plan):
-                    w.writerow([res["agent"], seed, step, f"{a:.6g}", f"{b:.6g}", f"{cfg['gamma'] ** res['depth'] * a:.6g}"])
+                    w.writerow([res["agent"], seed, step, f"{a:.6g}", f"{b:.6g}", f"{cfg['loss']['gamma'] ** res['depth'] * a:.6g}"])
     rows = summarize(results)
-    plot_curves(results, out / "returns.png", smooth=int(cfg.get("smooth", 50)), steps=int(cfg["steps"]))
-    plot_errors(results, float(cfg["gamma"]), out / "errors.png")
+    plot_curves(results, out / "returns.png", smooth=int(scfg.get("smooth", 50)), steps=int(scfg["steps"]))
+    plot_errors(results, float(cfg["loss"]["gamma"]), out / "errors.png")
     table = write_table(rows, out / "table.md")
     summary = {"wall_s": wall, "agents": rows, "config": copy.deepcopy(cfg)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

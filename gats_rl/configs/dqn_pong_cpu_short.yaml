@@ -1,5 +1,5 @@
 # A short Double DQN Pong run for a CPU (100k agent steps): checks the pipeline end to end, does not learn Pong.
-base: dqn_pong
+defaults: [dqn_pong]
 env:
   num_envs: 2                # ALE's threaded vector backend
 collector:

@@ -1,6 +1,8 @@
-# GDM + reward predictor on collected Pong frames (`gats-rl gdm train`). Sources: "A" = paper appendix "GDM Architecture and parameters", "S5" = paper section 5 (GATS experiments), "choice" = ours.
-seed: 0
-device: cpu
+# The GATS world model for Pong: GDM generator + Wasserstein critic + reward predictor, their losses,
+# optimisers, sampler and batch. One definition shared by `gats-rl gdm train` (preset gdm_pong) and the GATS
+# loop (preset gats_pong), which load it with `defaults: [world_model: pong]`.
+# Sources: "A" = paper appendix "GDM Architecture and parameters", "S5" = paper section 5 (GATS experiments),
+# "choice" = ours.
 model:
   generator_channels: [32, 32, 64, 128, 256, 512, 512]  # A: encoder widths (decoder mirrors them); tests use [8, 8, 16, 16, 32, 32, 32]
   generator_final_skip: false  # A: "the last layer of decoder is not concatenated"; true = pix2pix's outermost skip (42x42) too
@@ -27,22 +29,6 @@ sampler:
   half_life: 100000              # choice: weight halves every 100k writes (the paper gives no weights)
   power: null                    # choice: alternative heavy-tailed weights (1 + age)^-power instead of half_life
   uniform_mix: 0.1               # choice: 10% of the probability spread uniformly so old data stays in play
-train:
-  batch_size: 128                # S5: mini-batches of size 128
-  iterations: 3000               # A: domain transfer trained "over approximately 3,000 training iterations"
-  rp_transitions: all            # choice: the RP trains on all k transitions of each window (`first`: one per window, batch 128)
-  autocast: null                 # choice: null = float32; bfloat16 = torch.autocast (2x faster steps on CPUs with AMX/AVX-512 BF16, docs/benchmarks.md)
-guard:
-  max_abs_wasserstein: 1000.0    # choice: spectral norm keeps the critic's estimate O(1); 1000 means it has blown up
-  max_abs_critic_loss: 1000.0    # choice
-  max_rollbacks: 3               # choice: then stop with an error
-  lr_factor: 1.0                 # choice: learning rates x this after each rollback (1 = keep the paper's)
-logging:
-  backend: csv                   # torchrl.record.loggers (csv, tensorboard, wandb, mlflow)
-  log_interval: 25               # choice: iterations between log rows (train means + fixed test batch)
-  image_interval: 250            # choice: iterations between image grids
-  test_sequences: 16             # choice: fixed held-out windows for test metrics and images
-  image_sequences: 4             # choice: of which drawn in the grids (the paper shows four test images)
-  progress: true
-checkpoint:
-  interval: 250                  # choice: iterations between checkpoints (each is also the rollback point)
+batch_size: 128                  # S5: mini-batches of size 128
+rp_transitions: all              # choice: the RP trains on all k transitions of each window (`first`: one per window)
+autocast: null                   # choice: null = float32; bfloat16 = torch.autocast (2x faster steps on CPUs with AMX/AVX-512 BF16, docs/benchmarks.md)

@@ -16,17 +16,9 @@ from torchrl.data import Bounded, Categorical, Composite, OneHot, TensorSpec, Un
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from gats_rl.envs.goldfish import GoldfishEnv, GoldfishLayout
+from gats_rl.planners.search import decode_actions
 
-__all__ = ["TrueModelEnv", "GoldfishTrueModel", "action_index"]
-
-
-def action_index(action: torch.Tensor, spec: TensorSpec) -> torch.Tensor:
-    """Categorical index of ``action`` under ``spec`` (one-hot or categorical)."""
-    if isinstance(spec, OneHot):
-        return action.to(torch.uint8).argmax(-1)
-    if spec.shape and spec.shape[-1] == 1:
-        return action.squeeze(-1).long()
-    return action.long()
+__all__ = ["TrueModelEnv", "GoldfishTrueModel"]
 
 
 class TrueModelEnv(ModelBasedEnvBase):
@@ -70,14 +62,11 @@ class TrueModelEnv(ModelBasedEnvBase):
              for k in ("done", "terminated", "truncated")},
             device=self.device,
         )
+        # The model reads its whole observation back as state: TorchRL's state spec says
+        # so, and it is what a planner carries from node to node.
+        self.state_spec = self.observation_spec.clone()
         self._state_keys = list(self.observation_spec.keys(True, True))
         self.start_state = None if start_state is None else start_state.to(self.device)
-
-    @property
-    def planning_state_keys(self) -> list:
-        """The keys that make a node's state for a planner (not TorchRL's ``state_keys``,
-        which name the non-action inputs of ``state_spec``)."""
-        return list(self._state_keys)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         if tensordict is not None and all(k in tensordict.keys(True, True) for k in self._state_keys):
@@ -150,15 +139,13 @@ class GoldfishTrueModel(TensorDictModuleBase):
     def __init__(self, env: GoldfishEnv):
         super().__init__()
         self.layout = env.layout
-        self.action_encoding = env.action_encoding
+        self.action_spec = env.action_spec_unbatched
         self.register_buffer("grid", env.layout.terminal_grid(env.device), persistent=False)
         self.register_buffer("scale", env._scale.clone(), persistent=False)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action")
-        if self.action_encoding == "one_hot":
-            action = action.to(torch.uint8).argmax(-1)
-        nxt, reward, terminated = self.layout.transition(tensordict.get("position"), action.long(), self.grid)
+        action = decode_actions(tensordict.get("action"), self.action_spec)
+        nxt, reward, terminated = self.layout.transition(tensordict.get("position"), action, self.grid)
         tensordict.set("observation", nxt.to(torch.float32) / self.scale)
         tensordict.set("position", nxt)
         tensordict.set("reward", reward.unsqueeze(-1))

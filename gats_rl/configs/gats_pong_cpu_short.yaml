@@ -1,6 +1,6 @@
 # A short GATS-1 Pong run for a CPU: the whole loop end to end (planning on the GDM, GDM + RP updates,
 # Double DQN); it does not learn Pong. Smaller GDM batches keep an update at a few seconds on 2 cores.
-base: gats_pong
+defaults: [gats_pong]
 collector:
   total_frames: 3000
   init_random_frames: 1000
@@ -13,7 +13,7 @@ updates:
   target_update_interval: 500
 planner:
   start_frames: 1000
-gdm:
+world_model:
   learning_starts: 1000
   batch_size: 16             # paper: 128 (about 11 s per update here at full width)
 eval:

@@ -37,34 +37,58 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Categorical, OneHot, TensorSpec
 from torchrl.envs import EnvBase
 
-__all__ = ["TreeSearchPolicy", "TreeSearchResult", "tree_search", "encode_actions", "tree_size"]
+__all__ = ["TreeSearchResult", "tree_search", "encode_actions", "decode_actions", "planning_state_keys", "tree_size",
+           "num_actions_of"]
 
 
 def encode_actions(index: torch.Tensor, spec: TensorSpec) -> torch.Tensor:
-    """Action indices ``[N]`` in the encoding of ``spec`` (one-hot or categorical, no batch dims)."""
+    """Action indices ``[N]`` in the encoding of ``spec`` (one-hot or categorical, no batch
+    dims), through the spec's own conversion (``Categorical.to_one_hot``)."""
     if isinstance(spec, OneHot):
-        return torch.nn.functional.one_hot(index, spec.space.n).to(spec.dtype)
-    if isinstance(spec, Categorical):
-        if spec.shape == torch.Size([]):
-            return index.to(spec.dtype)
-        if spec.shape == torch.Size([1]):
-            return index.to(spec.dtype).unsqueeze(-1)
+        return spec.to_categorical_spec().to_one_hot(index).to(spec.dtype)
+    if isinstance(spec, Categorical) and spec.shape in (torch.Size([]), torch.Size([1])):
+        return index.to(spec.dtype).reshape(*index.shape, *spec.shape)
     raise ValueError(
         f"the planner enumerates a single discrete action: it needs a OneHot or Categorical action spec of "
         f"shape () or (1,), got {type(spec).__name__} of shape {tuple(spec.shape)}"
     )
 
 
-def default_state_keys(model_env: EnvBase) -> list:
-    """The keys that make a node's state: ``model_env.planning_state_keys`` when the env
-    names them, else all its observation keys."""
-    keys = getattr(model_env, "planning_state_keys", None)
-    return list(keys) if keys is not None else list(model_env.full_observation_spec.keys(True, True))
+def decode_actions(action: torch.Tensor, spec: TensorSpec) -> torch.Tensor:
+    """The categorical index of ``action`` in the encoding of ``spec`` (``OneHot.to_categorical``)."""
+    if isinstance(spec, OneHot):
+        return spec.to_categorical(action)
+    if spec.shape == torch.Size([1]):
+        return action.squeeze(-1).long()
+    return action.long()
+
+
+def planning_state_keys(model_env: EnvBase, value_module: TensorDictModuleBase | None = None) -> list:
+    """The keys a planner carries from node to node.
+
+    They are what ``model_env.step`` reads besides the action (its ``full_state_spec``,
+    TorchRL's name for those inputs; the observation keys when the env declares no state
+    spec), followed by whatever else ``value_module`` reads at the leaves. Raises a
+    ``ValueError`` naming both sides when the value module reads a key the model env
+    neither reads nor writes."""
+    state = list(model_env.full_state_spec.keys(True, True))
+    observed = list(model_env.full_observation_spec.keys(True, True))
+    keys = state or observed
+    if value_module is not None:
+        missing = [k for k in value_module.in_keys if k not in keys and k not in observed]
+        if missing:
+            raise ValueError(
+                f"the value module reads {missing}, which the model env {type(model_env).__name__} does not provide: "
+                f"its state keys are {state}, its observation keys {observed}. Rename the value module's keys or "
+                f"the env's (e.g. TreeSearchPolicy(..., state_keys=...)), or wrap the value module."
+            )
+        keys += [k for k in value_module.in_keys if k not in keys]
+    return keys
 
 
 def num_actions_of(spec: TensorSpec) -> int:
@@ -144,8 +168,8 @@ def tree_search(
         depth: the tree depth, or one depth per root (int64 ``[B]``): roots of
             different depths share the levels they have in common, so agents of several
             depths can plan in one search.
-        state_keys: the keys that make a node's state (default: the model env's
-            observation keys).
+        state_keys: the keys that make a node's state (default:
+            :func:`planning_state_keys` of the model env and the value module).
         transposition_key: merge the nodes of a level that share this key's value (a
             list of keys of one dtype: their concatenation).
         chunk_size: step at most this many nodes per ``model_env.step`` call.
@@ -172,7 +196,7 @@ def tree_search(
     action_spec = model_env.full_action_spec[model_env.action_key]
     num_actions = num_actions_of(action_spec)
     if state_keys is None:
-        state_keys = default_state_keys(model_env)
+        state_keys = planning_state_keys(model_env, value_module)
     missing = [k for k in state_keys if k not in root.keys(True, True)]
     if missing:
         raise KeyError(
@@ -295,94 +319,3 @@ def tree_search(
     )
 
 
-class TreeSearchPolicy(TensorDictModuleBase):
-    """The GATS planner as a TorchRL policy.
-
-    Reads the model env's state keys (its observation keys unless ``state_keys`` is
-    given) from a root tensordict of batch ``[B]`` (or ``[]``). Writes ``action_key``
-    (the argmax of ``Xi`` in the model env's action encoding), ``plan_value_key``
-    (``Xi(x, a)``, ``[B, A]``) and ``chosen_plan_value_key`` (``[B, 1]``).
-    With ``return_tree=True`` the last search's per-level transitions are kept in
-    ``self.last_tree`` (a list of tensordicts, see :class:`TreeSearchResult`).
-
-    Args:
-        model_env: batch-unlocked TorchRL env used as the model (true or learned).
-        value_module: a ``QValueActor`` or any module writing ``value_key`` ``[N, A]``.
-        depth: tree depth ``H`` (0 = greedy Q).
-        gamma: discount.
-        transposition_key: opt-in exact merge of equal states per level.
-        chunk_size: cap on nodes per model call.
-        max_tree_bytes: node-budget guard (see :func:`tree_search`).
-        model_dtype: autocast dtype for the model env (see :func:`tree_search`).
-    """
-
-    def __init__(
-        self,
-        model_env: EnvBase,
-        value_module: TensorDictModuleBase,
-        *,
-        depth: int | torch.Tensor,
-        gamma: float = 0.99,
-        state_keys: Sequence | None = None,
-        action_key="action",
-        value_key="action_value",
-        plan_value_key="plan_value",
-        chosen_plan_value_key="chosen_plan_value",
-        transposition_key=None,
-        chunk_size: int | None = None,
-        max_tree_bytes: int = 4 * 2**30,
-        return_tree: bool = False,
-        model_dtype: torch.dtype | None = None,
-    ):
-        super().__init__()
-        if model_env.batch_locked:
-            raise ValueError(
-                f"the planner steps whole tree levels of any size: model_env must be batch-unlocked, but "
-                f"{type(model_env).__name__} is locked to batch_size {tuple(model_env.batch_size)}"
-            )
-        self.model_env = model_env
-        self.value_module = value_module
-        # An int, or one depth per root (int64 [B]) when the roots are of several agents.
-        self.depth = depth if isinstance(depth, torch.Tensor) else int(depth)
-        self.gamma = float(gamma)
-        self.state_keys = list(state_keys) if state_keys is not None else default_state_keys(model_env)
-        self.action_key = action_key
-        self.value_key = value_key
-        self.plan_value_key = plan_value_key
-        self.chosen_plan_value_key = chosen_plan_value_key
-        self.transposition_key = transposition_key
-        self.chunk_size = chunk_size
-        self.max_tree_bytes = max_tree_bytes
-        self.return_tree = return_tree
-        self.model_dtype = model_dtype
-        self.action_spec = model_env.full_action_spec[model_env.action_key]
-        self.num_actions = num_actions_of(self.action_spec)
-        self.in_keys = list(self.state_keys)
-        self.out_keys = [action_key, plan_value_key, chosen_plan_value_key]
-        self.last_tree: list[TensorDictBase] | None = None
-
-    @torch.no_grad()
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        unbatched = tensordict.batch_dims == 0
-        root = tensordict.unsqueeze(0) if unbatched else tensordict
-        if root.batch_dims != 1:
-            root = root.reshape(-1)
-        result = tree_search(
-            root, self.model_env, self.value_module, depth=self.depth, gamma=self.gamma,
-            state_keys=self.state_keys, value_key=self.value_key, transposition_key=self.transposition_key,
-            chunk_size=self.chunk_size, max_tree_bytes=self.max_tree_bytes, return_levels=self.return_tree,
-            model_dtype=self.model_dtype,
-        )
-        self.last_tree = result.levels
-        shape = tensordict.batch_size
-        values = result.values.reshape(*shape, self.num_actions)
-        action = encode_actions(result.action, self.action_spec).reshape(*shape, *self.action_spec.shape)
-        tensordict.set(self.action_key, action)
-        tensordict.set(self.plan_value_key, values)
-        tensordict.set(self.chosen_plan_value_key, values.max(-1, keepdim=True).values)
-        return tensordict
-
-
-def make_tree_levels_td(levels: list[TensorDictBase]) -> TensorDict:
-    """The per-level transitions as one tensordict ``{"level_0": ..., "level_1": ...}``."""
-    return TensorDict({f"level_{d}": lvl for d, lvl in enumerate(levels)}, batch_size=[])

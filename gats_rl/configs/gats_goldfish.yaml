@@ -1,5 +1,5 @@
-# GATS with the true model on the Goldfish gridworld (the paper's study; the full study preset comes with issue 5).
-base: dqn_goldfish
+# GATS with the true model on the Goldfish gridworld, one agent through the TorchRL Collector loop (the study of several agents side by side is `gats-rl goldfish`, preset goldfish_study).
+defaults: [dqn_goldfish]
 planner:
   depth: 2                   # paper's study: 1, 2, 4, 10 (0 = plain DQN)
   model: exact               # the exact model, as the paper gives GATS in this study

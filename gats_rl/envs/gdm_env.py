@@ -80,6 +80,10 @@ class GATSWorldModelEnv(ModelBasedEnvBase):
              reward_probs_key: Bounded(0.0, 1.0, shape=(num_reward_classes,), dtype=torch.float32, device=self.device)},
             device=self.device,
         )
+        # What a step reads besides the action, and all a planner carries from node to node.
+        self.state_spec = Composite(
+            {pixels_key: Bounded(0, 255, shape=self.frame_shape, dtype=torch.uint8, device=self.device)},
+            device=self.device)
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
         self.full_done_spec = Composite(
             {k: Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
@@ -101,11 +105,6 @@ class GATSWorldModelEnv(ModelBasedEnvBase):
         probs[..., self.num_reward_classes // 2] = 1.0
         return TensorDict({self.pixels_key: pixels, self.reward_probs_key: probs, "done": done,
                            "terminated": done.clone(), "truncated": done.clone()}, batch_size=shape, device=self.device)
-
-    @property
-    def planning_state_keys(self) -> list:
-        """What a planner carries from node to node: the frame stack only."""
-        return [self.pixels_key]
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         td = tensordict.select(self.pixels_key, "action").copy()

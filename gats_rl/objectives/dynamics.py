@@ -1,9 +1,7 @@
-"""Losses of the GATS world model: GDM (WGAN + L1 + L2, multi-step), reward predictor
-and Q' (the Q network that sees generated frames).
-
-All three are TorchRL ``LossModule``s: keys are set with ``.set_keys(...)``
-(``_AcceptedKeys`` below), ``forward`` returns a ``TensorDict`` whose ``"loss_*"``
-entries are to be minimised, and the other entries are detached diagnostics.
+"""The GDM loss: Wasserstein critic + 10 L1 + 90 L2 on the generator's own multi-step
+rollouts (paper appendix "GDM Architecture and parameters"), as a TorchRL
+``LossModule`` (keys set with ``.set_keys(...)``; ``"loss_*"`` entries are minimised,
+the others are detached diagnostics), and the paper's optimisers.
 """
 
 from __future__ import annotations
@@ -12,40 +10,22 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
-from gats_rl.models.gdm import (
-    REWARD_CLASSES,
+from gats_rl.models import (
     GDMCritic,
     GDMGenerator,
-    RewardPredictor,
     action_to_one_hot,
-    frames_from_gdm,
     frames_to_gdm,
-    reward_to_class,
 )
+from gats_rl.objectives._utils import _unwrap
 
-__all__ = [
-    "GDMLoss",
-    "RewardPredictorLoss",
-    "QPrimeLoss",
-    "make_gdm_optimizers",
-    "make_reward_predictor_optimizer",
-    "make_q_prime_optimizer",
-    "reward_metrics",
-]
+__all__ = ["GDMLoss", "make_gdm_optimizers"]
 
 
-def _unwrap(module: nn.Module) -> nn.Module:
-    """The plain network inside a ``TensorDictModule`` (the losses call networks on
-    tensors because they feed them reshaped, concatenated batches)."""
-    return module.module if isinstance(module, TensorDictModule) else module
-
-
-# ---------------------------------------------------------------------------- GDM
 class _ReverseGrad(torch.autograd.Function):
     """Identity forward; multiplies the gradient by ``-scale`` backward (the gradient
     reversal layer of Ganin & Lempitsky, 2015)."""
@@ -72,7 +52,7 @@ class GDMLoss(LossModule):
       ``action_seq_len = L > 1``, prepend the ``L - 1`` earlier actions
       (``[B, L - 1 + k']``).
 
-    :func:`gats_rl.trainers.samplers.gdm_batch_from_sequences` builds this layout from
+    :func:`gats_rl.data.samplers.gdm_batch_from_sequences` builds this layout from
     a replay sample of ``k`` consecutive transitions.
 
     The generator rolls out ``k`` steps from ``f1..f4`` on its own outputs
@@ -280,182 +260,3 @@ def make_gdm_optimizers(
     return opt_g, opt_c
 
 
-# ---------------------------------------------------------------- reward predictor
-def reward_metrics(prediction: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Classification metrics of the reward predictor.
-
-    Args:
-        prediction: logits/probabilities ``[N, 3]`` or predicted class indices ``[N]``.
-        target: true rewards (float, any sign-valued; ``[N]`` or ``[N, 1]``) or class
-            indices (integer ``[N]``).
-
-    Returns:
-        ``mistakes_per_1000``: wrong predictions per 1,000 transitions;
-        ``recall``: ``[3]`` per-class recall (NaN for a class absent from ``target``);
-        ``confusion``: ``[3, 3]`` counts, rows = true class, columns = predicted;
-        ``accuracy``.
-    """
-    pred = prediction.argmax(-1) if prediction.is_floating_point() and prediction.ndim >= 2 else prediction
-    pred = pred.reshape(-1).long()
-    tgt = target if not target.is_floating_point() else reward_to_class(target)
-    tgt = tgt.reshape(-1).long()
-    n = len(REWARD_CLASSES)
-    confusion = torch.bincount(tgt * n + pred, minlength=n * n).reshape(n, n)
-    support = confusion.sum(1)
-    recall = confusion.diagonal().double() / support.double()  # 0/0 -> NaN for absent classes
-    wrong = (pred != tgt).sum()
-    total = max(tgt.numel(), 1)
-    return {
-        "mistakes_per_1000": wrong.double() * 1000.0 / total,
-        "recall": recall,
-        "confusion": confusion,
-        "accuracy": 1.0 - wrong.double() / total,
-    }
-
-
-class RewardPredictorLoss(LossModule):
-    """Cross-entropy of the reward predictor over the 3 clipped-reward classes.
-
-    Reads (keys settable with ``set_keys``) ``"pixels"`` (state stack ``[B, 4, H, W]``),
-    ``"action"`` (categorical or one-hot), ``("next", "pixels")`` (next frame or next
-    stack) and the true reward ``("next", "reward")`` (``[B, 1]``; its sign is the class).
-    Writes ``loss_reward`` and diagnostics ``accuracy``, ``mistakes_per_1000``.
-
-    Args:
-        reward_predictor: a :class:`RewardPredictor` (or a ``TensorDictModule`` around one).
-        class_weights: optional ``[3]`` cross-entropy weights (reward events are rare).
-    """
-
-    @dataclass
-    class _AcceptedKeys:
-        """Configurable tensordict keys.
-
-        Attributes:
-            pixels (NestedKey): state stack. Defaults to ``"pixels"``.
-            action (NestedKey): action. Defaults to ``"action"``.
-            next_pixels (NestedKey): next frame/stack. Defaults to ``("next", "pixels")``.
-            reward (NestedKey): true reward. Defaults to ``("next", "reward")``.
-        """
-
-        pixels: NestedKey = "pixels"
-        action: NestedKey = "action"
-        next_pixels: NestedKey = ("next", "pixels")
-        reward: NestedKey = ("next", "reward")
-
-    tensor_keys: _AcceptedKeys
-    default_keys = _AcceptedKeys
-    out_keys = ["loss_reward", "accuracy", "mistakes_per_1000"]
-
-    def __init__(self, reward_predictor: RewardPredictor | TensorDictModule, *,
-                 class_weights: torch.Tensor | None = None):
-        super().__init__()
-        self.reward_predictor = _unwrap(reward_predictor)
-        if class_weights is not None:
-            class_weights = torch.as_tensor(class_weights, dtype=torch.float32)
-        self.register_buffer("class_weights", class_weights)
-
-    @property
-    def in_keys(self):
-        k = self.tensor_keys
-        return [k.pixels, k.action, k.next_pixels, k.reward]
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        k = self.tensor_keys
-        logits = self.reward_predictor(tensordict.get(k.pixels), tensordict.get(k.action),
-                                       tensordict.get(k.next_pixels))
-        target = reward_to_class(tensordict.get(k.reward)).reshape(-1)
-        logits = logits.reshape(-1, logits.shape[-1])
-        loss = nn.functional.cross_entropy(logits, target, weight=self.class_weights)
-        with torch.no_grad():
-            wrong = (logits.argmax(-1) != target).float().mean()
-        return TensorDict({"loss_reward": loss, "accuracy": 1.0 - wrong, "mistakes_per_1000": wrong * 1000.0},
-                          batch_size=[])
-
-
-def make_reward_predictor_optimizer(reward_predictor: nn.Module | RewardPredictorLoss, *, lr: float = 1e-4,
-                                    betas: tuple[float, float] = (0.5, 0.999), weight_decay: float = 0.0):
-    """Adam for the RP. The paper gives no RP optimiser; this reuses the GDM generator's
-    Adam settings without weight decay."""
-    if isinstance(reward_predictor, RewardPredictorLoss):
-        reward_predictor = reward_predictor.reward_predictor
-    return torch.optim.Adam(_unwrap(reward_predictor).parameters(), lr=lr, betas=betas, weight_decay=weight_decay)
-
-
-# ---------------------------------------------------------------------------- Q'
-class QPrimeLoss(LossModule):
-    """L2 between Q' on generated frames and the DQN's Q on the matching real frames.
-
-    ``loss_q_prime = mean_{b, a} (Q'(x̂_b)[a] - Q(x_b)[a])^2`` with Q(x) detached: Q' learns
-    to give generated states the values the DQN gives real ones (the paper's "Q function
-    on generated frames"); the DQN itself is not trained here.
-
-    Reads (keys settable with ``set_keys``) ``"pixels"`` (the real stack, fed to the
-    DQN under its own in_key) and ``"generated_pixels"`` (the generated stack for the
-    same state, fed to Q' under its in_key). Generated frames in [-1, 1] are converted
-    to the real frames' dtype first (uint8 for Atari), so Q' sees the format the DQN
-    sees. Both networks write ``"action_value"`` (``action_value`` key).
-    Writes ``loss_q_prime`` and ``q_gap`` (mean ``|Q'(x̂) - Q(x)|``).
-
-    Args:
-        q_prime_network: a ``TensorDictModule`` (e.g. a ``QValueActor``) trained here.
-        q_network: the DQN's ``TensorDictModule``; kept in eval-style ``no_grad``.
-    """
-
-    @dataclass
-    class _AcceptedKeys:
-        """Configurable tensordict keys.
-
-        Attributes:
-            pixels (NestedKey): real frame stack. Defaults to ``"pixels"``.
-            generated_pixels (NestedKey): generated frame stack. Defaults to ``"generated_pixels"``.
-            action_value (NestedKey): where both networks write their values. Defaults to ``"action_value"``.
-        """
-
-        pixels: NestedKey = "pixels"
-        generated_pixels: NestedKey = "generated_pixels"
-        action_value: NestedKey = "action_value"
-
-    tensor_keys: _AcceptedKeys
-    default_keys = _AcceptedKeys
-    out_keys = ["loss_q_prime", "q_gap"]
-
-    def __init__(self, q_prime_network: TensorDictModuleBase, q_network: TensorDictModuleBase):
-        super().__init__()
-        self.q_prime_network = q_prime_network
-        self.q_network = q_network
-
-    @property
-    def in_keys(self):
-        return [self.tensor_keys.pixels, self.tensor_keys.generated_pixels]
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        k = self.tensor_keys
-        real = tensordict.get(k.pixels)
-        gen = tensordict.get(k.generated_pixels)
-        if real.dtype == torch.uint8:
-            gen = frames_from_gdm(gen)
-        elif gen.dtype == torch.uint8:
-            gen = frames_to_gdm(gen)
-        bs = tensordict.batch_size
-        with torch.no_grad():
-            q_td = TensorDict({self.q_network.in_keys[0]: real}, bs)
-            target = self.q_network(q_td).get(k.action_value)
-        qp_td = TensorDict({self.q_prime_network.in_keys[0]: gen}, bs)
-        pred = self.q_prime_network(qp_td).get(k.action_value)
-        loss = (pred - target).pow(2).mean()
-        return TensorDict({"loss_q_prime": loss, "q_gap": (pred - target).abs().mean().detach()}, batch_size=[])
-
-
-def make_q_prime_optimizer(q_prime: nn.Module | QPrimeLoss, *, lr: float = 1e-4,
-                           betas: tuple[float, float] = (0.5, 0.999), weight_decay: float = 0.0):
-    """The paper's Q' optimiser: Adam(lr 1e-4, betas (0.5, 0.999), no weight decay).
-    Given a :class:`QPrimeLoss`, only Q' is optimised (not the DQN it copies)."""
-    if isinstance(q_prime, QPrimeLoss):
-        q_prime = q_prime.q_prime_network
-    return torch.optim.Adam(q_prime.parameters(), lr=lr, betas=betas, weight_decay=weight_decay)

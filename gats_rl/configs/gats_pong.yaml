@@ -1,7 +1,9 @@
 # GATS (Algorithm 1) on Pong with the learned GDM + RP world model: Double DQN acting through a depth-H
 # tree on the GDM. Full-length settings (GPU). Sources: "paper" = GATS paper, section 5 and appendix;
 # "code" = the authors' public code where the paper is silent; "choice" = ours.
-base: dqn_pong
+defaults:
+  - dqn_pong
+  - world_model: pong       # the GDM + RP of `gats-rl gdm train` (configs/world_model/pong.yaml)
 env:
   num_envs: 1                # sequences for the GDM need one env's frames in time order
   atari:
@@ -22,37 +24,9 @@ dyna:
   p: 0.5
   buffer_size: 100000
   generated_fraction: 0.5
-gdm:
+world_model:                 # + configs/world_model/pong.yaml (defaults above), as in `gats-rl gdm train`
   update_every: 16           # paper: GDM and RP updated every 16 decision steps (4x less often than Q)
   learning_starts: 50000     # choice: with the DQN's replay start
-  batch_size: 128            # paper: mini-batches of size 128
-  autocast: null             # choice: null = float32; bfloat16 halves the GDM update on CPUs with AMX (docs/benchmarks.md)
-  model:
-    generator_channels: [32, 32, 64, 128, 256, 512, 512]  # paper appendix
-    generator_final_skip: false  # A: "the last layer of decoder is not concatenated"; true = pix2pix's outermost skip (42x42) too
-    noise_dim: 100           # paper appendix
-    action_seq_len: 1        # choice
-    critic_channels: [64, 128, 256, 16]  # paper appendix
-    critic_hidden: [400, 18] # paper appendix
-    critic_power_iterations: 1
-    rp_num_cells: [32, 64, 64]   # choice: the paper gives no RP architecture
-    rp_hidden: [256]
-  loss:
-    rollout_steps: 3         # paper appendix: trained on its own samples for 3 steps
-    lambda_l1: 10            # paper: 10 L1 + 90 L2 (authors' code: 50 / 50)
-    lambda_l2: 90
-    lambda_adv: 1.0
-    detach_rollout: false
-    rp_class_weights: null
-  optim:
-    generator: {lr: 1.0e-4, betas: [0.5, 0.999], weight_decay: 1.0e-3}   # paper appendix
-    critic: {lr: 1.0e-5, momentum: 0.9, weight_decay: 0.1}               # paper appendix
-    reward_predictor: {lr: 1.0e-4, betas: [0.5, 0.999], weight_decay: 0.0}  # choice
-  sampler:
-    type: recency            # paper: "prioritized weighted mini-batches (more weight on recent samples)"
-    half_life: 100000        # choice
-    power: null
-    uniform_mix: 0.1         # choice
 logger:
   exp_name: gats_pong
 q_prime:

@@ -3,11 +3,15 @@
 # Sources: "paper" = the paper's text; "notebook" = the authors' public notebook.
 # The notebook's tree-depth argument also clamps the grid's height (a bug): not copied here.
 seed: 0
-seeds: 5                     # issue: at least 5 seeds per agent
-agents: [dqn, gats-1, gats-2, gats-4, gats-10, gats-1+dyna, gats-2+dyna]   # paper's agents + GATS-10 (panel c)
-steps: 300000                # env steps per seed
-gamma: 0.99                  # paper
+study:
+  agents: [dqn, gats-1, gats-2, gats-4, gats-10, gats-1+dyna, gats-2+dyna]   # paper's agents + GATS-10 (panel c)
+  seeds: 5                   # issue: at least 5 seeds per agent
+  steps: 300000              # env steps per seed
+  eval_every: 10000          # e_Q and planner error vs Q* (value iteration)
+  smooth: 50                 # episodes in the curves' moving mean
+  workers: 2                 # processes (1 thread each); agents are split so each step costs about the same
 env:
+  name: goldfish
   goldfish:
     width: 10                # paper: 10x10
     height: 10
@@ -17,20 +21,25 @@ env:
     step_cost: 0.05          # paper: "cost of living is 0.05"
     max_steps: 100           # paper
 network:
+  type: mlp
   num_cells: [50]            # notebook: 2 -> 50 -> 4 on the (x, y) position
 optim:
   name: sgd                  # notebook: SGD, lr 1e-4, momentum 0.9
   lr: 0.0001
   momentum: 0.9
-batch_size: 64               # notebook
-update_every: 4              # notebook: one update every 4 steps
-learning_starts: 5000        # notebook: after 5,000 steps
-target_update_steps: 10000   # notebook: target synced every 10,000 steps
-eps: 0.1                     # notebook: fixed epsilon 0.1
-buffer_size: 100000
+loss:
+  gamma: 0.99                # paper
+buffer:
+  size: 100000
+  batch_size: 64             # notebook
+updates:
+  update_every: 4            # notebook: one update every 4 steps
+  learning_starts: 5000      # notebook: after 5,000 steps
+  target_update_steps: 10000 # notebook: target synced every 10,000 env steps (not updates)
+exploration:
+  eps: 0.1                   # notebook: fixed epsilon 0.1
 dyna:
   strategy: leaves           # generated leaf transitions into the replay buffer
   num: 4                     # per decision and seed
-eval_every: 10000            # e_Q and planner error vs Q* (value iteration)
-smooth: 50                   # episodes in the curves' moving mean
-workers: 2                   # processes (1 thread each); agents are split so each step costs about the same
+logger:
+  progress: true

@@ -1,0 +1,19 @@
+"""Data: replay buffers with compact frame storage (:mod:`replay`), recency-weighted and
+sequence sampling (:mod:`samplers`), Atari frames collected to disk for the world
+model (:mod:`frames`), and per-member memories for ensembles (:mod:`ensemble_replay`)."""
+
+from gats_rl.data.ensemble_replay import EnsembleReplay
+from gats_rl.data.frames import collect_frames, load_frame_buffer
+from gats_rl.data.replay import CompactNextFrames, make_replay_buffer
+from gats_rl.data.samplers import RecencySampler, gdm_batch_from_sequences, sample_sequences
+
+__all__ = [
+    "CompactNextFrames",
+    "EnsembleReplay",
+    "RecencySampler",
+    "collect_frames",
+    "gdm_batch_from_sequences",
+    "load_frame_buffer",
+    "make_replay_buffer",
+    "sample_sequences",
+]

@@ -1,0 +1,158 @@
+"""Atari frames on disk for the world model: :func:`collect_frames` (``gats-rl collect``)
+fills a TorchRL replay buffer (``LazyMemmapStorage``) with one env's transitions in time
+order, episode ends kept in ``("next", "done")``, so
+:func:`~gats_rl.data.samplers.sample_sequences` can cut windows that never cross an
+episode; :func:`load_frame_buffer` reopens it without copying.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_type
+from tqdm.auto import tqdm
+
+from gats_rl.data.replay import make_replay_buffer
+from gats_rl.value.dqn import load_dqn_policy
+
+__all__ = ["collect_frames", "load_frame_buffer", "STORED_KEYS"]
+
+#: Entries of a collected transition that are kept on disk (the rest are logging aids).
+STORED_KEYS = ("pixels", "action", ("next", "pixels"), ("next", "reward"), ("next", "reward_raw"),
+               ("next", "done"), ("next", "terminated"), ("next", "truncated"), ("collector", "traj_ids"))
+
+METADATA_FILE = "metadata.json"
+BUFFER_DIR = "buffer"
+
+
+def _resolve_dir(path: str | Path, what: str) -> Path:
+    path = Path(path)
+    if not (path / METADATA_FILE).exists() or not (path / BUFFER_DIR).is_dir():
+        raise ValueError(f"{what} {str(path)!r} holds no collected frames (expected {METADATA_FILE} and "
+                         f"{BUFFER_DIR}/ written by `gats-rl collect`)")
+    return path
+
+
+def collect_frames(
+    game: str,
+    frames: int,
+    out_dir: str | Path,
+    *,
+    mode: int | None = None,
+    difficulty: int | None = None,
+    policy: str = "random",
+    eps: float | None = None,
+    seed: int = 0,
+    atari: dict | None = None,
+    frames_per_batch: int = 1000,
+    progress: bool = True,
+) -> dict:
+    """Plays ``frames`` env steps of one Atari env and stores them under ``out_dir``.
+
+    ``policy`` is ``"random"`` (uniform actions) or a DQN run directory (its greedy Q
+    network, with probability ``eps`` of a random action; default: the run's
+    ``eval.eps``). With a DQN, the env settings (action set, frame skip, ...) come
+    from the DQN's config so that its actions mean the same; ``mode``/``difficulty``
+    still override them (the paper's domain transfer collects Mode 1 / Difficulty 1
+    frames with a DQN trained on the defaults).
+
+    Writes ``out_dir/buffer/`` (a ``LazyMemmapStorage`` dumped with TorchRL's
+    checkpointer: entries ``"pixels"`` uint8 ``[4, 84, 84]``, ``"action"`` int64,
+    ``("next", "pixels_newest")`` ``[1, 84, 84]`` (see ``CompactNextFrames``),
+    ``("next", "reward"|"reward_raw"|"done"|"terminated"|"truncated")`` and
+    ``("collector", "traj_ids")``) in time order, and ``out_dir/metadata.json``.
+    Returns the metadata dict.
+    """
+    from gats_rl.envs import make_atari_env
+
+    frames = int(frames)
+    if frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {frames}")
+    out = Path(out_dir)
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out} exists and is not empty; choose a new folder for the collected frames")
+    atari = dict(atari or {})
+    q = None
+    if policy != "random":
+        q, dqn_cfg = load_dqn_policy(policy)
+        if dqn_cfg["env"]["name"].lower() != str(game).lower():
+            raise ValueError(f"the DQN in {policy!r} was trained on {dqn_cfg['env']['name']!r}, not {game!r}")
+        atari = {**(dqn_cfg["env"].get("atari") or {}), **atari}
+        if eps is None:
+            eps = float((dqn_cfg.get("eval") or {}).get("eps", 0.05))
+    for key in ("mode", "difficulty"):  # the arguments win over the DQN's config
+        atari.pop(key, None)
+    env = make_atari_env(game, mode=mode, difficulty=difficulty, num_envs=1, **atari)
+    env.set_seed(seed)
+    torch.manual_seed(seed)
+    if q is None:
+        actor = RandomPolicy(env.action_spec)
+    else:
+        from tensordict.nn import TensorDictSequential
+        from torchrl.modules import EGreedyModule
+
+        actor = TensorDictSequential(q, EGreedyModule(env.action_spec, eps_init=float(eps), eps_end=float(eps),
+                                                      annealing_num_steps=1))
+    out.mkdir(parents=True, exist_ok=True)
+    # The storage lives where it is dumped, so dumps() only refreshes it in place and
+    # load_frame_buffer() maps it back without a copy.
+    buffer = make_replay_buffer(frames, 1, storage="memmap", scratch_dir=out / BUFFER_DIR / "storage",
+                                pixel_key="pixels")
+    fpb = min(int(frames_per_batch), frames)
+    # One env: the collector's [1, T] batches are one contiguous stretch of time, which
+    # the sequence sampler relies on. Random (not greedy) exploration type so the
+    # epsilon of the DQN actor applies.
+    collector = Collector(env, actor, frames_per_batch=fpb, total_frames=-(-frames // fpb) * fpb,
+                          storing_device="cpu", auto_register_policy_transforms=False)
+    bar = tqdm(total=frames, unit="frame", desc=f"collect {game}", disable=not progress, dynamic_ncols=True,
+               mininterval=0.1 if sys.stderr.isatty() else 30.0)
+    stored = episodes = 0
+    returns: list[float] = []
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+            for data in collector:
+                data = data.reshape(-1)[: frames - stored]
+                done = data["next", "done"].reshape(-1)
+                returns += data["next", "episode_reward_raw"].reshape(-1)[done].tolist()
+                episodes += int(done.sum())
+                buffer.extend(data.select(*STORED_KEYS, strict=False))
+                stored += data.numel()
+                bar.update(data.numel())
+                if stored >= frames:
+                    break
+    finally:
+        bar.close()
+        collector.shutdown()
+    buffer.dumps(out / BUFFER_DIR)
+    meta = {
+        "game": str(game), "mode": mode, "difficulty": difficulty, "frames": stored, "episodes": episodes,
+        "episode_returns_raw": returns, "policy": str(policy), "eps": eps, "seed": int(seed),
+        "num_actions": int(env.num_actions), "action_names": list(env.action_names), "atari": atari,
+    }
+    env.close()
+    with open(out / METADATA_FILE, "w") as f:
+        json.dump(meta, f, indent=2)
+    return meta
+
+
+def load_frame_buffer(data_dir: str | Path, batch_size: int = 1):
+    """Reopens what :func:`collect_frames` wrote: ``(replay_buffer, metadata)``.
+
+    The buffer's storage is memory-mapped in place (nothing is copied to RAM) and its
+    ``CompactNextFrames`` transform rebuilds ``("next", "pixels")`` on sampling.
+    """
+    data_dir = _resolve_dir(data_dir, "data folder")
+    with open(data_dir / METADATA_FILE) as f:
+        meta = json.load(f)
+    rb = make_replay_buffer(int(meta["frames"]), batch_size, storage="memmap",
+                            scratch_dir=data_dir / BUFFER_DIR / "storage", pixel_key="pixels")
+    rb.loads(data_dir / BUFFER_DIR)
+    if len(rb) != int(meta["frames"]):
+        raise ValueError(f"{data_dir}: the buffer holds {len(rb)} transitions, metadata says {meta['frames']}")
+    return rb, meta
+
+

@@ -1,0 +1,160 @@
+"""The GATS planner as a TorchRL policy: :class:`TreeSearchPolicy` over
+:func:`~gats_rl.planners.search.tree_search`."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase
+
+from gats_rl.planners.search import encode_actions, num_actions_of, planning_state_keys, tree_search
+
+__all__ = ["TreeSearchPolicy"]
+
+
+class TreeSearchPolicy(TensorDictModuleBase):
+    """The GATS planner as a TorchRL policy: a depth-``H`` full tree on ``model_env``,
+    leaves bootstrapped by ``value_module``.
+
+    Reads the planning state (:func:`~gats_rl.planners.search.planning_state_keys`: what
+    the model env's step reads, plus what the value module reads) from a root
+    tensordict of batch ``[B]`` (or ``[]``). Writes, under keys settable with
+    :meth:`set_keys` as in TorchRL's losses:
+
+    * ``action``: the argmax of ``Xi`` in the model env's action encoding;
+    * ``plan_value``: ``Xi(x, a)``, ``[B, A]``;
+    * ``chosen_plan_value``: ``max_a Xi(x, a)``, ``[B, 1]``;
+    * ``tree`` (only with ``return_tree=True``): the search's per-level transitions (a
+      list of tensordicts, see :class:`~gats_rl.planners.search.TreeSearchResult`) as
+      non-tensor data. Stages that read it (:class:`~gats_rl.planners.dyna.DynaQStage`)
+      remove it, so it never reaches a collector's batch or a replay buffer.
+
+    The value module is read at ``action_value`` (``[N, A]``).
+
+    Args:
+        model_env: batch-unlocked TorchRL env used as the model (true or learned). Its
+            action spec must match the value module's number of actions.
+        value_module: a ``QValueActor`` or any module writing ``action_value``. Its
+            ``in_keys`` must be among the model env's state or observation keys.
+        depth: tree depth ``H`` (0 = greedy Q), or one depth per root (int64 ``[B]``).
+        gamma: discount.
+        state_keys: override the planning state keys.
+        transposition_key: opt-in exact merge of equal states per level.
+        chunk_size: cap on nodes per model call.
+        max_tree_bytes: node-budget guard (see :func:`~gats_rl.planners.search.tree_search`).
+        return_tree: write the tree under the ``tree`` key.
+        model_dtype: autocast dtype for the model env (see :func:`~gats_rl.planners.search.tree_search`).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys the planner reads and writes; change them with :meth:`TreeSearchPolicy.set_keys`.
+
+        Attributes:
+            action: where the chosen action is written. Defaults to ``"action"``.
+            action_value: what the value module writes. Defaults to ``"action_value"``.
+            plan_value: ``Xi(x, a)``. Defaults to ``"plan_value"``.
+            chosen_plan_value: ``max_a Xi``. Defaults to ``"chosen_plan_value"``.
+            tree: the search tree (with ``return_tree``). Defaults to ``"search_tree"``.
+        """
+
+        action: NestedKey = "action"
+        action_value: NestedKey = "action_value"
+        plan_value: NestedKey = "plan_value"
+        chosen_plan_value: NestedKey = "chosen_plan_value"
+        tree: NestedKey = "search_tree"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        model_env: EnvBase,
+        value_module: TensorDictModuleBase,
+        *,
+        depth: int | torch.Tensor,
+        gamma: float = 0.99,
+        state_keys: Sequence | None = None,
+        transposition_key=None,
+        chunk_size: int | None = None,
+        max_tree_bytes: int = 4 * 2**30,
+        return_tree: bool = False,
+        model_dtype: torch.dtype | None = None,
+    ):
+        super().__init__()
+        if model_env.batch_locked:
+            raise ValueError(
+                f"the planner steps whole tree levels of any size: model_env must be batch-unlocked, but "
+                f"{type(model_env).__name__} is locked to batch_size {tuple(model_env.batch_size)}"
+            )
+        self.model_env = model_env
+        self.value_module = value_module
+        # An int, or one depth per root (int64 [B]) when the roots are of several agents.
+        self.depth = depth if isinstance(depth, torch.Tensor) else int(depth)
+        self.gamma = float(gamma)
+        self.state_keys = list(state_keys) if state_keys is not None else planning_state_keys(model_env, value_module)
+        self.transposition_key = transposition_key
+        self.chunk_size = chunk_size
+        self.max_tree_bytes = max_tree_bytes
+        self.return_tree = return_tree
+        self.model_dtype = model_dtype
+        self.action_spec = model_env.full_action_spec[model_env.action_key]
+        self.num_actions = num_actions_of(self.action_spec)
+        self._check_value_module_actions()
+        self.tensor_keys = self._AcceptedKeys()
+        self._sync_keys()
+
+    def _check_value_module_actions(self) -> None:
+        """A value module with a spec of its own (a ``QValueActor``) must score the model env's actions."""
+        spec = getattr(self.value_module, "spec", None)
+        if spec is None or "action" not in getattr(spec, "keys", lambda: ())():
+            return
+        n = int(spec["action"].space.n)
+        if n != self.num_actions:
+            raise ValueError(
+                f"the value module scores {n} actions, but the model env {type(self.model_env).__name__} has "
+                f"{self.num_actions} (action spec {self.action_spec})"
+            )
+
+    def set_keys(self, **kwargs) -> TreeSearchPolicy:
+        """Renames the keys the planner reads and writes (names: those of ``_AcceptedKeys``)."""
+        names = {f.name for f in fields(self._AcceptedKeys)}
+        bad = sorted(set(kwargs) - names)
+        if bad:
+            raise ValueError(f"TreeSearchPolicy.set_keys: unknown key name(s) {bad}; accepted: {sorted(names)}")
+        for name, key in kwargs.items():
+            setattr(self.tensor_keys, name, key)
+        self._sync_keys()
+        return self
+
+    def _sync_keys(self) -> None:
+        k = self.tensor_keys
+        self.in_keys = list(self.state_keys)
+        self.out_keys = [k.action, k.plan_value, k.chosen_plan_value] + ([k.tree] if self.return_tree else [])
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        k = self.tensor_keys
+        unbatched = tensordict.batch_dims == 0
+        root = tensordict.unsqueeze(0) if unbatched else tensordict
+        if root.batch_dims != 1:
+            root = root.reshape(-1)
+        result = tree_search(
+            root, self.model_env, self.value_module, depth=self.depth, gamma=self.gamma,
+            state_keys=self.state_keys, value_key=k.action_value, transposition_key=self.transposition_key,
+            chunk_size=self.chunk_size, max_tree_bytes=self.max_tree_bytes, return_levels=self.return_tree,
+            model_dtype=self.model_dtype,
+        )
+        shape = tensordict.batch_size
+        values = result.values.reshape(*shape, self.num_actions)
+        action = encode_actions(result.action, self.action_spec).reshape(*shape, *self.action_spec.shape)
+        tensordict.set(k.action, action)
+        tensordict.set(k.plan_value, values)
+        tensordict.set(k.chosen_plan_value, values.max(-1, keepdim=True).values)
+        if self.return_tree:
+            tensordict.set_non_tensor(k.tree, result.levels)
+        return tensordict

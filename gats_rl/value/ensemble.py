@@ -1,0 +1,48 @@
+"""DQN for a :class:`~gats_rl.models.StackedEnsemble`: ``K`` independent agents'
+Q networks updated in one batched step (the Goldfish study runs its seeds this way)."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from gats_rl.models.ensemble import StackedEnsemble
+
+__all__ = ["EnsembleDQN"]
+
+
+class EnsembleDQN:
+    """DQN for ``K`` members at once: Huber TD loss (TD error clipped to +-1), a target
+    copy synced every ``target_every`` updates' worth of steps, and SGD with momentum on
+    the stacked parameters (elementwise, so each member's step is its own)."""
+
+    def __init__(self, ensemble: StackedEnsemble, *, gamma: float, lr: float, momentum: float, optim: str = "sgd"):
+        self.ensemble, self.gamma = ensemble, gamma
+        self.target = ensemble.frozen_params()
+        params = list(ensemble.parameters())
+        if optim == "sgd":
+            self.opt = torch.optim.SGD(params, lr=lr, momentum=momentum)
+        elif optim == "adam":
+            self.opt = torch.optim.Adam(params, lr=lr)
+        else:
+            raise ValueError(f"optim must be 'sgd' or 'adam', got {optim!r}")
+
+    def loss(self, batch: TensorDict) -> torch.Tensor:
+        """Per-member mean Huber loss ``[K]`` on a ``[K, B]`` batch."""
+        q = self.ensemble(batch["observation"])  # [K, B, A]
+        q_sa = q.gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)
+        with torch.no_grad():
+            q_next = self.ensemble(batch["next", "observation"], self.target).max(-1).values
+            target = batch["next", "reward"].squeeze(-1) + self.gamma * (~batch["next", "terminated"].squeeze(-1)) * q_next
+        return nn.functional.smooth_l1_loss(q_sa, target, reduction="none").mean(-1)
+
+    def update(self, batch: TensorDict) -> torch.Tensor:
+        per_member = self.loss(batch)
+        self.opt.zero_grad(set_to_none=True)
+        per_member.sum().backward()
+        self.opt.step()
+        return per_member.detach()
+
+    def sync_target(self) -> None:
+        self.target = self.ensemble.frozen_params()

@@ -1,0 +1,204 @@
+"""Evaluating a trained GDM + RP on held-out frames (``gats-rl gdm eval`` and
+``gats-rl gdm rollouts``): k-step rollout errors against copy-last-frame, the RP's
+confusion matrix, the DQN's Q deviation on generated states, and rollout grids."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from gats_rl.data.frames import load_frame_buffer
+from gats_rl.data.samplers import gdm_batch_from_sequences, sample_sequences
+from gats_rl.models import (
+    REWARD_CLASSES,
+    frames_from_gdm,
+    frames_to_gdm,
+    gdm_rollout,
+)
+from gats_rl.objectives import (
+    reward_metrics,
+)
+from gats_rl.value.dqn import load_dqn_policy
+from gats_rl.world_model.learner import load_world_model
+from gats_rl.world_model.plots import _plot_eval, _plt
+
+__all__ = ["evaluate_gdm", "plot_rollouts", "rollout_grid_size"]
+
+
+def _q_values(q, frames_uint8: torch.Tensor) -> torch.Tensor:
+    return q(TensorDict({"pixels": frames_uint8}, frames_uint8.shape[:1]))["action_value"]
+
+
+@torch.no_grad()
+def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path | None = None, steps: int = 8,
+                 sequences: int = 256, batch_size: int = 64, rp_transitions: int | None = None, seed: int = 0,
+                 out_dir: str | Path | None = None) -> dict:
+    """Evaluates a trained GDM + RP on held-out frames; writes ``eval.json`` and plots.
+
+    * ``l1``/``l2`` per step ``t = 1..steps``: mean absolute/squared pixel error (in
+      [-1, 1]) of the eval-mode generator rolled out on its own frames from the first
+      4 frames of ``sequences`` held-out windows (uniform, seeded, no episode end
+      inside), and the same for the copy-last-frame baseline (every future frame =
+      the last real frame).
+    * RP: confusion matrix (rows = true class of {-1, 0, 1}, columns = predicted),
+      per-class recall and mistakes per 1000 transitions on real next frames, over the
+      first ``rp_transitions`` transitions of ``data_dir`` (all by default).
+    * with ``dqn`` (a ``gats-rl dqn`` run dir): per step, the relative deviation
+      ``|Q(x̂) - Q(x)| / |Q(x)|`` over all actions, x̂ the stack holding the generated
+      frames and x the real one (mean, median, and ``mean|dQ| / mean|Q|``), and the
+      same for the copy-last baseline.
+
+    Writes ``out_dir`` (default ``run_dir/eval``) ``/eval.json``, ``l1_l2.png``,
+    ``confusion.png`` (+ ``q_deviation.png``). Returns the JSON dict.
+    """
+    gen, _, rp, state = load_world_model(run_dir)
+    buffer, meta = load_frame_buffer(data_dir)
+    if int(meta["num_actions"]) != gen.num_actions:
+        raise ValueError(f"{data_dir} has {meta['num_actions']} actions; the GDM was trained with {gen.num_actions}")
+    steps = int(steps)
+    if steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {steps}")
+    out_dir = Path(out_dir) if out_dir is not None else Path(run_dir) / "eval"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    q = None
+    if dqn is not None:
+        q, _ = load_dqn_policy(dqn)
+        n_q = _q_values(q, torch.zeros(1, gen.frames, 84, 84, dtype=torch.uint8)).shape[-1]
+        if n_q != gen.num_actions:
+            raise ValueError(f"the DQN has {n_q} actions, the data {gen.num_actions}")
+    hist, nf = gen.action_seq_len - 1, gen.frames
+    g = torch.Generator().manual_seed(seed)
+    seqs = sample_sequences(buffer, int(sequences), steps + hist, generator=g)
+    l1 = torch.zeros(steps, dtype=torch.float64)
+    l2, b_l1, b_l2 = l1.clone(), l1.clone(), l1.clone()
+    qd: dict[str, list] = {"gdm": [], "copy_last": [], "gdm_abs": [], "copy_abs": [], "q_abs": []}
+    n = seqs.shape[0]
+    for s in range(0, n, batch_size):
+        part = gdm_batch_from_sequences(seqs[s:s + batch_size], history=hist)
+        frames = frames_to_gdm(part["pixels_seq"])
+        acts = part["action_seq"]
+        noise = torch.randn(frames.shape[0], steps, gen.noise_dim, generator=g)
+        fake = gdm_rollout(gen, frames[:, :nf], acts[:, hist:], noise=noise,
+                           past_actions=acts[:, :hist] if hist else None)
+        target = frames[:, nf:nf + steps]
+        last = frames[:, nf - 1:nf].expand_as(target)
+        l1 += (fake - target).abs().mean((2, 3)).sum(0).double()
+        l2 += (fake - target).pow(2).mean((2, 3)).sum(0).double()
+        b_l1 += (last - target).abs().mean((2, 3)).sum(0).double()
+        b_l2 += (last - target).pow(2).mean((2, 3)).sum(0).double()
+        if q is not None:
+            real_u8 = part["pixels_seq"]
+            fake_u8, last_u8 = frames_from_gdm(fake), frames_from_gdm(last)
+            per = {"gdm": [], "copy_last": [], "gdm_abs": [], "copy_abs": [], "q_abs": []}
+            for t in range(steps):
+                x = real_u8[:, t + 1:t + 1 + nf]
+                # The stack after t+1 steps: real frames before the rollout, then its outputs.
+                xh = torch.cat([real_u8[:, t + 1:nf], fake_u8[:, max(0, t + 1 - nf):t + 1]], 1)
+                xb = torch.cat([real_u8[:, t + 1:nf], last_u8[:, max(0, t + 1 - nf):t + 1]], 1)
+                qx, qh, qb = _q_values(q, x), _q_values(q, xh), _q_values(q, xb)
+                per["gdm"].append(((qh - qx).abs() / qx.abs().clamp_min(1e-8)).reshape(-1))
+                per["copy_last"].append(((qb - qx).abs() / qx.abs().clamp_min(1e-8)).reshape(-1))
+                per["gdm_abs"].append((qh - qx).abs().reshape(-1))
+                per["copy_abs"].append((qb - qx).abs().reshape(-1))
+                per["q_abs"].append(qx.abs().reshape(-1))
+            for key, v in per.items():
+                qd[key].append(torch.stack(v))
+    result = {
+        "run_dir": str(run_dir), "data": str(data_dir), "iteration": int(state["counters"]["iteration"]),
+        "steps": steps, "sequences": n, "seed": seed,
+        "l1": (l1 / n).tolist(), "l2": (l2 / n).tolist(),
+        "copy_last_l1": (b_l1 / n).tolist(), "copy_last_l2": (b_l2 / n).tolist(),
+    }
+    if q is not None:
+        cat = {k: torch.cat(v, 1) for k, v in qd.items()}  # [steps, N * A]
+        result["q_relative_deviation"] = {
+            "dqn": str(dqn),
+            "gdm_mean": cat["gdm"].mean(1).tolist(), "gdm_median": cat["gdm"].median(1).values.tolist(),
+            "gdm_ratio_of_means": (cat["gdm_abs"].mean(1) / cat["q_abs"].mean(1)).tolist(),
+            "copy_last_mean": cat["copy_last"].mean(1).tolist(),
+            "copy_last_median": cat["copy_last"].median(1).values.tolist(),
+            "copy_last_ratio_of_means": (cat["copy_abs"].mean(1) / cat["q_abs"].mean(1)).tolist(),
+        }
+    # RP on real transitions, in storage order.
+    total = len(buffer) if rp_transitions is None else min(int(rp_transitions), len(buffer))
+    preds, targets = [], []
+    for s in range(0, total, 256):
+        td = buffer[torch.arange(s, min(s + 256, total))]
+        preds.append(rp(td["pixels"], td["action"], td["next", "pixels"]).argmax(-1))
+        targets.append(td["next", "reward"])
+    m = reward_metrics(torch.cat(preds), torch.cat(targets))
+    result["reward_predictor"] = {
+        "transitions": total, "classes": list(REWARD_CLASSES), "confusion": m["confusion"].tolist(),
+        "recall": [None if math.isnan(r) else r for r in m["recall"].tolist()],
+        "mistakes_per_1000": float(m["mistakes_per_1000"]), "accuracy": float(m["accuracy"]),
+    }
+    with open(out_dir / "eval.json", "w") as f:
+        json.dump(result, f, indent=2)
+    _plot_eval(result, out_dir)
+    return result
+
+
+# ====================================================================== rollouts
+#: Pixel layout of :func:`plot_rollouts` (at ``dpi=100``).
+_CELL, _LABEL_W, _TITLE_H = 100, 60, 40
+
+
+def rollout_grid_size(sequences: int, length: int) -> tuple[int, int]:
+    """``(width, height)`` in pixels of the PNG :func:`plot_rollouts` writes: one
+    100x100 cell per frame (start frame + ``length`` steps) and sequence, plus a 60 px
+    label column and a 40 px title band."""
+    return _LABEL_W + (length + 1) * _CELL, _TITLE_H + sequences * _CELL
+
+
+@torch.no_grad()
+def plot_rollouts(run_dir: str | Path, data_dir: str | Path, out: str | Path, *, sequences: int = 8,
+                  length: int = 5, seed: int = 0) -> dict:
+    """From one held-out state, ``sequences`` random action sequences of ``length``
+    actions unrolled by the generator (eval mode), drawn as one PNG grid: rows =
+    sequences, column 0 = the start frame, column ``t`` = the frame after ``t``
+    actions, titled with the action taken. Size: :func:`rollout_grid_size`.
+    Returns ``{"path", "actions", "action_names"}``.
+    """
+    gen, _, _, state = load_world_model(run_dir)
+    buffer, meta = load_frame_buffer(data_dir)
+    if int(meta["num_actions"]) != gen.num_actions:
+        raise ValueError(f"{data_dir} has {meta['num_actions']} actions; the GDM was trained with {gen.num_actions}")
+    if sequences < 1 or length < 1:
+        raise ValueError("--sequences and --length must be >= 1")
+    g = torch.Generator().manual_seed(seed)
+    hist = gen.action_seq_len - 1
+    start = sample_sequences(buffer, 1, hist + 1, generator=g)[0]
+    stack = start["pixels"][hist].unsqueeze(0).expand(sequences, -1, -1, -1)
+    actions = torch.randint(gen.num_actions, (sequences, length), generator=g)
+    past = start["action"][:hist].unsqueeze(0).expand(sequences, -1) if hist else None
+    noise = torch.randn(sequences, length, gen.noise_dim, generator=g)
+    frames = frames_from_gdm(gdm_rollout(gen, stack, actions, noise=noise, past_actions=past))
+    names = state["data"]["action_names"]
+
+    plt = _plt()
+    w, h = rollout_grid_size(sequences, length)
+    fig = plt.figure(figsize=(w / 100, h / 100), dpi=100)
+    for i in range(sequences):
+        for t in range(length + 1):
+            x0 = (_LABEL_W + t * _CELL + 4) / w
+            y0 = 1 - (_TITLE_H + (i + 1) * _CELL - 4) / h
+            ax = fig.add_axes((x0, y0, (_CELL - 8) / w, (_CELL - 22) / h))
+            img = stack[i, -1] if t == 0 else frames[i, t - 1]
+            ax.imshow(img.numpy(), cmap="gray", vmin=0, vmax=255)
+            ax.set_xticks([]), ax.set_yticks([])
+            ax.set_title("start" if t == 0 else f"{t}: {names[int(actions[i, t - 1])]}", fontsize=6, pad=2)
+        fig.text(4 / w, 1 - (_TITLE_H + (i + 0.5) * _CELL) / h, f"seq {i + 1}", fontsize=7, va="center")
+    fig.text(0.5, 1 - 14 / h, f"GDM rollouts from one test state (iteration {state['counters']['iteration']})",
+             ha="center", va="center", fontsize=8)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return {"path": str(out), "actions": actions.tolist(), "action_names": [names[i] for i in range(len(names))]}
+
+
+

@@ -1,0 +1,247 @@
+"""The GATS world model's learner: GDM + critic + RP with their losses and optimisers,
+and the ONE update step that both ``gats-rl gdm train`` (offline, :class:`~gats_rl.trainers.gdm.GDMTrainer`)
+and the GATS loop (online, :class:`~gats_rl.trainers.gats.GATSTrainer`) use."""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+
+from gats_rl.checkpoint import (
+    load_checkpoint,
+)
+from gats_rl.config import migrate_config
+from gats_rl.data.samplers import gdm_batch_from_sequences, sample_sequences
+from gats_rl.envs.gdm_env import GATSWorldModelEnv
+from gats_rl.models import (
+    GDMCritic,
+    GDMGenerator,
+    RewardPredictor,
+    make_gdm_generator_module,
+    make_reward_predictor_module,
+)
+from gats_rl.objectives import (
+    GDMLoss,
+    RewardPredictorLoss,
+    make_gdm_optimizers,
+    make_reward_predictor_optimizer,
+)
+
+__all__ = ["WorldModelLearner", "build_world_model", "load_world_model", "autocast_context", "AUTOCAST_DTYPES"]
+
+
+def build_world_model(cfg: dict, num_actions: int) -> tuple[GDMGenerator, GDMCritic, RewardPredictor]:
+    """The generator, critic and RP described by ``cfg["model"]`` of a ``world_model`` section."""
+    m = cfg["model"]
+    gen = GDMGenerator(num_actions, noise_dim=int(m["noise_dim"]), action_seq_len=int(m["action_seq_len"]),
+                       channels=tuple(m["generator_channels"]), final_skip=bool(m.get("generator_final_skip", False)))
+    critic = GDMCritic(num_actions, action_seq_len=int(m["action_seq_len"]), channels=tuple(m["critic_channels"]),
+                       hidden=tuple(m["critic_hidden"]), n_power_iterations=int(m["critic_power_iterations"]))
+    rp = RewardPredictor(num_actions, num_cells=tuple(m["rp_num_cells"]), hidden=tuple(m["rp_hidden"]))
+    return gen, critic, rp
+
+
+def load_world_model(run_dir: str | Path):
+    """``(generator, critic, rp, checkpoint)`` of a :class:`GDMTrainer` run, in eval mode."""
+    run = Path(run_dir)
+    path = run / "checkpoint.pt"
+    if not path.exists():
+        raise ValueError(f"{str(run)!r} holds no checkpoint.pt (a `gats-rl gdm train` run dir)")
+    state = load_checkpoint(path)
+    state["config"] = migrate_config(state["config"])
+    gen, critic, rp = build_world_model(state["config"]["world_model"], int(state["data"]["num_actions"]))
+    gen.load_state_dict(state["generator"])
+    critic.load_state_dict(state["critic"])
+    rp.load_state_dict(state["reward_predictor"])
+    for net in (gen, critic, rp):
+        net.eval()
+    return gen, critic, rp, state
+
+
+# float16 is left out: without a GradScaler its gradients underflow.
+AUTOCAST_DTYPES = ("bfloat16",)
+
+
+def autocast_context(dtype: str | None, device: torch.device | str = "cpu"):
+    """``torch.autocast`` in ``dtype`` (``"bfloat16"``) on ``device``'s
+    type, or a no-op context for ``None``. On CPUs with AMX or AVX-512 BF16, bf16
+    autocast halves a GDM training step (``docs/benchmarks.md``)."""
+    if dtype is None:
+        return contextlib.nullcontext()
+    if dtype not in AUTOCAST_DTYPES:
+        raise ValueError(f"autocast must be null or one of {AUTOCAST_DTYPES}, got {dtype!r}")
+    return torch.autocast(torch.device(device).type, dtype=getattr(torch, dtype))
+
+
+class WorldModelLearner:
+    """GDM + critic + RP with their losses and optimisers, and the one update step of
+    the world model.
+
+    ``cfg`` is a preset's ``world_model`` section (``configs/world_model/pong.yaml``):
+    ``model``, ``loss``, ``optim``, ``sampler`` (``recency`` | ``uniform``),
+    ``batch_size``, ``rp_transitions`` (``all`` | ``first``) and ``autocast`` (``null`` or
+    ``bfloat16``: the losses' forward runs under ``torch.autocast``).
+
+    * :meth:`sample` draws ``batch_size`` windows of ``rollout_steps + action_seq_len - 1``
+      consecutive transitions from a replay buffer that holds one env's transitions in
+      time order with ``("next", "done")`` (windows never cross an episode end).
+    * :meth:`step` is the update: GDM loss (:class:`~gats_rl.objectives.GDMLoss`, reads
+      ``"pixels_seq"``, ``"action_seq"``) and RP loss (reads ``"pixels"``, ``"action"``,
+      ``("next", "pixels")``, ``("next", "reward")`` of the windows' transitions), a
+      check that may veto the step, one backward, and Adam (generator), SGD (critic),
+      Adam (RP). ``gats-rl gdm train`` calls it with its divergence guard as the check.
+    * :meth:`update` = :meth:`sample` + :meth:`step`, for the GATS loop.
+    * :meth:`make_env` wraps the current networks as a :class:`GATSWorldModelEnv`. The
+      networks plan in eval mode; they are in train mode only inside :meth:`step`.
+
+    :meth:`state_dict` uses one key layout, the same in a GDM run's checkpoint and under
+    ``"world_model"`` in a GATS run's: ``generator``, ``critic``, ``reward_predictor``,
+    ``opt_generator``, ``opt_critic``, ``opt_reward_predictor`` (+ ``updates``).
+    """
+
+    #: The checkpoint key of each network and optimiser.
+    STATE_KEYS = ("generator", "critic", "reward_predictor", "opt_generator", "opt_critic", "opt_reward_predictor")
+    #: Keys of GATS checkpoints written before the layout was shared, and their current names.
+    LEGACY_KEYS = {"rp": "reward_predictor", "opt_g": "opt_generator", "opt_c": "opt_critic",
+                   "opt_rp": "opt_reward_predictor"}
+
+    def __init__(self, cfg: dict, num_actions: int, *, device: torch.device | str = "cpu"):
+        self.cfg = copy.deepcopy(cfg)
+        self.num_actions = num_actions
+        self.device = torch.device(device)
+        self.autocast = self.cfg.get("autocast")
+        autocast_context(self.autocast, self.device)  # validates the name
+        kind = self.cfg["sampler"].get("type", "recency")
+        if kind not in ("recency", "uniform"):
+            raise ValueError(f"sampler.type must be 'recency' or 'uniform', got {kind!r}")
+        which = self.cfg.get("rp_transitions", "all")
+        if which not in ("all", "first"):
+            raise ValueError(f"rp_transitions must be 'all' or 'first', got {which!r}")
+        self.generator, self.critic, self.reward_predictor = (
+            m.to(device) for m in build_world_model(self.cfg, num_actions))
+        lcfg, o = self.cfg["loss"], self.cfg["optim"]
+        self.gdm_loss = GDMLoss(self.generator, self.critic, rollout_steps=int(lcfg["rollout_steps"]),
+                                lambda_l1=float(lcfg["lambda_l1"]), lambda_l2=float(lcfg["lambda_l2"]),
+                                lambda_adv=float(lcfg.get("lambda_adv", 1.0)),
+                                detach_rollout=bool(lcfg.get("detach_rollout", False)))
+        self.rp_loss = RewardPredictorLoss(self.reward_predictor, class_weights=lcfg.get("rp_class_weights")).to(device)
+        self.opt_generator, self.opt_critic = make_gdm_optimizers(
+            self.generator, self.critic,
+            generator_lr=float(o["generator"]["lr"]), generator_betas=tuple(o["generator"]["betas"]),
+            generator_weight_decay=float(o["generator"]["weight_decay"]),
+            critic_lr=float(o["critic"]["lr"]), critic_momentum=float(o["critic"]["momentum"]),
+            critic_weight_decay=float(o["critic"]["weight_decay"]))
+        self.opt_reward_predictor = make_reward_predictor_optimizer(
+            self.reward_predictor, lr=float(o["reward_predictor"]["lr"]), betas=tuple(o["reward_predictor"]["betas"]),
+            weight_decay=float(o["reward_predictor"]["weight_decay"]))
+        self.optimizers = (self.opt_generator, self.opt_critic, self.opt_reward_predictor)
+        self.history = int(self.cfg["model"]["action_seq_len"]) - 1
+        self.seq_len = self.gdm_loss.rollout_steps + self.history
+        self.updates = 0
+        self.eval()
+
+    @property
+    def networks(self) -> tuple:
+        return self.generator, self.critic, self.reward_predictor
+
+    def eval(self) -> None:
+        for net in self.networks:
+            net.eval()
+
+    def make_env(self, action_spec, device="cpu") -> GATSWorldModelEnv:
+        gen = make_gdm_generator_module(self.num_actions, generator=self.generator)
+        rp = make_reward_predictor_module(self.num_actions, predictor=self.reward_predictor,
+                                          in_keys=("pixels", "action", "next_frame"))
+        return GATSWorldModelEnv(gen, rp, action_spec, device=device)
+
+    # ------------------------------------------------------------------ the step
+    def sample(self, buffer, generator: torch.Generator | None = None) -> TensorDictBase:
+        """``batch_size`` windows ``[B, seq_len]`` from ``buffer``, on the learner's device.
+        Raises ``ValueError``/``RuntimeError`` when the buffer holds no valid window yet."""
+        s = self.cfg["sampler"]
+        rec = s.get("type", "recency") == "recency"
+        seqs = sample_sequences(buffer, int(self.cfg["batch_size"]), self.seq_len,
+                                half_life=s.get("half_life") if rec else None,
+                                power=s.get("power") if rec else None,
+                                uniform_mix=float(s.get("uniform_mix", 0.0)) if rec else 0.0, generator=generator)
+        return seqs.to(self.device)
+
+    def rp_batch(self, seqs: TensorDictBase) -> TensorDictBase:
+        """The transitions of the windows the RP trains on (``rp_transitions``: all, or the first of each)."""
+        tr = seqs[:, self.history:]
+        if self.cfg.get("rp_transitions", "all") == "first":
+            tr = tr[:, :1]
+        return tr.reshape(-1)
+
+    @staticmethod
+    def finite(out: TensorDictBase, rp_out: TensorDictBase) -> str | None:
+        """The default check: why the losses are unusable (not finite), or None."""
+        for key in ("loss_generator", "loss_critic", "wasserstein"):
+            if not torch.isfinite(out[key]).all():
+                return f"{key} is {float(out[key].detach())}"
+        if not torch.isfinite(rp_out["loss_reward"]):
+            return f"loss_reward is {float(rp_out['loss_reward'])}"
+        return None
+
+    def step(self, seqs: TensorDictBase, *, check: Callable | None = None,
+             hook: Callable[[TensorDictBase], None] | None = None) -> tuple[TensorDictBase, TensorDictBase, str | None]:
+        """One GDM + RP update on the windows ``seqs``; returns ``(gdm_out, rp_out, veto)``.
+
+        ``check(gdm_out, rp_out)`` returns a reason to skip the step or None (default:
+        :meth:`finite`); ``hook(gdm_out)`` sees the losses before the check (tests use it
+        to inject a divergence). Nothing is stepped when ``veto`` is not None."""
+        for net in self.networks:
+            net.train()
+        try:
+            with autocast_context(self.autocast, self.device):
+                out = self.gdm_loss(gdm_batch_from_sequences(seqs, history=self.history))
+                rp_out = self.rp_loss(self.rp_batch(seqs))
+            if hook is not None:
+                hook(out)
+            reason = (check or self.finite)(out, rp_out)
+            if reason is not None:
+                return out.detach(), rp_out.detach(), reason
+            for opt in self.optimizers:
+                opt.zero_grad(set_to_none=True)
+            # Both GDM terms in one backward: GDMLoss routes each one to its own network.
+            (out["loss_generator"] + out["loss_critic"] + rp_out["loss_reward"]).backward()
+            for opt in self.optimizers:
+                opt.step()
+        finally:
+            self.eval()
+        self.updates += 1
+        return out.detach(), rp_out.detach(), None
+
+    def update(self, buffer) -> dict | None:
+        """:meth:`sample` + :meth:`step` on a live replay buffer; returns the step's
+        metrics, or None (nothing stepped) when the buffer has no valid window yet or the
+        losses are not finite."""
+        try:
+            seqs = self.sample(buffer)
+        except (RuntimeError, ValueError):
+            return None  # not enough consecutive frames yet
+        out, rp_out, reason = self.step(seqs)
+        if reason is not None:
+            return None
+        return {"gdm/l2": float(out["l2"]), "gdm/wasserstein": float(out["wasserstein"]),
+                "gdm/loss_reward": float(rp_out["loss_reward"]), "gdm/rp_accuracy": float(rp_out["accuracy"])}
+
+    # ------------------------------------------------------------------ state
+    def modules(self) -> dict:
+        """Each network and optimiser by its checkpoint key."""
+        return {name: getattr(self, name) for name in self.STATE_KEYS}
+
+    def state_dict(self) -> dict:
+        return {name: m.state_dict() for name, m in self.modules().items()} | {"updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        state = {self.LEGACY_KEYS.get(k, k): v for k, v in state.items()}
+        for name, m in self.modules().items():
+            m.load_state_dict(state[name])
+        self.updates = int(state.get("updates", 0))
+        self.eval()
