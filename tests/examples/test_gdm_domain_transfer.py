@@ -3,7 +3,7 @@ from pathlib import Path
 
 import torch
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "gdm_domain_transfer"
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "gdm_domain_transfer"
 sys.path.insert(0, str(EXAMPLE))
 
 import main as transfer_main  # noqa: E402

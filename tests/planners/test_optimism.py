@@ -1,13 +1,13 @@
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from test_planner import TableModelEnv, q_module, random_mdp
 from torchrl.data import Categorical
 from torchrl.modules import QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 
 from gats_rl.planners import TreeSearchPolicy, tree_search
 from gats_rl.planners.optimism import OptimisticAction, WassersteinBonus, bonus_transitions
+from tests.helpers import TableModelEnv, q_module, random_mdp
 
 
 def test_wasserstein_bonus_follows_the_critic_gap():

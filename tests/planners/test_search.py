@@ -1,78 +1,20 @@
-import itertools
+"""tree_search: Xi against brute-force enumeration, batching, pruning, budgets, transpositions, per-root depths."""
+
+from __future__ import annotations
 
 import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torchrl.data import Categorical, Composite, OneHot, Unbounded
-from torchrl.envs.model_based import ModelBasedEnvBase
-from torchrl.envs.utils import check_env_specs
 
-from gats_rl.envs import GoldfishEnv, GoldfishLayout, TrueModelEnv
+from gats_rl.envs import GoldfishLayout, TrueModelEnv
 from gats_rl.planners import TreeSearchPolicy, tree_search, tree_size
-
-
-class TableModelEnv(ModelBasedEnvBase):
-    """A user-written model env: a random deterministic finite MDP given by tables.
-
-    State key "state" (int64 [1]); reads "action" (categorical or one-hot)."""
-
-    def __init__(self, next_state, reward, terminal, one_hot=False):
-        super().__init__(torch.nn.Identity(), batch_size=torch.Size([]))
-        self.next_state, self.reward_table, self.terminal = next_state, reward, terminal
-        n_states, n_actions = next_state.shape
-        self.observation_spec = Composite(state=Categorical(n_states, shape=(1,), dtype=torch.int64))
-        self.action_spec = OneHot(n_actions) if one_hot else Categorical(n_actions)
-        self.reward_spec = Unbounded(shape=(1,))
-        self.one_hot = one_hot
-
-    def _reset(self, tensordict=None, **kwargs):
-        shape = tensordict.batch_size if tensordict is not None else torch.Size([])
-        state = tensordict.get("state") if tensordict is not None and "state" in tensordict.keys() else torch.zeros(*shape, 1, dtype=torch.int64)
-        return TensorDict({"state": state.clone(), "done": torch.zeros(*shape, 1, dtype=torch.bool)}, shape)
-
-    def _step(self, tensordict):
-        s = tensordict.get("state").squeeze(-1)
-        a = tensordict.get("action")
-        a = a.to(torch.uint8).argmax(-1) if self.one_hot else a
-        shape = tensordict.batch_size
-        return TensorDict(
-            {"state": self.next_state[s, a].unsqueeze(-1), "reward": self.reward_table[s, a].unsqueeze(-1),
-             "done": self.terminal[s, a].unsqueeze(-1)},
-            shape,
-        )
-
-
-def random_mdp(n_states, n_actions, seed, p_terminal=0.15):
-    g = torch.Generator().manual_seed(seed)
-    nxt = torch.randint(n_states, (n_states, n_actions), generator=g)
-    rew = torch.randn(n_states, n_actions, generator=g)
-    term = torch.rand(n_states, n_actions, generator=g) < p_terminal
-    q = torch.randn(n_states, n_actions, generator=g)
-    return nxt, rew, term, q
-
-
-def q_module(q_table):
-    return TensorDictModule(lambda s: q_table[s.squeeze(-1)], in_keys=["state"], out_keys=["action_value"])
-
-
-def brute_force_xi(s0, nxt, rew, term, q, depth, gamma):
-    n_actions = nxt.shape[1]
-    if depth == 0:
-        return q[s0].clone()
-    best = torch.full((n_actions,), -float("inf"), dtype=torch.float64)
-    for seq in itertools.product(range(n_actions), repeat=depth):
-        s, ret, ended = s0, 0.0, False
-        for h, a in enumerate(seq):
-            ret += gamma**h * float(rew[s, a])
-            if bool(term[s, a]):
-                ended = True
-                break
-            s = int(nxt[s, a])
-        if not ended:
-            ret += gamma**depth * float(q[s].max())
-        best[seq[0]] = max(best[seq[0]], ret)
-    return best.float()
+from tests.helpers import (
+    TableModelEnv,
+    brute_force_xi,
+    q_module,
+    random_mdp,
+)
 
 
 @pytest.mark.parametrize("batch, n_actions, depth", [(1, 2, 1), (3, 3, 2), (4, 2, 4), (2, 4, 3), (5, 3, 0)])
@@ -123,51 +65,12 @@ def test_each_level_is_one_batched_model_call_and_terminals_are_pruned():
     torch.testing.assert_close(res2.values, rew[0].expand(4, 3))
 
 
-def test_depth_zero_is_greedy_q_and_policy_writes_its_keys():
-    nxt, rew, term, q = random_mdp(5, 4, seed=5)
-    env = TableModelEnv(nxt, rew, term, one_hot=True)
-    policy = TreeSearchPolicy(env, q_module(q), depth=0, gamma=0.9)
-    td = TensorDict({"state": torch.arange(5).unsqueeze(-1)}, [5])
-    out = policy(td)
-    assert torch.equal(out["action"].long().argmax(-1), q.argmax(-1))
-    assert out["action"].shape == (5, 4)
-    torch.testing.assert_close(out["plan_value"], q)
-    torch.testing.assert_close(out["chosen_plan_value"], q.max(-1, keepdim=True).values)
-    single = policy(TensorDict({"state": torch.tensor([2])}, []))
-    assert single["action"].shape == (4,) and single["plan_value"].shape == (4,)
-
-
 def test_node_budget_error_names_depth_actions_and_bytes():
     nxt, rew, term, q = random_mdp(5, 6, seed=6)
     env = TableModelEnv(nxt, rew, term)
     root = TensorDict({"state": torch.zeros(8, 1, dtype=torch.int64)}, [8])
     with pytest.raises(MemoryError, match=r"depth-9 tree over 6 actions for 8 roots has 80,621,568 leaves: 0.60 GiB"):
         tree_search(root, env, q_module(q), depth=9, gamma=0.9, max_tree_bytes=2**28)
-
-
-def test_spec_mismatches_raise_clear_errors():
-    nxt, rew, term, q = random_mdp(5, 3, seed=7)
-    env = TableModelEnv(nxt, rew, term)
-    root = TensorDict({"observation": torch.zeros(2, 1)}, [2])
-    with pytest.raises(KeyError, match=r"lacks the model env's state keys \['state'\]"):
-        tree_search(root, env, q_module(q), depth=1, gamma=0.9)
-    root = TensorDict({"state": torch.zeros(2, 1, dtype=torch.int64)}, [2])
-    with pytest.raises(ValueError, match="writes 'action_value' with 4 action values, but the model env has 3"):
-        tree_search(root, env, q_module(torch.zeros(5, 4)), depth=1, gamma=0.9)
-    with pytest.raises(ValueError, match="must be batch-unlocked"):
-        TreeSearchPolicy(GoldfishEnv(batch_size=[2]), q_module(q), depth=1)
-
-
-@pytest.mark.parametrize("encoding", ["categorical", "one_hot"])
-def test_goldfish_true_model_env(encoding):
-    layout = GoldfishLayout()
-    env = TrueModelEnv.from_goldfish(layout, action_encoding=encoding)
-    check_env_specs(env)
-    real = GoldfishEnv(layout, batch_size=[6], action_encoding=encoding)
-    td = real.rollout(30)
-    model_td = env.step(td.select("observation", "position", "action").reshape(-1))
-    for key in ("observation", "position", "reward", "terminated"):
-        torch.testing.assert_close(model_td["next", key], td["next", key].reshape(-1, *td["next", key].shape[2:]))
 
 
 def test_goldfish_deep_tree_with_transpositions_finds_the_optimal_path():

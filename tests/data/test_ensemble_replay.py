@@ -1,0 +1,20 @@
+"""EnsembleReplay keeps members' memories apart."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+from gats_rl.data import EnsembleReplay
+
+
+def test_ensemble_replay_keeps_members_apart():
+    example = TensorDict({"x": torch.zeros(1)}, [1])
+    rb = EnsembleReplay(3, capacity=5, example=example, generator=torch.Generator().manual_seed(0))
+    member = torch.tensor([2, 0, 2, 2, 1, 0, 2, 2, 2])
+    rb.add(member, TensorDict({"x": member.float() * 10 + torch.arange(9)}, [9]))
+    assert rb.size.tolist() == [2, 1, 5]  # member 2 wrote 6 rows into a ring of 5
+    sample = rb.sample(200)
+    for k in range(3):
+        assert torch.all((sample["x"][k] // 10) == k)
+    assert set(sample["x"][2].tolist()) == {22.0, 23.0, 26.0, 27.0, 28.0}  # the oldest row (20) was overwritten

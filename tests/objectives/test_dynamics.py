@@ -1,0 +1,187 @@
+"""GDMLoss: outputs, gradient routing, the one-pass form, bf16, optimisers, learning a synthetic game."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from gats_rl.data import gdm_batch_from_sequences, sample_sequences
+from gats_rl.models import (
+    GDMCritic,
+    GDMGenerator,
+    frames_to_gdm,
+    make_gdm_critic_module,
+    make_gdm_generator_module,
+)
+from gats_rl.objectives import (
+    GDMLoss,
+    make_gdm_optimizers,
+)
+from tests.helpers import (
+    NA,
+    SMALL_C,
+    SMALL_G,
+    _seq_batch,
+)
+
+# One intra-op thread: these train networks (see tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.mark.parametrize("one_hot", [False, True])
+def test_gdm_loss_outputs_and_gradient_routing(one_hot):
+    g, c = GDMGenerator(NA, **SMALL_G), GDMCritic(NA, **SMALL_C)
+    loss = GDMLoss(g, c, single_critic_pass=False)
+    out = loss(_seq_batch(one_hot=one_hot))
+    assert set(out.keys()) == {"loss_generator", "loss_critic", "l1", "l2", "l2_per_step", "wasserstein",
+                               "l2_copy_last"}
+    assert out["l2_per_step"].shape == (3,)
+    assert torch.allclose(out["l2"], out["l2_per_step"].mean())
+    assert torch.allclose(out["loss_critic"], -out["wasserstein"])
+    out["loss_generator"].backward(retain_graph=True)
+    assert all(p.grad is None for p in c.parameters()), "the generator loss must not train the critic"
+    for name, p in g.named_parameters():  # every generator layer gets a gradient
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    for p in g.parameters():
+        p.grad = None
+    out["loss_critic"].backward()
+    assert all(p.grad is None for p in g.parameters()), "the critic loss must not train the generator"
+    assert all(p.grad is not None for p in c.parameters())
+
+
+def _loss_grads(g, c, batch, rng_state, *, single, lambda_adv, critic_bn_eval):
+    g, c = copy.deepcopy(g), copy.deepcopy(c)
+    for m in c.modules():
+        # eval-mode spectral norm: both forms see the same sigma (the two-pass form would
+        # otherwise run one more power iteration before its second pass).
+        if hasattr(m, "parametrizations") or (critic_bn_eval and isinstance(m, torch.nn.BatchNorm2d)):
+            m.eval()
+    torch.set_rng_state(rng_state)  # same generator noise in both forms
+    out = GDMLoss(g, c, lambda_adv=lambda_adv, single_critic_pass=single)(batch)
+    (out["loss_generator"] + out["loss_critic"]).backward()
+    grads = {f"g.{n}": p.grad.clone() for n, p in g.named_parameters()}
+    grads |= {f"c.{n}": p.grad.clone() for n, p in c.named_parameters()}
+    return out.select("loss_generator", "loss_critic", "wasserstein", "l2"), grads
+
+
+@pytest.mark.parametrize("lambda_adv", [1.0, 2.5])
+def test_single_critic_pass_gradients_match_the_two_pass_form(lambda_adv):
+    """The default one-pass loss (gradient reversal) against the two-pass form with
+    detached critic parameters, backpropagating the sum of the two losses:
+
+    * same loss values, and the same critic gradients, always;
+    * the same generator gradients when the critic's BatchNorm does not couple real and
+      fake samples (eval mode). In train mode the one-pass generator gradient also
+      carries d D(real) / d fake through the shared batch statistics (it is the exact
+      gradient of the game value D(real) - D(fake)), so it differs, and must."""
+    torch.manual_seed(0)
+    g, c = GDMGenerator(NA, **SMALL_G), GDMCritic(NA, **SMALL_C)
+    batch = _seq_batch(b=3, k=3)
+    rng = torch.get_rng_state()
+    for bn_eval in (True, False):
+        (v1, g1), (v2, g2) = (_loss_grads(g, c, batch, rng, single=single, lambda_adv=lambda_adv,
+                                          critic_bn_eval=bn_eval) for single in (True, False))
+        for key in v1.keys():
+            torch.testing.assert_close(v1[key], v2[key])
+        assert g1.keys() == g2.keys()
+        for name in g1:
+            if bn_eval or name.startswith("c."):
+                torch.testing.assert_close(g1[name], g2[name], rtol=1e-4, atol=1e-7, msg=name)
+        assert all(g1[n].abs().sum() > 0 for n in g1 if n.startswith("g.") and "weight" in n)
+        if not bn_eval:
+            gen_gap = max(((g1[n] - g2[n]).norm() / g2[n].norm()).item() for n in g1 if n.startswith("g."))
+            assert gen_gap > 1e-3, "train-mode BatchNorm coupling should show in the generator gradient"
+
+
+def test_bf16_autocast_gradients_point_the_fp32_way():
+    """GDMLoss under CPU bf16 autocast (``train.autocast``): same losses to bf16 precision
+    and gradients aligned with float32's (cosine > 0.95 over each network)."""
+    torch.manual_seed(0)
+    g, c = GDMGenerator(NA, **SMALL_G), GDMCritic(NA, **SMALL_C)
+    batch = _seq_batch(b=4, k=3)
+    rng = torch.get_rng_state()
+    flat, vals = {}, {}
+    for dtype in (None, torch.bfloat16):
+        gg, cc = copy.deepcopy(g), copy.deepcopy(c)
+        torch.set_rng_state(rng)
+        with torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
+            out = GDMLoss(gg, cc)(batch)
+        (out["loss_generator"] + out["loss_critic"]).backward()
+        flat[dtype] = [torch.cat([p.grad.flatten() for p in net.parameters()]) for net in (gg, cc)]
+        vals[dtype] = out.select("l2", "loss_generator", "wasserstein")
+    for key in ("l2", "loss_generator", "wasserstein"):
+        torch.testing.assert_close(vals[torch.bfloat16][key].float(), vals[None][key], rtol=2e-2, atol=2e-2)
+    for a, b in zip(flat[None], flat[torch.bfloat16]):
+        assert torch.nn.functional.cosine_similarity(a, b, dim=0) > 0.95
+
+
+def test_gdm_loss_set_keys_and_weights():
+    g, c = GDMGenerator(NA, **SMALL_G), GDMCritic(NA, **SMALL_C)
+    loss = GDMLoss(g, c, rollout_steps=2, lambda_l1=50.0, lambda_l2=50.0, lambda_adv=0.0)
+    loss.set_keys(pixels_seq="frames", action_seq=("a", "seq"))
+    assert loss.in_keys == ["frames", ("a", "seq")]
+    b = _seq_batch(k=4)
+    td = TensorDict({"frames": b["pixels_seq"], "a": {"seq": b["action_seq"]}}, [4])
+    out = loss(td)  # 4 + 4 frames given, 2 steps used
+    assert out["l2_per_step"].shape == (2,)
+    assert torch.allclose(out["loss_generator"], 50 * out["l1"] + 50 * out["l2"], rtol=1e-5)
+    out["loss_critic"].backward()  # lambda_adv = 0: the critic's loss reaches no generator weight
+    assert all(p.grad is None for p in g.parameters()) and any(p.grad is not None for p in c.parameters())
+    with pytest.raises(ValueError):
+        loss.set_keys(nope="x")
+    # TensorDictModule wrappers are accepted too
+    wrapped = GDMLoss(make_gdm_generator_module(NA, generator=g), make_gdm_critic_module(NA, critic=c))
+    assert wrapped.generator is g and wrapped.critic is c
+    assert torch.isfinite(wrapped(_seq_batch())["loss_generator"])
+    with pytest.raises(ValueError, match="frames"):
+        GDMLoss(g, c, rollout_steps=5)(_seq_batch(k=3))
+
+
+def test_gdm_optimisers_match_paper():
+    g, c = GDMGenerator(NA, **SMALL_G), GDMCritic(NA, **SMALL_C)
+    opt_g, opt_c = make_gdm_optimizers(GDMLoss(g, c))
+    assert isinstance(opt_g, torch.optim.Adam) and isinstance(opt_c, torch.optim.SGD)
+    hg, hc = opt_g.param_groups[0], opt_c.param_groups[0]
+    assert (hg["lr"], hg["betas"], hg["weight_decay"]) == (1e-4, (0.5, 0.999), 1e-3)
+    assert (hc["lr"], hc["momentum"], hc["weight_decay"]) == (1e-5, 0.9, 0.1)
+    assert {id(p) for p in hg["params"]} == {id(p) for p in g.parameters()}
+    assert {id(p) for p in hc["params"]} == {id(p) for p in c.parameters()}
+
+
+def test_gdm_learns_synthetic_game(game_buffers):
+    """Reduced-width generator (channels 8, 8, 16, 16, 32, 32, 32; noise 100) and critic,
+    generator Adam lr 5e-3 (the paper's 1e-4 needs far more steps than a test affords),
+    paper critic SGD, paper lambdas, 3-step loss; 300 steps of batch 8."""
+    train, test = game_buffers
+    torch.manual_seed(0)
+    g, c = GDMGenerator(NA, **SMALL_G), GDMCritic(NA, **SMALL_C)
+    loss = GDMLoss(g, c, rollout_steps=3)
+    opt_g, opt_c = make_gdm_optimizers(loss, generator_lr=5e-3)
+    rng = torch.Generator().manual_seed(0)
+    for _ in range(300):
+        out = loss(gdm_batch_from_sequences(sample_sequences(train, 8, 3, generator=rng)))
+        opt_g.zero_grad()
+        opt_c.zero_grad()
+        (out["loss_generator"] + out["loss_critic"]).backward()
+        opt_g.step()
+        opt_c.step()
+        assert torch.isfinite(out["loss_generator"]) and torch.isfinite(out["loss_critic"])
+    held_out = gdm_batch_from_sequences(sample_sequences(test, 64, 3, generator=rng))
+    g.eval()  # BatchNorm on running statistics, as a planner would run it
+    with torch.no_grad():
+        pred = g.rollout(held_out["pixels_seq"][:, :4], held_out["action_seq"])
+    real = frames_to_gdm(held_out["pixels_seq"])
+    target, last = real[:, 4:], real[:, 3:4]
+    l2 = (pred - target).pow(2).mean((0, 2, 3))
+    copy = (last - target).pow(2).mean((0, 2, 3))
+    # on the pixels that change, erasing the moving objects would score ~copy / 2
+    changed = target != last
+    l2_changed = ((pred - target).pow(2) * changed).sum((0, 2, 3)) / changed.sum((0, 2, 3))
+    copy_changed = ((last - target).pow(2) * changed).sum((0, 2, 3)) / changed.sum((0, 2, 3))
+    print(f"GDM held-out L2 per step {l2.tolist()}, copy-last {copy.tolist()}, "
+          f"changed px {l2_changed.tolist()} vs {copy_changed.tolist()}")
+    assert (l2 < 0.4 * copy).all(), (l2, copy)
+    assert (l2_changed < 0.25 * copy_changed).all(), (l2_changed, copy_changed)
