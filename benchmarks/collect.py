@@ -16,14 +16,16 @@ is kept. Writes ``benchmarks/results/collect.json``.
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
-import statistics
-import time
-from pathlib import Path
-
 import numpy as np
+from _common import (
+    Column,
+    default_out,
+    interleaved_medians,
+    make_parser,
+    print_table,
+    steps_per_second,
+    write_results,
+)
 
 
 def _gym_env():
@@ -43,25 +45,25 @@ def bench_gym_loop(n_envs: int, seconds: float, vector: str = "sync") -> float:
     if n_envs == 1:
         env = _gym_env()
         env.reset(seed=0)
-        steps, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
+
+        def step():
             _, _, term, trunc, _ = env.step(int(rng.integers(6)))
-            steps += 1
             if term or trunc:
                 env.reset()
-        dt = time.perf_counter() - t0
-        env.close()
-        return steps / dt
-    cls = gym.vector.SyncVectorEnv if vector == "sync" else gym.vector.AsyncVectorEnv
-    env = cls([_gym_env for _ in range(n_envs)])
-    env.reset(seed=0)
-    steps, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        env.step(rng.integers(6, size=n_envs))  # autoresets by itself
-        steps += n_envs
-    dt = time.perf_counter() - t0
+            return 1
+
+    else:
+        cls = gym.vector.SyncVectorEnv if vector == "sync" else gym.vector.AsyncVectorEnv
+        env = cls([_gym_env for _ in range(n_envs)])
+        env.reset(seed=0)
+
+        def step():
+            env.step(rng.integers(6, size=n_envs))  # autoresets by itself
+            return n_envs
+
+    rate = steps_per_second(step, seconds)
     env.close()
-    return steps / dt
+    return rate
 
 
 def bench_ale_vector(n_envs: int, seconds: float) -> float:
@@ -70,13 +72,14 @@ def bench_ale_vector(n_envs: int, seconds: float) -> float:
     env = AtariVectorEnv("pong", n_envs, num_threads=n_envs, noop_max=30, repeat_action_probability=0.0)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
-    steps, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
+
+    def step():
         env.step(rng.integers(6, size=n_envs))
-        steps += n_envs
-    dt = time.perf_counter() - t0
+        return n_envs
+
+    rate = steps_per_second(step, seconds)
     env.close()
-    return steps / dt
+    return rate
 
 
 def bench_project(n_envs: int, seconds: float, backend: str) -> float:
@@ -91,20 +94,25 @@ def bench_project(n_envs: int, seconds: float, backend: str) -> float:
     col = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=fpb, total_frames=-1, device="cpu")
     it = iter(col)
     next(it)  # warm-up: the first batch includes the carrier's set-up
-    frames, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        frames += next(it).numel()
-    dt = time.perf_counter() - t0
+    rate = steps_per_second(lambda: next(it).numel(), seconds)
     col.shutdown()
-    return frames / dt
+    return rate
+
+
+COLUMNS = [
+    Column("envs", "envs", "d", 4),
+    Column("pipeline", "pipeline", align="<", width=18),
+    Column("steps/s", "steps_per_s", ".0f", 9),
+    Column("/ best of (a),(b)", "ratio_to_best_baseline", ".2f", 17),
+]
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(__doc__)
     parser.add_argument("--seconds", type=float, default=4.0)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--envs", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "collect.json"))
+    parser.add_argument("--out", default=default_out("collect"))
     args = parser.parse_args()
 
     cases = {}
@@ -115,11 +123,7 @@ def main():
         cases[(n, "ale_vector")] = lambda n=n: bench_ale_vector(n, args.seconds)
         for backend in ("auto", "ale", "vector"):
             cases[(n, f"gats_rl_{backend}")] = lambda n=n, b=backend: bench_project(n, args.seconds, b)
-    samples = {k: [] for k in cases}
-    for _ in range(args.repeats):  # interleaved, so that machine noise hits every case alike
-        for key, fn in cases.items():
-            samples[key].append(fn())
-    med = {k: statistics.median(v) for k, v in samples.items()}
+    samples, med = interleaved_medians(cases, args.repeats)
 
     rows = []
     for n in args.envs:
@@ -129,16 +133,9 @@ def main():
             if m == n:
                 rows.append({"envs": n, "pipeline": name, "steps_per_s": round(v, 1),
                              "ratio_to_best_baseline": round(v / baseline, 3)})
-    print(f"{'envs':>4}  {'pipeline':<18} {'steps/s':>9}  {'/ best of (a),(b)':>17}")
-    for r in rows:
-        print(f"{r['envs']:>4}  {r['pipeline']:<18} {r['steps_per_s']:>9.0f}  {r['ratio_to_best_baseline']:>17.2f}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out, "w") as f:
-        json.dump({"date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.platform(),
-                   "processor": platform.processor(), "seconds": args.seconds, "repeats": args.repeats,
-                   "samples": {f"{k[0]}:{k[1]}": v for k, v in samples.items()}, "rows": rows}, f, indent=2)
-    print(f"wrote {out}")
+    print_table(rows, COLUMNS)
+    write_results(args.out, {"seconds": args.seconds, "repeats": args.repeats,
+                             "samples": {f"{k[0]}:{k[1]}": v for k, v in samples.items()}, "rows": rows})
 
 
 if __name__ == "__main__":

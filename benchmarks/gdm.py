@@ -14,15 +14,10 @@ is read from the OS. Writes ``benchmarks/results/gdm.json``.
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
 import resource
-import statistics
-import time
-from pathlib import Path
 
 import torch
+from _common import Column, Table, default_out, make_parser, median_time, print_table, write_results
 from tensordict import TensorDict
 
 from gats_rl.models import GDMCritic, GDMGenerator, make_gdm_generator_module
@@ -31,27 +26,24 @@ from gats_rl.objectives import GDMLoss, make_gdm_optimizers
 DEVICE = torch.device("cpu")
 
 
-def _sync():
-    if DEVICE.type == "cuda":
-        torch.cuda.synchronize()
-
-
 def timeit(fn, repeats):
-    fn()
-    times = []
-    for _ in range(repeats):
-        _sync()
-        t0 = time.perf_counter()
-        fn()
-        _sync()  # wall time of the finished work, on GPUs too
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return median_time(fn, repeats, device=DEVICE)  # CUDA: synchronised wall time
+
+
+INFERENCE_COLUMNS = [
+    Column("batch", "batch", "d", 5),
+    Column("module samples/s", "module_samples_per_s", ".1f"),
+    Column("bare samples/s", "bare_samples_per_s", ".1f"),
+    Column("module/bare", "module_over_bare", ".3f"),
+]
 
 
 @torch.no_grad()
 def bench_inference(gen, num_actions, batches, repeats):
     module = make_gdm_generator_module(num_actions, generator=gen)
     rows = []
+    table = Table(INFERENCE_COLUMNS, title=f"inference (median of {repeats}):")
+    table.header()
     for b in batches:
         frames = torch.randint(0, 256, (b, 4, 84, 84), dtype=torch.uint8, device=DEVICE)
         action = torch.randint(num_actions, (b,), device=DEVICE)
@@ -60,8 +52,7 @@ def bench_inference(gen, num_actions, batches, repeats):
         t_bare = timeit(lambda f=frames, a=action: gen(f, a), repeats)
         rows.append({"batch": b, "module_samples_per_s": b / t_mod, "bare_samples_per_s": b / t_bare,
                      "module_over_bare": t_mod / t_bare})
-        print(f"inference batch {b:4d}: module {b / t_mod:8.1f} samples/s   bare {b / t_bare:8.1f}   "
-              f"ratio {t_mod / t_bare:.3f}", flush=True)
+        table.row(rows[-1])
     return rows
 
 
@@ -154,23 +145,23 @@ def bench_train(gen, critic, num_actions, batch, repeats, k=3):
         "textbook_over_one_pass": times["bare_textbook_s"] / times["bare_one_pass_s"],
         "fp32_over_bf16": times["gdmloss_s"] / times["gdmloss_bf16_s"],
     }
-    print(f"training step, batch {batch}, {k}-step loss (seconds, median of {repeats}):")
-    for name, v in times.items():
-        print(f"  {name[:-2]:<18} {v:6.2f}")
-    for name, v in ratios.items():
-        print(f"  {name:<24} {v:6.3f}")
+    print_table([{"step": name[:-2], "seconds": v} for name, v in times.items()],
+                [Column("step", "step", align="<", width=24), Column("seconds", "seconds", ".2f", 7)],
+                title=f"training step, batch {batch}, {k}-step loss (median of {repeats}):")
+    print_table([{"ratio": name, "value": v} for name, v in ratios.items()],
+                [Column("ratio", "ratio", align="<", width=24), Column("value", "value", ".3f", 7)])
     return {"batch": batch, "rollout_steps": k, **times, **ratios}
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = make_parser(__doc__)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 9, 27, 81, 243])
     ap.add_argument("--train-batch", type=int, default=128)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--train-repeats", type=int, default=2)
     ap.add_argument("--actions", type=int, default=6)
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "gdm.json"))
+    ap.add_argument("--out", default=default_out("gdm"))
     args = ap.parse_args()
     global DEVICE
     DEVICE = torch.device(args.device)
@@ -183,15 +174,11 @@ def main():
     train = bench_train(gen, critic, args.actions, args.train_batch, args.train_repeats)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS {peak_mb:.0f} MB")
-    out = {"date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.platform(), "threads": torch.get_num_threads(),
-           "device": str(DEVICE), "inference": inf, "train": train, "peak_rss_mb": peak_mb}
+    out = {"inference": inf, "train": train, "peak_rss_mb": peak_mb}
     if DEVICE.type == "cuda":
-        out["gpu"] = torch.cuda.get_device_name(DEVICE)
         out["peak_gpu_mb"] = torch.cuda.max_memory_allocated(DEVICE) / 2**20
-        print(f"{out['gpu']}: peak GPU memory {out['peak_gpu_mb']:.0f} MB")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.out}")
+        print(f"{torch.cuda.get_device_name(DEVICE)}: peak GPU memory {out['peak_gpu_mb']:.0f} MB")
+    write_results(args.out, out, device=DEVICE)
 
 
 if __name__ == "__main__":

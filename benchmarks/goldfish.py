@@ -14,14 +14,10 @@ Writes ``benchmarks/results/goldfish.json``.
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
-import statistics
 import time
-from pathlib import Path
 
 import torch
+from _common import Column, Table, default_out, make_parser, median_time, print_table, write_results
 
 from gats_rl.envs import ACTION_DELTAS, GoldfishEnv, GoldfishLayout, TrueModelEnv
 from gats_rl.models import make_mlp_q_network
@@ -29,13 +25,7 @@ from gats_rl.planners import TreeSearchPolicy
 
 
 def timeit(fn, seconds=2.0, min_runs=3):
-    fn()
-    times, t_end = [], time.perf_counter() + seconds
-    while len(times) < min_runs or time.perf_counter() < t_end:
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return median_time(fn, min_runs, min_seconds=seconds)
 
 
 def bench_env(batch, steps=500):
@@ -103,12 +93,13 @@ def bench_planner(batch, depths, py_budget_s):
     td["position"] = torch.stack([torch.randint(0, 10, (batch,)), torch.randint(0, 9, (batch,))], -1)
     td["observation"] = td["position"].float() / 9
     rows = []
+    table = Table(PLANNER_COLUMNS, title=f"planner, {batch} fish per call:")
+    table.header()
     for depth in depths:
         policy = TreeSearchPolicy(model, q, depth=depth, gamma=0.99, transposition_key="position")
         t = timeit(lambda policy=policy: policy(td.clone()))
         row = {"depth": depth, "batch": batch, "planner_decisions_per_s": batch / t, "planner_ms_per_call": t * 1e3}
         # Plain Python: 4^depth leaves per fish; skip where one fish would exceed the budget.
-        est = None
         if depth <= 6:
             x, y = (int(v) for v in td["position"][0])
             with torch.no_grad():
@@ -124,24 +115,48 @@ def bench_planner(batch, depths, py_budget_s):
             row["python_decisions_per_s_estimated"] = 1 / est
             row["speedup_estimated"] = (batch / t) * est
         rows.append(row)
-        py = row.get("python_decisions_per_s", row.get("python_decisions_per_s_estimated"))
-        sp = row.get("speedup", row.get("speedup_estimated"))
-        print(f"depth {depth:2d}: planner {batch / t:9.1f} decisions/s ({t * 1e3:.2f} ms per call of {batch})   "
-              f"plain Python {py:10.3f} decisions/s{' (est.)' if est else ''}   speed-up {sp:,.0f}x", flush=True)
+        table.row(row)
     return rows
 
 
+def _python_cell(row):
+    if "python_decisions_per_s" in row:
+        return f"{row['python_decisions_per_s']:.3f}"
+    return f"{row['python_decisions_per_s_estimated']:.3f} (est.)"
+
+
+def _speedup_cell(row):
+    if "speedup" in row:
+        return f"{row['speedup']:,.0f}x"
+    return f"{row['speedup_estimated']:,.0f}x"
+
+
+PLANNER_COLUMNS = [
+    Column("depth", "depth", "d"),
+    Column("planner decisions/s", "planner_decisions_per_s", ".1f"),
+    Column("ms per call", "planner_ms_per_call", ".2f"),
+    Column("plain-Python decisions/s", _python_cell),
+    Column("speed-up", _speedup_cell, width=10),
+]
+ENV_COLUMNS = [
+    Column("batch", "batch", "d"),
+    Column("GoldfishEnv fish-steps/s", "env_steps_per_s", ",.0f"),
+    Column("plain Python fish-steps/s", "python_steps_per_s", ",.0f"),
+    Column("ratio", lambda r: r["env_steps_per_s"] / r["python_steps_per_s"], ".3f", 7),
+]
+
+
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = make_parser(__doc__)
     ap.add_argument("--batch", type=int, default=35, help="fish planned at once (the study: 7 agents x 5 seeds)")
     ap.add_argument("--depths", type=int, nargs="+", default=[1, 2, 4, 6, 10])
     ap.add_argument("--python-budget-s", type=float, default=30.0)
     ap.add_argument("--no-study", action="store_true")
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "goldfish.json"))
+    ap.add_argument("--out", default=default_out("goldfish"))
     args = ap.parse_args()
     torch.manual_seed(0)
     env = bench_env(args.batch)
-    print(f"env: {env['env_steps_per_s']:,.0f} fish-steps/s batched vs {env['python_steps_per_s']:,.0f} plain Python")
+    print_table([{"batch": args.batch, **env}], ENV_COLUMNS, title="env, batched vs plain Python:")
     rows = bench_planner(args.batch, args.depths, args.python_budget_s)
     study = None
     if not args.no_study:
@@ -155,11 +170,7 @@ def main():
             run_study(load_config("goldfish_study_quick"), d, progress=False)
             study = time.perf_counter() - t0
         print(f"quick study (goldfish_study_quick): {study:.0f} s")
-    out = {"date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.platform(), "threads": torch.get_num_threads(),
-           "env": env, "planner": rows, "quick_study_s": study}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.out}")
+    write_results(args.out, {"env": env, "planner": rows, "quick_study_s": study})
 
 
 if __name__ == "__main__":

@@ -16,16 +16,11 @@ bf16 autocast for the model. Writes ``benchmarks/results/planner.json``.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-import json
-import platform
-import statistics
-import time
 from functools import partial
-from pathlib import Path
 
 import torch
+from _common import Column, Table, default_out, make_parser, median_time, write_results
 from tensordict import TensorDict
 from torchrl.data import OneHot
 
@@ -103,27 +98,28 @@ def node_by_node(stack, gen, rp, qnet, num_actions, depth, gamma, autocast):
 
 
 def timed(fn, device, repeats, budget_s):
-    fn()  # warm-up (and compilation, with --compile)
-    times = []
-    for _ in range(repeats):
-        if device.type == "cuda":  # CUDA events: GPU time, not host launch time
-            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            start.record()
-            fn()
-            end.record()
-            torch.cuda.synchronize()
-            times.append(start.elapsed_time(end) / 1e3)
-        else:
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
-        if sum(times) > budget_s:
-            break
-    return statistics.median(times)
+    # CUDA events: GPU time, not host launch time
+    return median_time(fn, repeats, device=device, cuda_timing="events", budget_s=budget_s)
+
+
+def _ms(key):
+    return lambda r: None if r[key] is None else r[key] * 1e3
+
+
+COLUMNS = [
+    Column("A", "actions", "d"),
+    Column("H", "depth", "d"),
+    Column("nodes", "nodes", "d", 5),
+    Column("planner ms", _ms("planner_s"), ".1f", 9),
+    Column("floor ms", _ms("floor_s"), ".1f", 9),
+    Column("node-by-node ms", _ms("node_by_node_s"), ".1f", 9),
+    Column("planner/floor", "planner_over_floor", ".2f", 5),
+    Column("node/planner", "node_by_node_over_planner", ".2f", 5),
+]
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = make_parser(__doc__)
     ap.add_argument("--depths", type=int, nargs="+", default=[1, 2, 3, 4])
     ap.add_argument("--actions", type=int, nargs="+", default=[3, 6])
     ap.add_argument("--chunk", type=int, default=27, help="nodes per model call (0: whole level)")
@@ -132,7 +128,7 @@ def main():
     ap.add_argument("--node-budget-s", type=float, default=20.0, help="skip node-by-node where it would take longer")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--compile", action="store_true", help="torch.compile the generator (dynamic shapes)")
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "planner.json"))
+    ap.add_argument("--out", default=default_out("planner"))
     args = ap.parse_args()
     device = torch.device(args.device)
     torch.manual_seed(0)
@@ -142,6 +138,8 @@ def main():
         return torch.autocast(device.type, dtype=dtype) if dtype is not None else contextlib.nullcontext()
 
     rows = []
+    table = Table(COLUMNS)
+    table.header()
     for num_actions in args.actions:
         gen, rp, q, env = build(num_actions, device, args.compile)
         qnet = q.module[0].module  # the bare NatureCNN inside the QValueActor
@@ -164,19 +162,8 @@ def main():
                        node_by_node_s=t_node, decisions_per_s=1 / t_plan, planner_over_floor=t_plan / t_floor,
                        node_by_node_over_planner=None if t_node is None else t_node / t_plan)
             rows.append(row)
-            nb = "-" if t_node is None else f"{t_node * 1e3:9.1f}"
-            ratio = "-" if t_node is None else f"{t_node / t_plan:5.2f}"
-            print(f"A={num_actions} H={depth} nodes={nodes:5d}  planner {t_plan * 1e3:9.1f} ms  floor {t_floor * 1e3:9.1f} ms"
-                  f"  node-by-node {nb} ms  planner/floor {t_plan / t_floor:5.2f}  node/planner {ratio}", flush=True)
-    out = dict(
-        machine=platform.platform(), processor=platform.processor(), torch=torch.__version__,
-        threads=torch.get_num_threads(), device=str(device),
-        gpu=torch.cuda.get_device_name(0) if device.type == "cuda" else None,
-        chunk=args.chunk, bf16=args.bf16, compile=args.compile, date=time.strftime("%Y-%m-%d %H:%M"), rows=rows,
-    )
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.out}")
+            table.row(row)
+    write_results(args.out, dict(chunk=args.chunk, bf16=args.bf16, compile=args.compile, rows=rows), device=device)
 
 
 if __name__ == "__main__":
