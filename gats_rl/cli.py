@@ -38,8 +38,8 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gats-rl",
-        description="Generative Adversarial Tree Search (GATS) on TorchRL: environments, DQN baselines, and "
-        "(as they land) world models and tree-search agents.",
+        description="Generative Adversarial Tree Search (GATS) on TorchRL: environments, DQN baselines, "
+        "the GDM + reward-predictor world model, tree-search (GATS) agents and the Goldfish study.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Settings come from YAML presets (see `gats-rl presets`); override any of them with "
         "key.sub=value arguments, e.g. `gats-rl dqn optim.lr=1e-4 seed=3`.",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from gats_rl.checkpoint import check_config_compatible
-from gats_rl.config import available_presets, load_config
+from gats_rl.config import available_presets, load_config, migrate_config
 from gats_rl.trainers.dqn import RESUMABLE_CHANGES
 
 
@@ -64,3 +64,37 @@ def test_settings_added_later_resume_old_checkpoints_at_their_old_meaning():
                                 mutable=GDM_RESUMABLE, added=ADDED_SETTINGS)
     # an added setting whose section the old config lacks is not invented
     check_config_compatible({"a": 1}, {"a": 1}, mutable=(), added={"world_model.autocast": None})
+
+
+def test_defaults_compose_presets_and_config_groups(tmp_path):
+    """gats_pong = dqn_pong + the world_model group that gdm_pong uses too, plus its own keys."""
+    gats, gdm, dqn = load_config("gats_pong"), load_config("gdm_pong"), load_config("dqn_pong")
+    shared = {k: v for k, v in gats["world_model"].items() if k not in ("update_every", "learning_starts")}
+    assert shared == gdm["world_model"] and gats["world_model"]["update_every"] == 16
+    assert gats["optim"] == dqn["optim"] and gats["env"]["atari"]["action_set"] == "reduced"
+    assert "defaults" not in gats and "defaults" not in gdm
+    user = tmp_path / "mine.yaml"
+    user.write_text("defaults:\n  - gdm_pong\n  - world_model: nope\n")
+    with pytest.raises(ValueError, match=r"unknown world_model config 'nope'.*\['pong'\]"):
+        load_config(user)
+    user.write_text("base: gdm_pong\ntrain:\n  iterations: 7\n")  # the older form
+    assert load_config(user)["train"]["iterations"] == 7 and load_config(user)["world_model"] == gdm["world_model"]
+
+
+def test_configs_of_the_older_schema_migrate_to_the_current_one():
+    """A run folder written before the presets shared one schema still loads: its keys move."""
+    gdm = load_config("gdm_pong")
+    old_gdm = {"seed": 0, "device": "cpu", "model": gdm["world_model"]["model"], "loss": gdm["world_model"]["loss"],
+               "optim": gdm["world_model"]["optim"], "sampler": gdm["world_model"]["sampler"],
+               "train": {"batch_size": 128, "iterations": 3000, "rp_transitions": "all", "autocast": None},
+               "guard": gdm["guard"], "logging": {"backend": "csv", "log_interval": 25},
+               "checkpoint": {"interval": 250}}
+    new = migrate_config(old_gdm)
+    assert new["world_model"] == gdm["world_model"] and new["train"] == {"iterations": 3000}
+    assert new["logger"] == {"backend": "csv", "log_interval": 25} and new["checkpoint"] == {"every_iterations": 250}
+    assert migrate_config({"gdm": {"update_every": 16}, "planner": {}})["world_model"] == {"update_every": 16}
+    study = migrate_config({"agents": ["dqn"], "seeds": 2, "steps": 10, "gamma": 0.9, "eps": 0.1, "buffer_size": 5,
+                            "batch_size": 4, "target_update_steps": 3})
+    assert study["study"] == {"agents": ["dqn"], "seeds": 2, "steps": 10} and study["loss"] == {"gamma": 0.9}
+    assert study["buffer"] == {"size": 5, "batch_size": 4} and study["updates"] == {"target_update_steps": 3}
+    assert migrate_config(load_config("goldfish_study")) == load_config("goldfish_study")  # current: unchanged

@@ -17,7 +17,7 @@ env:
     max_steps: 100           # paper: "maximum length of 100 steps"
 network:
   type: mlp                  # on the (x, y) position scaled to [0, 1]
-  num_cells: [50]            # issue 5 / authors' notebook: 2 -> 50 -> 4
+  num_cells: [50]            # authors' notebook: 2 -> 50 -> 4
   activation: relu
 collector:
   total_frames: 200000

@@ -30,7 +30,7 @@ exploration:
 buffer:
   size: 1000000              # Mnih: replay memory 1,000,000
   batch_size: 32             # Mnih: minibatch 32
-  storage: memmap            # uint8, on disk; 5 frames per transition (see trainers/replay.py)
+  storage: memmap            # uint8, on disk; 5 frames per transition (see gats_rl/data/replay.py)
   scratch_dir: null          # null = <run_dir>/buffer_storage
 loss:
   gamma: 0.99                # Mnih: discount 0.99

@@ -2,7 +2,7 @@
 
 Both are built from TorchRL's ``ConvNet``/``MLP`` and wrapped in TorchRL's
 ``QValueActor``, so they write ``"action_value"``, ``"chosen_action_value"`` and
-``"action"`` and plug straight into ``DQNLoss``, ``EGreedyModule`` and (later)
+``"action"`` and plug straight into ``DQNLoss``, ``EGreedyModule`` and
 the tree-search planner, which reads ``"action_value"`` at the leaves.
 """
 

@@ -26,15 +26,16 @@ class TreeSearchPolicy(TensorDictModuleBase):
     tensordict of batch ``[B]`` (or ``[]``). Writes, under keys settable with
     :meth:`set_keys` as in TorchRL's losses:
 
-    * ``action``: the argmax of ``Xi`` in the model env's action encoding;
-    * ``plan_value``: ``Xi(x, a)``, ``[B, A]``;
-    * ``chosen_plan_value``: ``max_a Xi(x, a)``, ``[B, 1]``;
-    * ``tree`` (only with ``return_tree=True``): the search's per-level transitions (a
-      list of tensordicts, see :class:`~gats_rl.planners.search.TreeSearchResult`) as
-      non-tensor data. Stages that read it (:class:`~gats_rl.planners.dyna.DynaQStage`)
-      remove it, so it never reaches a collector's batch or a replay buffer.
+    * ``action`` (default ``"action"``): the argmax of ``Xi`` in the model env's action encoding;
+    * ``plan_value`` (``"plan_value"``): ``Xi(x, a)``, ``[B, A]``;
+    * ``chosen_plan_value`` (``"chosen_plan_value"``): ``max_a Xi(x, a)``, ``[B, 1]``;
+    * ``tree`` (``"search_tree"``, only with ``return_tree=True``): the search's
+      per-level transitions (a list of tensordicts, see
+      :class:`~gats_rl.planners.search.TreeSearchResult`) as non-tensor data. Stages that
+      read it (:class:`~gats_rl.planners.dyna.DynaQStage`) remove it, so it never reaches
+      a collector's batch or a replay buffer.
 
-    The value module is read at ``action_value`` (``[N, A]``).
+    The value module is read at ``action_value`` (``"action_value"``, ``[N, A]``).
 
     Args:
         model_env: batch-unlocked TorchRL env used as the model (true or learned). Its

@@ -97,7 +97,7 @@ def test_single_critic_pass_gradients_match_the_two_pass_form(lambda_adv):
 
 
 def test_bf16_autocast_gradients_point_the_fp32_way():
-    """GDMLoss under CPU bf16 autocast (``train.autocast``): same losses to bf16 precision
+    """GDMLoss under CPU bf16 autocast (``world_model.autocast``): same losses to bf16 precision
     and gradients aligned with float32's (cosine > 0.95 over each network)."""
     torch.manual_seed(0)
     g, c = GDMGenerator(NA, **SMALL_G), GDMCritic(NA, **SMALL_C)

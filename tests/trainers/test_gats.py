@@ -36,6 +36,9 @@ def test_gats_with_the_true_model_improves_its_return(tmp_path, extra):
         assert summary["generated_buffer_size"] > 1000
         batch = trainer._sample_batch()
         assert batch.shape == (64,) and set(batch.keys(True, True)) == set(transition_keys(["observation", "position"]))
+        # The planner's tree is consumed by the Dyna stage: it never reaches the real replay buffer.
+        stored = trainer.buffer.storage[: len(trainer.buffer)]
+        assert "search_tree" not in stored.keys(True) and "plan_value" not in stored.keys(True)
 
 
 def test_gats_planner_acts_on_real_goldfish_states(tmp_path):
