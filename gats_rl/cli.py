@@ -224,6 +224,11 @@ def _cmd_presets(args) -> int:
         with open(CONFIG_DIR / f"{name}.yaml") as f:
             first = f.readline().strip().lstrip("# ")
         print(f"  {name:24s} {first}")
+    groups = sorted(p for p in CONFIG_DIR.iterdir() if p.is_dir() and any(p.glob("*.yaml")))
+    if groups:
+        print("config groups (a preset loads one with `defaults: [- GROUP: OPTION]`):")
+        for group in groups:
+            print(f"  {group.name + ':':24s} {', '.join(sorted(p.stem for p in group.glob('*.yaml')))}")
     return 0
 
 

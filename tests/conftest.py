@@ -13,7 +13,7 @@ from gats_rl.config import load_config
 from gats_rl.data.frames import collect_frames
 from gats_rl.data.replay import make_replay_buffer
 from gats_rl.trainers.gdm import GDMTrainer
-from tests.helpers import TEST_FRAMES, TRAIN_FRAMES, _cfg, collect
+from tests.helpers import TEST_FRAMES, TRAIN_FRAMES, collect, gdm_train_cfg
 
 
 @contextlib.contextmanager
@@ -58,7 +58,7 @@ def data(tmp_path_factory):
 def trained(data, tmp_path_factory):
     with _threads(1):
         run = tmp_path_factory.mktemp("gdm_run") / "run"
-        trainer = GDMTrainer(_cfg("train.iterations=4"), run, data["train"], data["test"])
+        trainer = GDMTrainer(gdm_train_cfg("train.iterations=4"), run, data["train"], data["test"])
         summary = trainer.train()
         return run, trainer, summary
 # ----------------------------------------------------------------------- eval, rollouts

@@ -192,12 +192,17 @@ def _seq_batch(b=4, k=3, one_hot=False):
 
 
 # A reduced GDM (the full one costs ~10 s per update here).
+#: The Goldfish layout of the DQN and GATS loop tests: 5 x 5, bucket in the top-right corner.
+SMALL_GOLDFISH = ["env.goldfish.width=5", "env.goldfish.height=5", "env.goldfish.bucket=[4,0]"]
+
+#: A GATS-loop world model (``gats_pong*`` presets) at test widths.
 SMALL_GDM = ["world_model.model.generator_channels=[8,8,16,16,32,32,32]", "world_model.model.critic_channels=[8,16,16,8]",
              "world_model.model.critic_hidden=[32,18]", "world_model.model.rp_num_cells=[8,8,8]", "world_model.model.rp_hidden=[32]",
              "world_model.model.noise_dim=8", "world_model.batch_size=4"]
 
 
-SMALL = [
+#: ``gats-rl gdm train`` (preset ``gdm_pong``) at test widths, logging and checkpointing every 2 iterations.
+GDM_TRAIN_SMALL = [
     "world_model.model.generator_channels=[8,8,16,16,32,32,32]", "world_model.model.critic_channels=[8,16,16,8]",
     "world_model.model.critic_hidden=[32,18]", "world_model.model.rp_num_cells=[8,8,8]", "world_model.model.rp_hidden=[16]",
     "world_model.batch_size=8", "logger.log_interval=2", "logger.image_interval=2", "logger.test_sequences=4",
@@ -205,8 +210,9 @@ SMALL = [
 ]
 
 
-def _cfg(*extra):
-    return load_config("gdm_pong", [*SMALL, *extra])
+def gdm_train_cfg(*extra):
+    """The preset ``gdm_pong`` at test widths (:data:`GDM_TRAIN_SMALL`) plus ``extra`` overrides."""
+    return load_config("gdm_pong", [*GDM_TRAIN_SMALL, *extra])
 
 
 #: Frames of the collected Pong data the world-model tests train and test on.

@@ -7,9 +7,10 @@ from gats_rl.checkpoint import load_checkpoint
 from gats_rl.config import load_config
 from gats_rl.envs import GoldfishLayout
 from gats_rl.trainers.dqn import DQNTrainer, TrainingInterrupted
+from tests.helpers import SMALL_GOLDFISH
 
 SMALL = [
-    "env.goldfish.width=5", "env.goldfish.height=5", "env.goldfish.bucket=[4,0]",
+    *SMALL_GOLDFISH,
     "env.num_envs=16", "collector.frames_per_batch=64", "collector.init_random_frames=1024",
     "updates.learning_starts=1024", "exploration.annealing_frames=10000", "updates.target_update_interval=200",
     "eval.every_frames=5000", "eval.episodes=4", "logger.progress=false", "checkpoint.every_frames=0",

@@ -13,10 +13,11 @@ from gats_rl.planners.dyna import transition_keys
 from gats_rl.trainers.gats import GATSTrainer
 from tests.helpers import (
     SMALL_GDM,
+    SMALL_GOLDFISH,  # noqa: E402
 )
 
 SMALL = [
-    "env.goldfish.width=5", "env.goldfish.height=5", "env.goldfish.bucket=[4,0]",
+    *SMALL_GOLDFISH,
     "collector.frames_per_batch=64", "collector.init_random_frames=1024", "updates.learning_starts=1024",
     "exploration.annealing_frames=6000", "updates.target_update_interval=200", "eval.every_frames=0",
     "logger.progress=false", "checkpoint.every_frames=0",

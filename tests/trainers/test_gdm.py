@@ -14,8 +14,8 @@ from gats_rl.config import load_config
 from gats_rl.trainers.gdm import GDMDivergenceError, GDMTrainer
 from gats_rl.world_model import read_scalar_csv
 from tests.helpers import (
-    SMALL,
-    _cfg,
+    GDM_TRAIN_SMALL,
+    gdm_train_cfg,
 )
 
 # One intra-op thread: these train networks (see tests/conftest.py).
@@ -63,7 +63,7 @@ def test_resume_continues_the_iteration_count(trained, tmp_path):
 # ----------------------------------------------------------------------- guard
 def test_nan_loss_rolls_back_to_last_good_checkpoint(data, tmp_path, capsys):
     run = tmp_path / "run"
-    trainer = GDMTrainer(_cfg("train.iterations=5"), run, data["train"], data["test"])
+    trainer = GDMTrainer(gdm_train_cfg("train.iterations=5"), run, data["train"], data["test"])
     seen = {"injected": False}
 
     def hook(iteration, out):
@@ -99,7 +99,7 @@ def test_nan_loss_rolls_back_to_last_good_checkpoint(data, tmp_path, capsys):
 def test_exploding_critic_stops_after_max_rollbacks(data, tmp_path, capsys):
     run = tmp_path / "run"
     # A critic learning rate of 1e6 blows the (unconstrained) BatchNorm scales up at once.
-    args = ["gdm", "train", "--data", str(data["train"]), "--run-dir", str(run), *SMALL, "train.iterations=6",
+    args = ["gdm", "train", "--data", str(data["train"]), "--run-dir", str(run), *GDM_TRAIN_SMALL, "train.iterations=6",
             "world_model.optim.critic.lr=1e6", "guard.max_rollbacks=2", "guard.max_abs_wasserstein=100"]
     assert main(args) == 1
     err = capsys.readouterr()
@@ -110,7 +110,7 @@ def test_exploding_critic_stops_after_max_rollbacks(data, tmp_path, capsys):
     state = load_checkpoint(run / "checkpoint.pt")
     assert state["counters"]["rollbacks"] == 3
     with pytest.raises(GDMDivergenceError):
-        GDMTrainer(load_config("gdm_pong", [*SMALL, "train.iterations=6", "world_model.optim.critic.lr=1e6",
+        GDMTrainer(load_config("gdm_pong", [*GDM_TRAIN_SMALL, "train.iterations=6", "world_model.optim.critic.lr=1e6",
                                             "guard.max_rollbacks=0", "guard.max_abs_wasserstein=100"]),
                    tmp_path / "run2", data["train"]).train()
 
@@ -138,7 +138,7 @@ def test_bf16_autocast_training_runs_and_learns_like_fp32(data, tmp_path):
     l2 = {}
     for autocast in ("null", "bfloat16"):
         seen = l2.setdefault(autocast, [])
-        trainer = GDMTrainer(_cfg("train.iterations=15", f"world_model.autocast={autocast}", "checkpoint.every_iterations=0",
+        trainer = GDMTrainer(gdm_train_cfg("train.iterations=15", f"world_model.autocast={autocast}", "checkpoint.every_iterations=0",
                                   "logger.image_interval=0", "world_model.optim.generator.lr=2e-3"),
                              tmp_path / autocast, data["train"], data["test"],
                              loss_hook=lambda it, out, seen=seen: seen.append(float(out["l2"])))
