@@ -226,7 +226,7 @@ def _cmd_presets(args) -> int:
         print(f"  {name:24s} {first}")
     groups = sorted(p for p in CONFIG_DIR.iterdir() if p.is_dir() and any(p.glob("*.yaml")))
     if groups:
-        print("config groups (a preset loads one with `defaults: [- GROUP: OPTION]`):")
+        print("config groups (a preset loads one with a `- GROUP: OPTION` entry in its `defaults:` list):")
         for group in groups:
             print(f"  {group.name + ':':24s} {', '.join(sorted(p.stem for p in group.glob('*.yaml')))}")
     return 0

@@ -1,7 +1,9 @@
-"""Draws a Goldfish layout (default: the paper's / authors' notebook) to a PNG.
+"""Builders for the Goldfish study example: the layout figure.
 
-    python examples/plot_goldfish_layout.py docs/goldfish_layout.png
+    python examples/goldfish_study/utils.py docs/goldfish_layout.png    # redraw the docs' layout picture
 """
+
+from __future__ import annotations
 
 import sys
 
@@ -14,8 +16,9 @@ from matplotlib.patches import Patch
 from gats_rl.envs import GoldfishLayout
 
 
-def main(path="goldfish_layout.png"):
-    layout = GoldfishLayout()
+def plot_layout(path="goldfish_layout.png", layout: GoldfishLayout | None = None):
+    """Draws ``layout`` (default: the paper's / authors' notebook) to a PNG at ``path``."""
+    layout = layout or GoldfishLayout()
     fig, ax = plt.subplots(figsize=(5.2, 5.6))
     cell = 24
     ax.imshow(layout.render([layout.start], cell_px=cell))
@@ -32,8 +35,9 @@ def main(path="goldfish_layout.png"):
     )
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    print(path)
+    plt.close(fig)
+    return path
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:])
+    print(plot_layout(*sys.argv[1:]))
