@@ -14,7 +14,7 @@ from torchrl.envs import EnvBase
 
 from gats_rl.planners.search import encode_actions, num_actions_of, planning_state_keys, tree_search
 
-__all__ = ["TreeSearchPolicy"]
+__all__ = ["TreeSearchPolicy", "PlanningSwitch"]
 
 
 class TreeSearchPolicy(TensorDictModuleBase):
@@ -159,3 +159,16 @@ class TreeSearchPolicy(TensorDictModuleBase):
         if self.return_tree:
             tensordict.set_non_tensor(k.tree, result.levels)
         return tensordict
+
+
+class PlanningSwitch(TensorDictModuleBase):
+    """Acts with ``q`` until ``ready()`` is true, then with ``planner`` (same keys): the
+    authors' code plans only after a warm-up (``planner.start_frames``)."""
+
+    def __init__(self, q: TensorDictModuleBase, planner: TensorDictModuleBase, ready):
+        super().__init__()
+        self.q, self.planner, self.ready = q, planner, ready
+        self.in_keys, self.out_keys = planner.in_keys, planner.out_keys
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.planner(tensordict) if self.ready() else self.q(tensordict)

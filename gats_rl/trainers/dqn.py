@@ -17,30 +17,36 @@ import copy
 import json
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
 from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import EGreedyModule
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
 from gats_rl.checkpoint import (
-    atomic_replace_dir,
-    atomic_save,
     check_config_compatible,
+    clean_run_dir,
     load_checkpoint,
     recover_dir,
     rng_state,
+    save_run_state,
     set_rng_state,
+    truncate_scalar_logs,
 )
 from gats_rl.config import migrate_config
-from gats_rl.data.replay import make_replay_buffer
+from gats_rl.data.persist import load_buffer, save_buffer
 from gats_rl.envs.factory import make_env
+from gats_rl.trainers.builders import (
+    evaluate_policy,
+    make_buffer,
+    make_collector,
+    make_egreedy,
+    updates_earned,
+)
 from gats_rl.value.dqn import DQNLearner, load_dqn_policy, make_optimizer, make_q_network
 
 __all__ = ["DQNTrainer", "train_dqn", "TrainingInterrupted", "RESUMABLE_CHANGES",
@@ -53,10 +59,6 @@ RESUMABLE_CHANGES = ("collector.total_frames", "logger", "checkpoint", "eval", "
 
 class TrainingInterrupted(RuntimeError):
     """Raised by a ``stop_hook`` to simulate a crash (used by the resume tests)."""
-
-
-def _pixel_key(cfg: dict) -> str | None:
-    return cfg["network"].get("in_key", "pixels") if cfg["network"]["type"] == "nature_cnn" else None
 
 
 # --------------------------------------------------------------------------- trainer
@@ -89,17 +91,12 @@ class DQNTrainer:
 
         self.env = make_env(cfg, seed=seed)
         self.q = make_q_network(cfg, self.env).to(self.device)
-        xcfg = cfg["exploration"]
-        self.greedy = EGreedyModule(self.env.action_spec, eps_init=xcfg["eps_init"], eps_end=xcfg["eps_end"],
-                                    annealing_num_steps=int(xcfg["annealing_frames"]))
+        self.greedy = make_egreedy(cfg, self.env.action_spec)
         # What picks the greedy action: Q itself here, a tree-search planner in GATS.
         self.actor = self._make_actor()
         self.policy = TensorDictSequential(self.actor, self.greedy)
         self.learner = DQNLearner(self.q, self.env.action_spec, cfg)
-        bcfg = cfg["buffer"]
-        scratch = bcfg.get("scratch_dir") or (self.run_dir / "buffer_storage")
-        self.buffer = make_replay_buffer(int(bcfg["size"]), int(bcfg["batch_size"]), storage=bcfg.get("storage", "tensor"),
-                                         scratch_dir=scratch, pixel_key=_pixel_key(cfg))
+        self.buffer = make_buffer(cfg, scratch_dir=self.run_dir / "buffer_storage")
         self.counters = {"frames": 0, "updates": 0, "episodes": 0, "update_credit": 0.0, "evals": 0,
                          "last_eval_frames": 0, "last_ckpt_frames": 0, "wall_time": 0.0}
         self.episode_log: list[tuple[int, int, float, float]] = []  # (episode, frames, return, raw return)
@@ -125,12 +122,25 @@ class DQNTrainer:
             "rng": rng_state(),
         }
 
-    def save(self) -> None:
+    def _state_folders(self) -> dict:
+        """Folders saved with each checkpoint, as one atomic state (name -> writer)."""
         if self.cfg["checkpoint"].get("save_buffer", False):
-            atomic_replace_dir(lambda d: self.buffer.dumps(d), self.run_dir / "buffer")
-        atomic_save(self.state_dict(), self.run_dir / "checkpoint.pt")
+            return {"buffer": lambda d: save_buffer(self.buffer, d)}
+        return {}
+
+    def save(self) -> None:
+        save_run_state(self.run_dir, self.state_dict(), self._state_folders())
+
+    def _state_folder(self, state: dict, name: str) -> Path | None:
+        """Where the checkpoint's folder ``name`` is (older runs kept it at ``RUN/name``)."""
+        folders = state.get("folders")
+        if folders is not None:
+            return self.run_dir / folders[name] if name in folders else None
+        legacy = recover_dir(self.run_dir / name)
+        return legacy if legacy.exists() else None
 
     def _load(self, path: Path) -> None:
+        clean_run_dir(self.run_dir)  # what a killed save left behind
         state = load_checkpoint(path)
         state["config"] = migrate_config(state["config"])
         check_config_compatible(state["config"], self.cfg, mutable=RESUMABLE_CHANGES, added=self.added_settings)
@@ -140,9 +150,17 @@ class DQNTrainer:
         self.episode_log = [tuple(e) for e in state["episode_log"]]
         self.eval_log = [tuple(e) for e in state["eval_log"]]
         set_rng_state(state["rng"])
-        buf_dir = recover_dir(self.run_dir / "buffer")
-        if self.cfg["checkpoint"].get("save_buffer", False) and buf_dir.exists():
-            self.buffer.loads(buf_dir)
+        buf_dir = self._state_folder(state, "buffer")
+        if self.cfg["checkpoint"].get("save_buffer", False) and buf_dir is not None:
+            load_buffer(self.buffer, buf_dir, "the run's saved replay buffer")
+        elif self.counters["frames"] > 0:
+            warnings.warn(
+                f"resuming {self.run_dir} at frame {self.counters['frames']} with an EMPTY replay buffer: the "
+                f"checkpoint holds no buffer (checkpoint.save_buffer is false), so the transitions collected "
+                f"before the kill are lost and learning restarts from new data after learning_starts. Set "
+                f"checkpoint.save_buffer=true to keep them (cost: docs/reliability.md).", stacklevel=2)
+        # Rows logged after the checkpoint are logged again from here: drop them.
+        truncate_scalar_logs(self.run_dir / "logs", self.counters["frames"])
         # The envs restart from a reset: their emulator state is not checkpointed.
         self.env.set_seed(int(self.cfg.get("seed", 0)) + 7919 * (self.counters["frames"] + 1))
         self._resumed = True
@@ -161,21 +179,7 @@ class DQNTrainer:
             self.logger.log_scalar(name, float(value), step=step)
 
     def _make_collector(self):
-        ccfg = self.cfg["collector"]
-        remaining = int(ccfg["total_frames"]) - self.counters["frames"]
-        fpb = int(ccfg["frames_per_batch"])
-        init_random = max(0, int(ccfg.get("init_random_frames", 0)) - self.counters["frames"])
-        workers = int(ccfg.get("num_workers", 1))
-        kwargs = dict(frames_per_batch=fpb, total_frames=remaining, init_random_frames=init_random or None,
-                      device=self.device, storing_device="cpu", track_traj_ids=False,
-                      # Our policies need no env transforms (the planner holds its model env).
-                      auto_register_policy_transforms=False)
-        if workers > 1:
-            seed = int(self.cfg.get("seed", 0))
-            cfg = self.cfg
-            fns = [_EnvFactory(cfg, seed + 1000 * (i + 1)) for i in range(workers)]
-            return MultiSyncCollector(fns, self.policy, **kwargs)
-        return Collector(self.env, self.policy, **kwargs)
+        return make_collector(self.cfg, self.env, self.policy, frames_done=self.counters["frames"])
 
     #: Policy outputs not stored in the replay buffer (the loss recomputes them).
     policy_output_keys = ("action_value", "chosen_action_value")
@@ -202,28 +206,11 @@ class DQNTrainer:
         """Called after each Q update with its batch (GATS trains its optimism bonus here)."""
 
     def evaluate(self) -> float:
-        """Mean return of ``eval.episodes`` greedy episodes (epsilon ``eval.eps``)."""
-        ecfg = self.cfg["eval"]
-        n = int(ecfg.get("episodes", 5))
-        env = make_env(self.cfg, num_envs=n, seed=int(self.cfg.get("seed", 0)) + 10_000 + self.counters["evals"])
-        eps = float(ecfg.get("eps", 0.0))
-        actor = getattr(self, "eval_actor", self.actor)
-        policy = actor
-        if eps > 0:
-            policy = TensorDictSequential(actor, EGreedyModule(env.action_spec, eps_init=eps, eps_end=eps,
-                                                                annealing_num_steps=1))
-        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM if eps > 0 else ExplorationType.DETERMINISTIC):
-            td = env.rollout(int(ecfg.get("max_steps", 10_000)), policy, break_when_any_done=False,
-                             break_when_all_done=True)
-        done = td["next", "done"].squeeze(-1)
-        ret = td["next", "episode_reward"].squeeze(-1)
-        # The return of each env's first episode; an unfinished one counts as it stands.
-        first = torch.where(done.any(-1), done.float().argmax(-1), torch.full_like(done[:, 0], done.shape[-1] - 1,
-                                                                                  dtype=torch.long))
-        returns = ret.gather(-1, first.unsqueeze(-1)).squeeze(-1)
-        env.close()
+        """Mean return of ``eval.episodes`` greedy episodes (epsilon ``eval.eps``) of the eval actor."""
+        seed = int(self.cfg.get("seed", 0)) + 10_000 + self.counters["evals"]
+        ret = evaluate_policy(self.cfg, getattr(self, "eval_actor", self.actor), seed)
         self.counters["evals"] += 1
-        return float(returns.mean())
+        return ret
 
     # ---------------------------------------------------------------- loop
     def train(self) -> dict:
@@ -257,11 +244,9 @@ class DQNTrainer:
                 self._log_episodes(data, frames)
                 loss = None
                 # Only frames past learning_starts earn updates (a batch may straddle it).
-                fresh = frames - max(frames - n, learning_starts)
-                if fresh > 0:
-                    self.counters["update_credit"] += fresh / update_every
-                    k = int(self.counters["update_credit"])
-                    self.counters["update_credit"] -= k
+                if frames > learning_starts:
+                    k, self.counters["update_credit"] = updates_earned(self.counters["update_credit"], frames, n,
+                                                                       update_every, learning_starts)
                     loss = self._update(k)
                     collector.update_policy_weights_()
                 self.counters["wall_time"] = wall0 + (time.time() - t_start)
@@ -328,16 +313,6 @@ class DQNTrainer:
             json.dump(self.summary(), f, indent=2)
         plot_returns(self.episode_log, self.eval_log, self.run_dir / "returns.png",
                      title=f"{self.cfg['logger'].get('exp_name', 'dqn')}: {self.cfg['env']['name']}")
-
-
-class _EnvFactory:
-    """Picklable env constructor for multi-process collectors."""
-
-    def __init__(self, cfg, seed):
-        self.cfg, self.seed = cfg, seed
-
-    def __call__(self):
-        return make_env(self.cfg, seed=self.seed)
 
 
 def plot_returns(episode_log, eval_log, path, title="") -> None:

@@ -12,13 +12,10 @@ import pytest
 import torch
 
 from gats_rl.planners import TreeSearchPolicy
+from tests.helpers import SMALL_GDM
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-
-# A reduced GDM, as in tests/test_gats.py (the full one costs ~10 s per update on CPU).
-SMALL_GDM = ["world_model.model.generator_channels=[8,8,16,16,32,32,32]", "world_model.model.critic_channels=[8,16,16,8]",
-             "world_model.model.critic_hidden=[32,18]", "world_model.model.rp_num_cells=[8,8,8]",
-             "world_model.model.rp_hidden=[32]", "world_model.model.noise_dim=8", "world_model.batch_size=4"]
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _load_main(name: str):
