@@ -3,6 +3,15 @@
 A checkpoint is written to a temporary file in the same folder, flushed to disk
 and moved over the old one with ``os.replace``, so a crash at any moment leaves
 either the old or the new checkpoint, never a torn one.
+
+A run's whole state (``checkpoint.pt`` plus folders such as the replay buffer) is
+one atomic state (:func:`save_run_state`): the folders are written first into a new
+version folder ``state/<tag>/``, then ``checkpoint.pt``, which names that version, is
+replaced in one ``os.replace``, and only then are older versions removed. Whatever
+moment a kill comes, ``checkpoint.pt`` names a complete set of folders.
+:func:`clean_run_dir` removes what a killed save left behind (``*.tmp`` files,
+unnamed versions), and :func:`truncate_scalar_logs` cuts the logs back to the
+checkpoint on resume, so that rows are never logged twice.
 """
 
 from __future__ import annotations
@@ -12,6 +21,7 @@ import os
 import random
 import shutil
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +35,36 @@ __all__ = [
     "rng_state",
     "set_rng_state",
     "check_config_compatible",
+    "CheckpointError",
+    "save_run_state",
+    "clean_run_dir",
+    "truncate_scalar_logs",
+    "crash_point",
 ]
+
+#: Folder of a run's state versions (see :func:`save_run_state`).
+STATE_DIR = "state"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read: damaged, not a gats_rl checkpoint, or unsafe."""
+
+
+def crash_point(label: str) -> None:
+    """Test hook: ``GATS_RL_CRASH_AT=label[:n]`` kills the process (``os._exit(86)``, no
+    cleanup, like a SIGKILL) the ``n``-th time (default 1st) it reaches ``label``."""
+    spec = os.environ.get("GATS_RL_CRASH_AT")
+    if not spec:
+        return
+    name, _, nth = spec.partition(":")
+    if name != label:
+        return
+    _CRASH_COUNTS[label] = _CRASH_COUNTS.get(label, 0) + 1
+    if _CRASH_COUNTS[label] >= int(nth or 1):
+        os._exit(86)
+
+
+_CRASH_COUNTS: dict[str, int] = {}
 
 
 def atomic_save(obj: Any, path: str | Path) -> None:
@@ -37,6 +76,7 @@ def atomic_save(obj: Any, path: str | Path) -> None:
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
+        crash_point("checkpoint_written")
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -45,7 +85,98 @@ def atomic_save(obj: Any, path: str | Path) -> None:
 
 
 def load_checkpoint(path: str | Path) -> dict:
-    return torch.load(Path(path), map_location="cpu", weights_only=True)
+    """``torch.load(path, weights_only=True)``: tensors and plain data only, nothing is
+    unpickled. A damaged, foreign or malicious file raises :class:`CheckpointError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises UnpicklingError, RuntimeError, EOFError, ... on a bad file
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(
+            f"checkpoint {path} is damaged or not a gats_rl checkpoint ({type(err).__name__}: {first[:200]}); "
+            f"it was read with weights_only=True, so nothing in it ran") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path} is damaged or not a gats_rl checkpoint: it holds a "
+                              f"{type(state).__name__}, not a dict")
+    return state
+
+
+def save_run_state(run_dir: str | Path, state: dict, folders: dict | None = None) -> dict:
+    """Writes a run's state atomically: ``folders`` (name -> ``write(dir)``) into a new
+    ``state/<tag>/<name>``, then ``checkpoint.pt`` holding ``state`` plus
+    ``state["folders"]`` (name -> path relative to ``run_dir``), then removes the older
+    versions. Returns ``state["folders"]``."""
+    run = Path(run_dir)
+    written = {}
+    if folders:
+        tag = f"v{time.time_ns():x}"
+        version = run / STATE_DIR / tag
+        version.mkdir(parents=True)
+        for name, write in folders.items():
+            crash_point(f"before_folder:{name}")
+            write(version / name)
+            written[name] = f"{STATE_DIR}/{tag}/{name}"
+        _fsync_dir(version)
+    crash_point("before_checkpoint")
+    atomic_save({**state, "folders": written}, run / "checkpoint.pt")
+    crash_point("after_checkpoint")
+    clean_run_dir(run, keep=written)
+    return written
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def clean_run_dir(run_dir: str | Path, keep: dict | None = None) -> None:
+    """Removes what a killed save may leave: ``checkpoint.pt.*.tmp`` files and state
+    versions other than those ``keep`` names (default: the ones ``checkpoint.pt`` names)."""
+    run = Path(run_dir)
+    for tmp in run.glob("checkpoint.pt.*.tmp"):
+        tmp.unlink(missing_ok=True)
+    if keep is None:
+        keep = {}
+        if (run / "checkpoint.pt").exists():
+            keep = load_checkpoint(run / "checkpoint.pt").get("folders") or {}
+    keep_versions = {Path(p).parts[1] for p in keep.values() if len(Path(p).parts) > 1}
+    state_dir = run / STATE_DIR
+    if state_dir.is_dir():
+        for version in state_dir.iterdir():
+            if version.name not in keep_versions:
+                shutil.rmtree(version, ignore_errors=True)
+
+
+def truncate_scalar_logs(log_dir: str | Path, max_step: int) -> int:
+    """Drops the rows of every CSV scalar log (``step,value``, TorchRL's CSV logger) under
+    ``log_dir`` whose step is past ``max_step``; returns how many rows went. A resumed run
+    logs those steps again, so the logs of a killed-and-resumed run equal an
+    uninterrupted run's up to the checkpoint and hold no step twice."""
+    dropped = 0
+    for path in Path(log_dir).rglob("*.csv"):
+        lines = path.read_text().splitlines(keepends=True)
+        keep = []
+        for line in lines:
+            step = line.split(",", 1)[0]
+            if step.lstrip("-").isdigit() and int(step) > max_step:
+                dropped += 1
+                continue
+            keep.append(line)
+        if len(keep) != len(lines):
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_text("".join(keep))
+            os.replace(tmp, path)
+    return dropped
 
 
 def atomic_replace_dir(write_fn, path: str | Path) -> None:

@@ -16,6 +16,7 @@ from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_type
 from tqdm.auto import tqdm
 
+from gats_rl.data.persist import load_buffer, save_buffer
 from gats_rl.data.replay import make_replay_buffer
 from gats_rl.value.dqn import load_dqn_policy
 
@@ -127,7 +128,7 @@ def collect_frames(
     finally:
         bar.close()
         collector.shutdown()
-    buffer.dumps(out / BUFFER_DIR)
+    save_buffer(buffer, out / BUFFER_DIR)
     meta = {
         "game": str(game), "mode": mode, "difficulty": difficulty, "frames": stored, "episodes": episodes,
         "episode_returns_raw": returns, "policy": str(policy), "eps": eps, "seed": int(seed),
@@ -139,6 +140,23 @@ def collect_frames(
     return meta
 
 
+def _read_metadata(data_dir: Path) -> dict:
+    """``metadata.json`` of a frames folder, checked for what the loaders rely on."""
+    where = data_dir / METADATA_FILE
+    try:
+        with open(where) as f:
+            meta = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{where} is not readable JSON ({err})") from None
+    need = {"frames": int, "num_actions": int, "action_names": list, "game": str}
+    bad = [k for k, kind in need.items() if not isinstance(meta, dict) or not isinstance(meta.get(k), kind)
+           or (kind is int and (isinstance(meta.get(k), bool) or meta.get(k) < 1))]
+    if bad:
+        raise ValueError(f"{where} is not a `gats-rl collect` metadata file: {bad} missing or of the wrong type "
+                         f"(frames and num_actions are integers >= 1, action_names a list, game a string)")
+    return meta
+
+
 def load_frame_buffer(data_dir: str | Path, batch_size: int = 1):
     """Reopens what :func:`collect_frames` wrote: ``(replay_buffer, metadata)``.
 
@@ -146,11 +164,11 @@ def load_frame_buffer(data_dir: str | Path, batch_size: int = 1):
     ``CompactNextFrames`` transform rebuilds ``("next", "pixels")`` on sampling.
     """
     data_dir = _resolve_dir(data_dir, "data folder")
-    with open(data_dir / METADATA_FILE) as f:
-        meta = json.load(f)
+    meta = _read_metadata(data_dir)
     rb = make_replay_buffer(int(meta["frames"]), batch_size, storage="memmap",
                             scratch_dir=data_dir / BUFFER_DIR / "storage", pixel_key="pixels")
-    rb.loads(data_dir / BUFFER_DIR)
+    # Plain data only: memmaps and JSON, checked before anything is read.
+    load_buffer(rb, data_dir / BUFFER_DIR, f"the frames in data folder {str(data_dir)!r}")
     if len(rb) != int(meta["frames"]):
         raise ValueError(f"{data_dir}: the buffer holds {len(rb)} transitions, metadata says {meta['frames']}")
     return rb, meta

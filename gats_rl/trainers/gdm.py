@@ -27,9 +27,11 @@ from tqdm.auto import tqdm
 from gats_rl.checkpoint import (
     atomic_save,
     check_config_compatible,
+    clean_run_dir,
     load_checkpoint,
     rng_state,
     set_rng_state,
+    truncate_scalar_logs,
 )
 from gats_rl.config import migrate_config
 from gats_rl.data.frames import load_frame_buffer
@@ -91,6 +93,8 @@ class GDMTrainer:
             raise ValueError(f"--resume: {self.run_dir} holds no checkpoint.pt")
         if not resume and ckpt.exists():
             raise FileExistsError(f"{self.run_dir} already holds a checkpoint; resume it or choose another run dir")
+        if resume:
+            clean_run_dir(self.run_dir)  # what a killed save left behind
         state = load_checkpoint(ckpt) if resume else None
         if state is not None:
             state["config"] = migrate_config(state["config"])
@@ -131,6 +135,8 @@ class GDMTrainer:
         if state is not None:
             self._load_state(state)
             set_rng_state(state["rng"])
+            # Rows logged after the checkpoint are logged again from here: drop them.
+            truncate_scalar_logs(self.run_dir / "logs", self.counters["iteration"])
         self.run_dir.mkdir(parents=True, exist_ok=True)
         with open(self.run_dir / "config.yaml", "w") as f:
             yaml.safe_dump(self.cfg, f, sort_keys=False)

@@ -1,0 +1,86 @@
+"""Replay buffers on disk as plain data only: memory-mapped tensors and JSON.
+
+TorchRL's ``ReplayBuffer.loads`` unpickles ``prefetch.pkl`` (and tensordict's
+``load_memmap`` unpickles ``other.pickle`` / ``pickle.pkl`` non-tensor fields), so
+loading a folder someone else wrote could run their code. Frame folders and run
+folders are what people share, so the package never calls it: :func:`save_buffer`
+writes TorchRL's dump and deletes the pickle it does not need, and :func:`load_buffer`
+refuses any folder holding a file other than ``*.memmap`` / ``*.json`` before it reads
+the storage, writer and sampler through their own (JSON and memmap) loaders.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from torchrl.data import ReplayBuffer
+
+__all__ = ["UnsafeDataError", "check_plain_data", "save_buffer", "load_buffer", "PLAIN_SUFFIXES"]
+
+#: The only kinds of file read from a buffer folder.
+PLAIN_SUFFIXES = (".memmap", ".json")
+
+
+class UnsafeDataError(ValueError):
+    """A folder where plain data is expected holds something that could run code when loaded."""
+
+
+def check_plain_data(path: str | Path, what: str = "buffer folder") -> Path:
+    """Raises :class:`UnsafeDataError` unless every file under ``path`` is a ``.memmap``
+    tensor or ``.json`` metadata (no pickles, no torch files, no links out of the folder)."""
+    path = Path(path)
+    if not path.is_dir():
+        raise UnsafeDataError(f"{what} {str(path)!r} is not a folder")
+    root = path.resolve()
+    for dirpath, dirnames, filenames in os.walk(path, followlinks=False):
+        for name in [*filenames, *dirnames]:
+            f = Path(dirpath) / name
+            if f.is_symlink():
+                raise UnsafeDataError(f"refusing to read {what} {str(path)!r}: {str(f)!r} is a symbolic link; "
+                                      f"only plain files are read from it")
+            if name in filenames and f.suffix not in PLAIN_SUFFIXES:
+                hint = (" TorchRL's own dumps write it; it is never needed to read the data (the .memmap files), "
+                        "so delete it if the folder is otherwise yours" if name == "prefetch.pkl" else "")
+                raise UnsafeDataError(
+                    f"refusing to read {what} {str(path)!r}: it holds {str(f.relative_to(path))!r}, and only memory-mapped "
+                    f"tensors ({PLAIN_SUFFIXES[0]}) and JSON metadata ({PLAIN_SUFFIXES[1]}) are read from disk here "
+                    f"(a pickled file can run code when loaded).{hint}")
+        if not Path(dirpath).resolve().is_relative_to(root):
+            raise UnsafeDataError(f"refusing to read {what} {str(path)!r}: {dirpath!r} lies outside it")
+    return path
+
+
+def save_buffer(buffer: ReplayBuffer, path: str | Path) -> None:
+    """TorchRL's ``dumps`` of ``buffer`` to ``path``, left as plain data only."""
+    path = Path(path)
+    buffer.dumps(path)
+    # Written by every dump (the prefetch queue, empty here: these buffers do not prefetch).
+    (path / "prefetch.pkl").unlink(missing_ok=True)
+    if (path / "transform.t").exists():
+        raise RuntimeError(f"{path}: the buffer's transform has state ({path / 'transform.t'}), which cannot be "
+                           f"saved as plain data")
+
+
+def load_buffer(buffer: ReplayBuffer, path: str | Path, what: str = "buffer folder") -> ReplayBuffer:
+    """Fills ``buffer`` from a :func:`save_buffer` folder after :func:`check_plain_data`;
+    raises :class:`UnsafeDataError` on anything but memmaps and JSON, ``ValueError`` on
+    a folder that is not a buffer dump."""
+    path = check_plain_data(path, what)
+    if not (path / "storage" / "storage_metadata.json").exists() or not (path / "buffer_metadata.json").exists():
+        raise ValueError(f"{what} {str(path)!r} is not a saved replay buffer (no storage/storage_metadata.json "
+                         f"and buffer_metadata.json)")
+    path = path.absolute()
+    # The components' own loaders read only JSON and memmaps (no pickle file can exist here).
+    buffer._storage.loads(path / "storage")
+    if (path / "sampler").exists():
+        buffer._sampler.loads(path / "sampler")
+    if (path / "writer").exists():
+        buffer._writer.loads(path / "writer")
+    with open(path / "buffer_metadata.json") as f:
+        meta = json.load(f)
+    if not isinstance(meta, dict) or not isinstance(meta.get("batch_size"), (int, type(None))):
+        raise ValueError(f"{what} {str(path)!r}: buffer_metadata.json is not a replay buffer's metadata")
+    buffer._batch_size = meta["batch_size"]
+    return buffer
