@@ -56,7 +56,9 @@ def crash_point(label: str) -> None:
     spec = os.environ.get("GATS_RL_CRASH_AT")
     if not spec:
         return
-    name, _, nth = spec.partition(":")
+    name, _, nth = spec.rpartition(":")
+    if not nth.isdigit():
+        name, nth = spec, "1"
     if name != label:
         return
     _CRASH_COUNTS[label] = _CRASH_COUNTS.get(label, 0) + 1

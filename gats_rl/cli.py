@@ -172,6 +172,7 @@ def _cmd_goldfish(args) -> int:
     import yaml
 
     from gats_rl.config import load_config
+    from gats_rl.schema import validate_config
     from gats_rl.trainers.goldfish_study import parse_agents
 
     preset = args.preset or ("goldfish_study" if args.full else "goldfish_study_quick")
@@ -192,6 +193,7 @@ def _cmd_goldfish(args) -> int:
         scfg["seeds"] = args.seeds
     if args.steps is not None:
         scfg["steps"] = args.steps
+    validate_config(cfg)  # the flags too (--seeds 0, --steps 0)
     if args.print_config:
         print(yaml.safe_dump(cfg, sort_keys=False))
         return 0

@@ -88,8 +88,13 @@ def _merge(base: dict, update: dict) -> dict:
 
 
 def _read_yaml(path: Path) -> dict:
-    with open(path) as f:
-        cfg = parse_yaml(f) or {}
+    try:
+        with open(path) as f:
+            cfg = parse_yaml(f) or {}
+    except yaml.YAMLError as err:
+        raise ValueError(f"preset {path} is not valid YAML: {' '.join(str(err).split())}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"preset {path} cannot be read: {err}") from None
     if not isinstance(cfg, dict):
         raise ValueError(f"preset {path} must hold a mapping, got {type(cfg).__name__}")
     return cfg
@@ -154,14 +159,21 @@ def apply_overrides(cfg: dict, overrides: Iterable[str]) -> dict:
                 f"override {item!r}: unknown key {key!r}; keys here: {sorted(node)} "
                 f"(prefix with '+' to add a new key)"
             )
-        node[parts[-1]] = parse_yaml(raw) if raw != "" else None
+        try:
+            node[parts[-1]] = parse_yaml(raw) if raw != "" else None
+        except yaml.YAMLError as err:
+            raise ValueError(f"override {item!r}: the value {raw!r} is not valid YAML "
+                             f"({' '.join(str(err).split())[:120]})") from None
     return cfg
 
 
 def load_config(preset: str | Path, overrides: Iterable[str] = ()) -> dict:
     """Loads a preset (name or path), resolves ``defaults:``, brings a config of an older
-    schema up to date (:func:`migrate_config`) and applies overrides."""
-    return apply_overrides(migrate_config(_load_preset(preset)), overrides)
+    schema up to date (:func:`migrate_config`), applies overrides and checks the result
+    against the schema (:func:`gats_rl.schema.validate_config`)."""
+    from gats_rl.schema import validate_config
+
+    return validate_config(apply_overrides(migrate_config(_load_preset(preset)), overrides))
 
 
 #: Keys renamed when the presets moved to one schema: (old dotted key, new dotted key),

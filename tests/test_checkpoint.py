@@ -1,11 +1,25 @@
-"""Atomic checkpoints."""
+"""Atomic checkpoints and run states: damaged and malicious files, kills inside a save, resumed logs."""
 
 from __future__ import annotations
+
+import os
+import subprocess
+import sys
 
 import pytest
 import torch
 
-from gats_rl.checkpoint import atomic_save, load_checkpoint
+from gats_rl.checkpoint import (
+    CheckpointError,
+    atomic_save,
+    clean_run_dir,
+    load_checkpoint,
+    save_run_state,
+    truncate_scalar_logs,
+)
+from gats_rl.cli import main
+from gats_rl.data.persist import load_buffer
+from gats_rl.data.replay import make_replay_buffer
 
 
 def test_atomic_save_leaves_old_file_on_failure(tmp_path):
@@ -20,3 +34,107 @@ def test_atomic_save_leaves_old_file_on_failure(tmp_path):
         atomic_save({"x": Unpicklable()}, path)
     assert torch.equal(load_checkpoint(path)["x"], torch.ones(2))
     assert [p.name for p in tmp_path.iterdir()] == ["ckpt.pt"]  # no temp file left behind
+
+
+class Payload:
+    """Unpickling it creates the file ``marker``: proof that the pickle ran."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+@pytest.mark.parametrize("content", [b"", b"PK\x03\x04truncated", bytes(range(256)) * 4, "truncated"])
+def test_a_damaged_checkpoint_gives_a_clear_error(tmp_path, content):
+    path = tmp_path / "checkpoint.pt"
+    if content == "truncated":
+        atomic_save({"x": torch.ones(1000)}, path)
+        path.write_bytes(path.read_bytes()[:300])
+    else:
+        path.write_bytes(content)
+    with pytest.raises(CheckpointError, match=r"checkpoint .*checkpoint.pt is damaged or not a gats_rl checkpoint"):
+        load_checkpoint(path)
+
+
+def test_a_malicious_checkpoint_is_refused_without_running_it(tmp_path, capsys):
+    marker = tmp_path / "PWNED"
+    run = tmp_path / "run"
+    run.mkdir()
+    torch.save({"config": {}, "payload": Payload(marker)}, run / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match="damaged or not a gats_rl checkpoint.*weights_only=True, so nothing in it ran"):
+        load_checkpoint(run / "checkpoint.pt")
+    assert main(["gdm", "eval", "--run-dir", str(run), "--data", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "damaged or not a gats_rl checkpoint" in err and "Traceback" not in err
+    assert not marker.exists()
+
+
+def test_save_run_state_keeps_one_complete_version_and_cleans_leftovers(tmp_path):
+    run = tmp_path / "run"
+    for i in range(3):
+        folders = save_run_state(run, {"i": i}, {"buffer": lambda d, i=i: (d.mkdir(), (d / "x.json").write_text(str(i)))})
+    versions = list((run / "state").iterdir())
+    assert len(versions) == 1 and (run / folders["buffer"] / "x.json").read_text() == "2"
+    (run / "state" / "v0-killed").mkdir()
+    (run / "checkpoint.pt.abc.tmp").write_bytes(b"half")
+    clean_run_dir(run)
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "state"]
+    assert [p.name for p in (run / "state").iterdir()] == [versions[0].name]
+
+
+def test_truncate_scalar_logs_drops_rows_past_the_step(tmp_path):
+    log = tmp_path / "logs" / "scalars" / "train" / "loss.csv"
+    log.parent.mkdir(parents=True)
+    log.write_text("10,1.0\n20,2.0\n30,3.0\n")
+    assert truncate_scalar_logs(tmp_path / "logs", 20) == 1
+    assert log.read_text() == "10,1.0\n20,2.0\n"
+
+
+def _scalars(run):
+    out = {}
+    for path in sorted((run / "logs").rglob("*.csv")):
+        rows = [line.split(",") for line in path.read_text().splitlines()]
+        out[str(path.relative_to(run))] = [(int(r[0]), r[1]) for r in rows]
+    return out
+
+
+KILL_RUN = ["collector.total_frames=3072", "collector.frames_per_batch=64", "collector.init_random_frames=256",
+            "updates.learning_starts=256", "eval.every_frames=1024", "eval.episodes=2", "checkpoint.every_frames=1024",
+            "checkpoint.save_buffer=true", "logger.progress=false", "env.num_envs=4", "exploration.annealing_frames=2048"]
+
+
+def _cli(args, env=None):
+    return subprocess.run([sys.executable, "-m", "gats_rl.cli", *args], capture_output=True, text=True,
+                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}, timeout=300)
+
+
+@pytest.mark.parametrize("point", ["before_folder:buffer:2", "before_checkpoint:2", "checkpoint_written:2",
+                                   "after_checkpoint:2"])
+def test_a_kill_anywhere_in_save_leaves_one_consistent_state_that_resumes(tmp_path, point):
+    """A real ``gats-rl dqn`` process killed at a point inside its 2nd checkpoint save:
+    ``checkpoint.pt`` names a buffer holding exactly its frames, the run resumes to the
+    end, and its logs hold every step once and equal an uninterrupted run's up to the checkpoint."""
+    killed = tmp_path / "killed"
+    out = _cli(["dqn", "--run-dir", str(killed), *KILL_RUN], {"GATS_RL_CRASH_AT": point})
+    assert out.returncode == 86, out.stderr[-2000:]
+    state = load_checkpoint(killed / "checkpoint.pt")
+    frames = state["counters"]["frames"]
+    assert frames == (2048 if point == "after_checkpoint:2" else 1024)
+    buffer = make_replay_buffer(100_000, 64)
+    load_buffer(buffer, killed / state["folders"]["buffer"])
+    assert len(buffer) == frames
+    out = _cli(["dqn", "--resume", str(killed), "logger.progress=false"])
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert not list(killed.glob("checkpoint.pt.*.tmp")) and len(list((killed / "state").iterdir())) == 1
+    whole = tmp_path / "whole"
+    assert _cli(["dqn", "--run-dir", str(whole), *KILL_RUN]).returncode == 0
+    a, b = _scalars(killed), _scalars(whole)
+    assert a.keys() == b.keys()
+    for name in a:
+        steps = [s for s, _ in a[name]]
+        assert steps == sorted(set(steps)), f"{name} logs a step twice"
+        if not name.endswith("fps.csv"):  # wall-clock speed differs between runs
+            assert [r for r in a[name] if r[0] <= frames] == [r for r in b[name] if r[0] <= frames], name
+    assert load_checkpoint(killed / "checkpoint.pt")["counters"]["frames"] == 3072

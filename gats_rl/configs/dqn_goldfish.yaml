@@ -59,4 +59,4 @@ logger:
   progress: true
 checkpoint:
   every_frames: 50000
-  save_buffer: false
+  save_buffer: true          # a few MB for Goldfish: a resumed run keeps its replay memory (docs/reliability.md)

@@ -18,6 +18,6 @@ eval:
   eps: 0.05
 checkpoint:
   every_frames: 50000
-  save_buffer: false
+  save_buffer: false         # 3.3 GB per checkpoint at 100k Pong transitions; a resume warns that the buffer starts empty
 logger:
   exp_name: dqn_pong_cpu_short

@@ -21,6 +21,6 @@ eval:
   episodes: 1
 checkpoint:
   every_frames: 1000
-  save_buffer: false
+  save_buffer: false         # GBs of frames per checkpoint; a resume warns that the buffer starts empty
 logger:
   exp_name: gats_pong_cpu_short

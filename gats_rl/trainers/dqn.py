@@ -40,6 +40,7 @@ from gats_rl.checkpoint import (
 from gats_rl.config import migrate_config
 from gats_rl.data.persist import load_buffer, save_buffer
 from gats_rl.envs.factory import make_env
+from gats_rl.schema import validate_config
 from gats_rl.trainers.builders import (
     evaluate_policy,
     make_buffer,
@@ -77,7 +78,7 @@ class DQNTrainer:
 
     def __init__(self, cfg: dict, run_dir: str | Path, *, resume: bool = False,
                  stop_hook: Callable[[dict], None] | None = None):
-        self.cfg = copy.deepcopy(cfg)
+        self.cfg = validate_config(copy.deepcopy(cfg))
         self.run_dir = Path(run_dir)
         self.stop_hook = stop_hook
         ckpt_path = self.run_dir / "checkpoint.pt"

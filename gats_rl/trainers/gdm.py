@@ -41,6 +41,7 @@ from gats_rl.models import (
     frames_to_gdm,
     gdm_rollout,
 )
+from gats_rl.schema import validate_config
 from gats_rl.world_model.learner import WorldModelLearner
 from gats_rl.world_model.plots import _real_fake_grid, plot_training_curves
 
@@ -85,7 +86,7 @@ class GDMTrainer:
                  loss_hook: Callable[[int, TensorDict], None] | None = None):
         import yaml
 
-        self.cfg = copy.deepcopy(cfg)
+        self.cfg = validate_config(copy.deepcopy(cfg))
         self.run_dir = Path(run_dir)
         self.loss_hook = loss_hook
         ckpt = self.run_dir / "checkpoint.pt"

@@ -40,6 +40,7 @@ from gats_rl.envs.factory import goldfish_layout
 from gats_rl.models.ensemble import EnsembleQValues, StackedEnsemble
 from gats_rl.planners import TreeSearchPolicy, tree_search
 from gats_rl.planners.dyna import DynaQStage, make_dyna_strategy
+from gats_rl.schema import validate_config
 from gats_rl.value.ensemble import EnsembleDQN
 
 __all__ = ["StudyAgent", "run_agent", "run_agents", "run_study", "parse_agents"]
@@ -382,6 +383,7 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
     """Runs every agent of ``cfg["study"]["agents"]`` over ``cfg["study"]["seeds"]`` seeds and writes
     ``returns.csv``, ``errors.csv``, ``returns.png``, ``errors.png``, ``table.md`` and
     ``summary.json`` under ``out_dir``."""
+    validate_config(cfg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scfg = cfg["study"]

@@ -129,7 +129,7 @@ def test_bad_inputs_exit_2_with_a_clear_message(data, tmp_path, capsys):
     assert "mode 99 is not available" in capsys.readouterr().err
     assert main(["gdm", "train", "--data", str(data["train"]), "--run-dir", str(tmp_path / "r2"),
                  "world_model.autocast=fp8"]) == 2
-    assert "autocast must be null or one of ('bfloat16',), got 'fp8'" in capsys.readouterr().err
+    assert "world_model.autocast = 'fp8' is not allowed: it must be one of null, 'bfloat16'" in capsys.readouterr().err
 
 
 def test_bf16_autocast_training_runs_and_learns_like_fp32(data, tmp_path):
