@@ -31,7 +31,7 @@ import torch
 __all__ = [
     "atomic_save",
     "load_checkpoint",
-    "atomic_replace_dir",
+    "atomic_write_text",
     "rng_state",
     "set_rng_state",
     "check_config_compatible",
@@ -84,6 +84,44 @@ def atomic_save(obj: Any, path: str | Path) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Writes ``text`` to ``path`` through a temporary file and ``os.replace``: a kill
+    leaves the old file or the new one (a run's ``config.yaml``, which ``--resume`` reads)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def state_folder(run_dir: str | Path, state: dict, name: str) -> Path | None:
+    """Where the checkpoint ``state`` keeps its folder ``name`` (None: it keeps none).
+    Only a version folder inside ``RUN/state/`` is accepted, whatever the file says."""
+    run = Path(run_dir)
+    rel = (state.get("folders") or {}).get(name)
+    if rel is None:
+        return None
+    path = run / str(rel)
+    if Path(str(rel)).is_absolute() or ".." in Path(str(rel)).parts or not path.resolve().is_relative_to(
+            (run / STATE_DIR).resolve()):
+        raise CheckpointError(f"checkpoint {run / 'checkpoint.pt'} names {rel!r} for its {name}, which is not a "
+                              f"version folder inside {run / STATE_DIR}")
+    return path
+
+
+#: Folders of runs written before checkpoints had versions (removed by the first new save).
+LEGACY_FOLDERS = ("buffer", "buffer.old", "buffer.tmp", "generated_buffer", "generated_buffer.old",
+                  "generated_buffer.tmp")
 
 
 def load_checkpoint(path: str | Path) -> dict:
@@ -145,8 +183,12 @@ def clean_run_dir(run_dir: str | Path, keep: dict | None = None) -> None:
     """Removes what a killed save may leave: ``checkpoint.pt.*.tmp`` files and state
     versions other than those ``keep`` names (default: the ones ``checkpoint.pt`` names)."""
     run = Path(run_dir)
-    for tmp in run.glob("checkpoint.pt.*.tmp"):
+    for tmp in [*run.glob("checkpoint.pt.*.tmp"), *run.glob("config.yaml.*.tmp")]:
         tmp.unlink(missing_ok=True)
+    if keep:  # a versioned checkpoint exists: the pre-version folders are stale copies
+        for name in LEGACY_FOLDERS:
+            if (run / name).is_dir():
+                shutil.rmtree(run / name, ignore_errors=True)
     if keep is None:
         keep = {}
         if (run / "checkpoint.pt").exists():
@@ -179,27 +221,6 @@ def truncate_scalar_logs(log_dir: str | Path, max_step: int) -> int:
             tmp.write_text("".join(keep))
             os.replace(tmp, path)
     return dropped
-
-
-def atomic_replace_dir(write_fn, path: str | Path) -> None:
-    """Calls ``write_fn(tmp_dir)`` and then swaps ``tmp_dir`` in for ``path``.
-
-    Between the two renames a crash leaves ``path.old``, which
-    :func:`recover_dir` puts back.
-    """
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    old = path.with_name(path.name + ".old")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    write_fn(tmp)
-    if path.exists():
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(path, old)
-    os.replace(tmp, path)
-    if old.exists():
-        shutil.rmtree(old)
 
 
 def recover_dir(path: str | Path) -> Path:
@@ -250,16 +271,18 @@ def check_config_compatible(saved: dict, current: dict, *, mutable: tuple[str, .
 
     ``added``: dotted settings introduced after older checkpoints were written, with the
     value that their absence means (the behaviour those checkpoints were trained with);
-    a saved config that lacks one is compared as if it held that value."""
+    a config (saved, or current when it is the run's own older ``config.yaml``) that lacks
+    one is compared as if it held that value."""
     if added:
-        saved = copy.deepcopy(saved)
-        for dotted, value in added.items():
-            *parents, leaf = dotted.split(".")
-            node = saved
-            for part in parents:
-                node = node.get(part) if isinstance(node, dict) else None
-            if isinstance(node, dict) and leaf not in node:
-                node[leaf] = value
+        saved, current = copy.deepcopy(saved), copy.deepcopy(current)
+        for cfg in (saved, current):
+            for dotted, value in added.items():
+                *parents, leaf = dotted.split(".")
+                node = cfg
+                for part in parents:
+                    node = node.get(part) if isinstance(node, dict) else None
+                if isinstance(node, dict) and leaf not in node:
+                    node[leaf] = value
     diffs = _diff(saved, current, prefix)
     diffs = [d for d in diffs if not any(d[0] == m or d[0].startswith(m + ".") for m in mutable)]
     if diffs:

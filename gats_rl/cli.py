@@ -310,6 +310,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileExistsError) as err:
         print(f"gats-rl {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except KeyError as err:  # a preset of the user's that lacks a setting the command reads
+        print(f"gats-rl {args.command}: error: the config lacks the setting {err}; compare it with "
+              f"`gats-rl presets NAME`", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

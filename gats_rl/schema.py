@@ -102,6 +102,18 @@ class Items:
         return isinstance(v, list) and len(v) >= self.min_len and all(self.item.ok(x) for x in v)
 
 
+@dataclass(frozen=True)
+class Keys:
+    """A tensordict key, a list of them, or null."""
+
+    def describe(self) -> str:
+        return "a key (string), a list of keys, or null"
+
+    def ok(self, v: Any) -> bool:
+        return v is None or (isinstance(v, str) and v != "") or (
+            isinstance(v, list) and len(v) > 0 and all(isinstance(k, str) and k for k in v))
+
+
 POS_INT, NONNEG_INT = Number(1, integer=True), Number(0, integer=True)
 POS, PROB = Number(0, open_low=True), Number(0, 1)
 LR = Number(0, open_low=True)
@@ -114,6 +126,7 @@ _WORLD_MODEL = {
     "loss.lambda_adv": Number(0), "loss.detach_rollout": Flag(),
     "loss.rp_class_weights": Items(Number(0), nullable=True, min_len=3),
     "optim.generator.lr": LR, "optim.generator.weight_decay": Number(0),
+    "optim.generator.betas": Items(Number(0, 1), min_len=2), "optim.reward_predictor.betas": Items(Number(0, 1), min_len=2),
     "optim.critic.lr": LR, "optim.critic.momentum": Number(0, 1), "optim.critic.weight_decay": Number(0),
     "optim.reward_predictor.lr": LR, "optim.reward_predictor.weight_decay": Number(0),
     "sampler.type": Choice(("recency", "uniform")), "sampler.half_life": Number(0, open_low=True, nullable=True),
@@ -160,7 +173,8 @@ SCHEMA: dict[str, Any] = {
     "dyna.enabled": Flag(), "dyna.strategy": Choice(("leaves", "random", "greedy_path", "eps_greedy_path", "geometric")),
     "dyna.num": Number(1, integer=True, nullable=True), "dyna.eps": PROB, "dyna.p": Number(0, 1, open_low=True),
     "dyna.buffer_size": POS_INT, "dyna.generated_fraction": PROB,
-    "q_prime.enabled": Flag(), "q_prime.lr": LR, "optimism.enabled": Flag(), "optimism.c": Number(0),
+    "q_prime.enabled": Flag(), "q_prime.lr": LR, "q_prime.betas": Items(Number(0, 1), min_len=2),
+    "planner.transposition_key": Keys(), "optimism.enabled": Flag(), "optimism.c": Number(0),
     "optimism.w_scale": POS,
     "train.iterations": POS_INT,
     "guard.max_abs_wasserstein": Number(0, open_low=True, nullable=True),

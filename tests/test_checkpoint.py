@@ -138,3 +138,15 @@ def test_a_kill_anywhere_in_save_leaves_one_consistent_state_that_resumes(tmp_pa
         if not name.endswith("fps.csv"):  # wall-clock speed differs between runs
             assert [r for r in a[name] if r[0] <= frames] == [r for r in b[name] if r[0] <= frames], name
     assert load_checkpoint(killed / "checkpoint.pt")["counters"]["frames"] == 3072
+
+
+def test_a_run_killed_before_its_first_checkpoint_resumes_from_zero_without_doubled_logs(tmp_path):
+    run = tmp_path / "run"
+    out = _cli(["dqn", "--run-dir", str(run), *KILL_RUN], {"GATS_RL_CRASH_AT": "before_checkpoint:1"})
+    assert out.returncode == 86 and not (run / "checkpoint.pt").exists() and _scalars(run)
+    out = _cli(["dqn", "--resume", str(run), "logger.progress=false"])
+    assert out.returncode == 0, out.stderr[-2000:]
+    for name, rows in _scalars(run).items():
+        steps = [s for s, _ in rows]
+        assert steps == sorted(set(steps)), f"{name} logs a step twice"
+    assert not list((run / "state").iterdir()) or len(list((run / "state").iterdir())) == 1

@@ -11,9 +11,12 @@ bootstrapped by Q or Q') -> ``DynaQStage`` (stores generated transitions) ->
 runs it; each batch is then followed by the learning phases of Algorithm 1: world model
 (GDM + RP), Q (Double DQN), Q', and the optimism bonus network C. A phase whose part is
 off (the exact model needs no world model) is skipped. Phase timings
-(``torchrl._utils.timeit``) are printed at the end and logged under ``time/``. This is
-the loop of :class:`gats_rl.trainers.gats.GATSTrainer` (``gats-rl gats``), without its
-checkpoints and resume.
+(``torchrl._utils.timeit``) are printed at the end and logged under ``time/``. These
+are the phases of :class:`gats_rl.trainers.gats.GATSTrainer` (``gats-rl gats``), built
+by the same builders, without its checkpoints and resume; here each phase runs all of a
+batch's updates together, where the trainer interleaves them (a Q' step after each
+world-model step, a C step after each Q step), so a seed gives another run than the
+trainer's.
 """
 
 from __future__ import annotations

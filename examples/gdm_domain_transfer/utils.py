@@ -4,8 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
-
+from gats_rl.checkpoint import load_checkpoint
 from gats_rl.config import load_config
 from gats_rl.data.frames import collect_frames
 from gats_rl.trainers.gdm import GDMTrainer
@@ -35,7 +34,7 @@ def make_trainer(cfg: dict, phase: str, name: str, *, init_from: Path | None = N
     trainer = GDMTrainer(gdm_cfg, run, ensure_data(cfg, phase, "train"), ensure_data(cfg, phase, "test"),
                          resume=resume)
     if init_from is not None and not resume:
-        state = torch.load(init_from, map_location=trainer.device, weights_only=True)
+        state = load_checkpoint(init_from)  # weights_only=True; a damaged file is a clear error
         for key in ("generator", "critic", "reward_predictor"):
             trainer._nets_and_optims()[key].load_state_dict(state[key])
         trainer._good = trainer._snapshot()

@@ -31,6 +31,8 @@ def check_plain_data(path: str | Path, what: str = "buffer folder") -> Path:
     """Raises :class:`UnsafeDataError` unless every file under ``path`` is a ``.memmap``
     tensor or ``.json`` metadata (no pickles, no torch files, no links out of the folder)."""
     path = Path(path)
+    if path.is_symlink():
+        raise UnsafeDataError(f"refusing to read {what} {str(path)!r}: it is a symbolic link")
     if not path.is_dir():
         raise UnsafeDataError(f"{what} {str(path)!r} is not a folder")
     root = path.resolve()

@@ -33,6 +33,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
+from gats_rl.actions import decode_actions
 from gats_rl.envs.goldfish import _done_spec
 
 __all__ = ["AtariEnv", "make_atari_env", "atari_game_info", "available_games", "REDUCED_ACTION_SETS"]
@@ -395,9 +396,7 @@ class AtariEnv(EnvBase):
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action")
-        if self.action_encoding == "one_hot":
-            action = action.to(torch.uint8).argmax(-1)
+        action = decode_actions(tensordict.get("action"), self.action_spec_unbatched)
         obs, reward, term, trunc = self._backend.step(action.cpu().numpy())
         raw = torch.from_numpy(np.asarray(reward, dtype=np.float32)).unsqueeze(-1)
         clipped = raw.sign() if self.clip_rewards else raw

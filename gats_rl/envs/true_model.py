@@ -15,8 +15,8 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, OneHot, TensorSpec, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
+from gats_rl.actions import decode_actions
 from gats_rl.envs.goldfish import GoldfishEnv, GoldfishLayout
-from gats_rl.planners.search import decode_actions
 
 __all__ = ["TrueModelEnv", "GoldfishTrueModel"]
 

@@ -39,33 +39,12 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Categorical, OneHot, TensorSpec
 from torchrl.envs import EnvBase
+
+from gats_rl.actions import decode_actions, encode_actions, num_actions_of
 
 __all__ = ["TreeSearchResult", "tree_search", "encode_actions", "decode_actions", "planning_state_keys", "tree_size",
            "num_actions_of"]
-
-
-def encode_actions(index: torch.Tensor, spec: TensorSpec) -> torch.Tensor:
-    """Action indices ``[N]`` in the encoding of ``spec`` (one-hot or categorical, no batch
-    dims), through the spec's own conversion (``Categorical.to_one_hot``)."""
-    if isinstance(spec, OneHot):
-        return spec.to_categorical_spec().to_one_hot(index).to(spec.dtype)
-    if isinstance(spec, Categorical) and spec.shape in (torch.Size([]), torch.Size([1])):
-        return index.to(spec.dtype).reshape(*index.shape, *spec.shape)
-    raise ValueError(
-        f"the planner enumerates a single discrete action: it needs a OneHot or Categorical action spec of "
-        f"shape () or (1,), got {type(spec).__name__} of shape {tuple(spec.shape)}"
-    )
-
-
-def decode_actions(action: torch.Tensor, spec: TensorSpec) -> torch.Tensor:
-    """The categorical index of ``action`` in the encoding of ``spec`` (``OneHot.to_categorical``)."""
-    if isinstance(spec, OneHot):
-        return spec.to_categorical(action)
-    if spec.shape == torch.Size([1]):
-        return action.squeeze(-1).long()
-    return action.long()
 
 
 def planning_state_keys(model_env: EnvBase, value_module: TensorDictModuleBase | None = None) -> list:
@@ -89,12 +68,6 @@ def planning_state_keys(model_env: EnvBase, value_module: TensorDictModuleBase |
             )
         keys += [k for k in value_module.in_keys if k not in keys]
     return keys
-
-
-def num_actions_of(spec: TensorSpec) -> int:
-    if isinstance(spec, (OneHot, Categorical)):
-        return int(spec.space.n)
-    raise ValueError(f"the planner needs a discrete (OneHot or Categorical) action spec, got {type(spec).__name__}")
 
 
 def tree_size(batch: int, num_actions: int, depth: int) -> int:

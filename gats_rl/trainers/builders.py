@@ -75,7 +75,7 @@ def make_collector(cfg: dict, env, policy, *, frames_done: int = 0):
     c = cfg["collector"]
     init_random = max(0, int(c.get("init_random_frames") or 0) - frames_done)
     kwargs = dict(frames_per_batch=int(c["frames_per_batch"]), total_frames=int(c["total_frames"]) - frames_done,
-                  init_random_frames=init_random or None, device=torch.device(cfg.get("device", "cpu")),
+                  init_random_frames=init_random or None, device=torch.device(cfg.get("device") or "cpu"),
                   storing_device="cpu", track_traj_ids=False,
                   # The policies here need no env transforms (a planner holds its own model env).
                   auto_register_policy_transforms=False)
@@ -147,20 +147,20 @@ def make_world_model(cfg: dict, env):
     wcfg = cfg.get("world_model")
     if not wcfg:
         raise ValueError("planner.model='gdm' needs a 'world_model' config section (see preset gats_pong)")
-    return WorldModelLearner(wcfg, num_actions_of(env.action_spec), device=cfg.get("device", "cpu"))
+    return WorldModelLearner(wcfg, num_actions_of(env.action_spec), device=cfg.get("device") or "cpu")
 
 
 def make_model_env(cfg: dict, env, world_model=None):
     """The env the planner searches: the learned GDM + RP (``GATSWorldModelEnv``, when
     ``world_model`` is given) or the exact model (``planner.model: exact``, Goldfish)."""
     if world_model is not None:
-        return world_model.make_env(env.action_spec, device=cfg.get("device", "cpu"))
+        return world_model.make_env(env.action_spec, device=cfg.get("device") or "cpu")
     kind = cfg["planner"].get("model", "exact")
     if kind != "exact":
         raise ValueError(f"planner.model must be 'exact' or 'gdm', got {kind!r}")
     base = getattr(env, "base_env", env)
     if isinstance(base, GoldfishEnv):
-        return TrueModelEnv.from_goldfish(base, device=cfg.get("device", "cpu"))
+        return TrueModelEnv.from_goldfish(base, device=cfg.get("device") or "cpu")
     raise ValueError(
         f"planner.model='exact' needs an env with a known model (goldfish); env.name is {cfg['env']['name']!r}. "
         f"For Atari use planner.model='gdm', the learned GDM + RP world model (preset gats_pong).")
@@ -173,7 +173,7 @@ def make_q_prime(cfg: dict, env, q, world_model):
         return None
     if world_model is None:
         raise ValueError("q_prime.enabled needs planner.model='gdm': Q' learns on generated frames")
-    return QPrimeLearner(make_q_network(cfg, env).to(cfg.get("device", "cpu")), q, world_model.generator,
+    return QPrimeLearner(make_q_network(cfg, env).to(cfg.get("device") or "cpu"), q, world_model.generator,
                          lr=float(qcfg.get("lr", 1e-4)), betas=tuple(qcfg.get("betas", (0.5, 0.999))))
 
 
@@ -223,9 +223,9 @@ def make_optimism(cfg: dict, env, planner: TreeSearchPolicy, world_model):
     bonus = WassersteinBonus(make_gdm_generator_module(n, generator=world_model.generator),
                              make_gdm_critic_module(n, critic=world_model.critic),
                              c=float(ocfg.get("c", 1.0)), w_scale=float(ocfg.get("w_scale", 1.0)))
-    c_net = make_q_network(cfg, env).to(cfg.get("device", "cpu"))
+    c_net = make_q_network(cfg, env).to(cfg.get("device") or "cpu")
     # "The same way we learn Q": DQNLoss on the bonus reward (plain DQN, no gradient clipping).
-    c_learner = DQNLearner(c_net, env.action_spec, cfg, double_dqn=False, max_grad_norm=None)
+    c_learner = DQNLearner(c_net, env.action_spec, cfg, double_dqn=False, max_grad_norm=None, target_update="hard")
     return bonus, c_learner, OptimisticAction.after(planner, c_net)
 
 

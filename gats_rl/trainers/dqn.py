@@ -28,6 +28,8 @@ from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
 from gats_rl.checkpoint import (
+    CheckpointError,
+    atomic_write_text,
     check_config_compatible,
     clean_run_dir,
     load_checkpoint,
@@ -35,6 +37,7 @@ from gats_rl.checkpoint import (
     rng_state,
     save_run_state,
     set_rng_state,
+    state_folder,
     truncate_scalar_logs,
 )
 from gats_rl.config import migrate_config
@@ -68,8 +71,9 @@ class DQNTrainer:
 
     Writes, under ``run_dir``: ``config.yaml``, the logger's files (CSV scalars by
     default: ``train/episode_return``, ``train/episode_return_raw``, ``train/loss``,
-    ``train/eps``, ``train/fps``, ``eval/return``), ``checkpoint.pt`` (+ ``buffer/``
-    when ``checkpoint.save_buffer``), ``episode_returns.csv`` and ``returns.png``.
+    ``train/eps``, ``train/fps``, ``eval/return``), ``checkpoint.pt`` (+ ``state/<version>/buffer``
+    when ``checkpoint.save_buffer``: one atomic state, see ``docs/reliability.md``),
+    ``episode_returns.csv`` and ``returns.png``.
     """
 
     #: Settings added after older checkpoints were written, and what their absence means
@@ -88,7 +92,7 @@ class DQNTrainer:
         seed = int(cfg.get("seed", 0))
         torch.manual_seed(seed)
         np.random.seed(seed)
-        self.device = torch.device(cfg.get("device", "cpu"))
+        self.device = torch.device(cfg.get("device") or "cpu")
 
         self.env = make_env(cfg, seed=seed)
         self.q = make_q_network(cfg, self.env).to(self.device)
@@ -106,10 +110,14 @@ class DQNTrainer:
         self._resumed = False
         if resume and ckpt_path.exists():
             self._load(ckpt_path)
-        with open(self.run_dir / "config.yaml", "w") as f:
-            import yaml
+        elif resume:
+            # Killed before its first checkpoint: the run starts again from frame 0, so
+            # what it logged before goes (and what a killed save left behind).
+            clean_run_dir(self.run_dir, keep={})
+            truncate_scalar_logs(self.run_dir / "logs", -1)
+        import yaml
 
-            yaml.safe_dump(self.cfg, f, sort_keys=False)
+        atomic_write_text(self.run_dir / "config.yaml", yaml.safe_dump(self.cfg, sort_keys=False))
 
     # ---------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
@@ -134,15 +142,14 @@ class DQNTrainer:
 
     def _state_folder(self, state: dict, name: str) -> Path | None:
         """Where the checkpoint's folder ``name`` is (older runs kept it at ``RUN/name``)."""
-        folders = state.get("folders")
-        if folders is not None:
-            return self.run_dir / folders[name] if name in folders else None
+        if state.get("folders") is not None:
+            return state_folder(self.run_dir, state, name)
         legacy = recover_dir(self.run_dir / name)
         return legacy if legacy.exists() else None
 
     def _load(self, path: Path) -> None:
-        clean_run_dir(self.run_dir)  # what a killed save left behind
         state = load_checkpoint(path)
+        clean_run_dir(self.run_dir, keep=state.get("folders"))  # what a killed save left behind
         state["config"] = migrate_config(state["config"])
         check_config_compatible(state["config"], self.cfg, mutable=RESUMABLE_CHANGES, added=self.added_settings)
         self.learner.load_state_dict(state)
@@ -154,17 +161,29 @@ class DQNTrainer:
         buf_dir = self._state_folder(state, "buffer")
         if self.cfg["checkpoint"].get("save_buffer", False) and buf_dir is not None:
             load_buffer(self.buffer, buf_dir, "the run's saved replay buffer")
+            expected = min(self.counters["frames"], int(self.cfg["buffer"]["size"]))
+            if len(self.buffer) != expected:
+                raise CheckpointError(
+                    f"{buf_dir} holds {len(self.buffer)} transitions, but the checkpoint's {self.counters['frames']} "
+                    f"frames mean {expected}: the buffer and the checkpoint are not one state (a kill during a save "
+                    f"of an older gats_rl?). Delete {buf_dir} to resume with an empty buffer.")
         elif self.counters["frames"] > 0:
+            why = ("the checkpoint holds no buffer (checkpoint.save_buffer was false when it was written)"
+                   if self.cfg["checkpoint"].get("save_buffer", False) else "checkpoint.save_buffer is false")
             warnings.warn(
-                f"resuming {self.run_dir} at frame {self.counters['frames']} with an EMPTY replay buffer: the "
-                f"checkpoint holds no buffer (checkpoint.save_buffer is false), so the transitions collected "
-                f"before the kill are lost and learning restarts from new data after learning_starts. Set "
-                f"checkpoint.save_buffer=true to keep them (cost: docs/reliability.md).", stacklevel=2)
+                f"resuming {self.run_dir} at frame {self.counters['frames']} with an EMPTY replay buffer: {why}, "
+                f"so the transitions collected before the kill are lost and learning restarts from new data after "
+                f"learning_starts. Set checkpoint.save_buffer=true to keep them (cost: docs/reliability.md).",
+                stacklevel=2)
+        self._load_state(state)
         # Rows logged after the checkpoint are logged again from here: drop them.
         truncate_scalar_logs(self.run_dir / "logs", self.counters["frames"])
         # The envs restart from a reset: their emulator state is not checkpointed.
         self.env.set_seed(int(self.cfg.get("seed", 0)) + 7919 * (self.counters["frames"] + 1))
         self._resumed = True
+
+    def _load_state(self, state: dict) -> None:
+        """What a subclass restores from the loaded checkpoint (read once)."""
 
     # ---------------------------------------------------------------- pieces
     @property

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 from tensordict.nn import TensorDictSequential
 
-from gats_rl.checkpoint import load_checkpoint
 from gats_rl.data.persist import load_buffer, save_buffer
 from gats_rl.planners import PlanningSwitch
 from gats_rl.trainers.builders import (
@@ -127,9 +126,7 @@ class GATSTrainer(DQNTrainer):
             folders["generated_buffer"] = lambda d: save_buffer(self.generated, d)
         return folders
 
-    def _load(self, path) -> None:
-        super()._load(path)
-        state = load_checkpoint(path)
+    def _load_state(self, state: dict) -> None:
         if self.world_model is not None:
             self.world_model.load_state_dict(state["world_model"])
             if self.q_prime is not None:

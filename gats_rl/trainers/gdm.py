@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 
 from gats_rl.checkpoint import (
     atomic_save,
+    atomic_write_text,
     check_config_compatible,
     clean_run_dir,
     load_checkpoint,
@@ -139,10 +140,8 @@ class GDMTrainer:
             # Rows logged after the checkpoint are logged again from here: drop them.
             truncate_scalar_logs(self.run_dir / "logs", self.counters["iteration"])
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        with open(self.run_dir / "config.yaml", "w") as f:
-            yaml.safe_dump(self.cfg, f, sort_keys=False)
-        with open(self.run_dir / "run.json", "w") as f:
-            json.dump(self._data_info(), f, indent=2)
+        atomic_write_text(self.run_dir / "config.yaml", yaml.safe_dump(self.cfg, sort_keys=False))
+        atomic_write_text(self.run_dir / "run.json", json.dumps(self._data_info(), indent=2))
         self._good = self._snapshot()
 
     # ------------------------------------------------------------------ state

@@ -67,19 +67,19 @@ class DQNLearner:
         cfg: a preset with ``loss`` (``gamma``, ``double_dqn``, ``loss_function``),
             ``updates`` (``target_update``: hard | soft, ``target_update_interval``,
             ``tau``, ``max_grad_norm``) and ``optim`` sections.
-        double_dqn, max_grad_norm: override the config's (the optimism bonus network is
-            a plain DQN without clipping).
+        double_dqn, max_grad_norm, target_update: override the config's (the optimism
+            bonus network is a plain DQN without clipping, with a hard target update).
     """
 
     def __init__(self, q: QValueActor, action_spec, cfg: dict, *, double_dqn: bool | None = None,
-                 max_grad_norm: float | None | str = "config"):
+                 max_grad_norm: float | None | str = "config", target_update: str | None = None):
         lcfg, ucfg = cfg["loss"], cfg["updates"]
         if double_dqn is None:
             double_dqn = bool(lcfg.get("double_dqn", False))
         self.loss = DQNLoss(q, loss_function=lcfg.get("loss_function", "smooth_l1"), delay_value=True,
                             double_dqn=double_dqn, action_space=action_spec)
         self.loss.make_value_estimator(gamma=lcfg["gamma"])
-        kind = ucfg.get("target_update", "hard")
+        kind = target_update or ucfg.get("target_update", "hard")
         if kind == "hard":
             self.target_updater = HardUpdate(self.loss, value_network_update_interval=int(ucfg["target_update_interval"]))
         elif kind == "soft":

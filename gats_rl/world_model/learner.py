@@ -99,9 +99,11 @@ class WorldModelLearner:
     * :meth:`make_env` wraps the current networks as a :class:`GATSWorldModelEnv`. The
       networks plan in eval mode; they are in train mode only inside :meth:`step`.
 
-    :meth:`state_dict` uses one key layout, the same in a GDM run's checkpoint and under
-    ``"world_model"`` in a GATS run's: ``generator``, ``critic``, ``reward_predictor``,
-    ``opt_generator``, ``opt_critic``, ``opt_reward_predictor`` (+ ``updates``).
+    :meth:`modules` names the networks and optimisers with one key layout, the same in a
+    GDM run's checkpoint and under ``"world_model"`` in a GATS run's: ``generator``,
+    ``critic``, ``reward_predictor``, ``opt_generator``, ``opt_critic``,
+    ``opt_reward_predictor`` (:meth:`state_dict` adds ``updates``, the online count; an
+    offline run counts iterations instead).
     """
 
     #: The checkpoint key of each network and optimiser.

@@ -93,6 +93,46 @@ def test_gats_pong_with_the_learned_model_runs_end_to_end(tmp_path):
     assert resumed.train()["gdm_updates"] == (320 - 96) // 16
 
 
+def _to_the_old_format(run):
+    """Rewrites a GATS Pong run folder as the package wrote it before one schema: config
+    key ``gdm`` (not ``world_model``) without ``rp_transitions``, world-model state under
+    the online learner's old names (``rp``, ``opt_g``, ...), no state versions."""
+    import yaml
+
+    from gats_rl.checkpoint import atomic_save
+    from gats_rl.world_model import WorldModelLearner
+
+    def old_cfg(cfg):
+        cfg = dict(cfg)
+        cfg["gdm"] = {k: v for k, v in cfg.pop("world_model").items() if k != "rp_transitions"}
+        return cfg
+
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    state["config"] = old_cfg(state["config"])
+    old_names = {v: k for k, v in WorldModelLearner.LEGACY_KEYS.items()}
+    state["world_model"] = {old_names.get(k, k): v for k, v in state["world_model"].items()}
+    state.pop("folders", None)
+    atomic_save(state, run / "checkpoint.pt")
+    (run / "config.yaml").write_text(yaml.safe_dump(old_cfg(yaml.safe_load((run / "config.yaml").read_text()))))
+
+
+def test_a_gats_run_folder_of_the_older_format_resumes_from_the_command_line(tmp_path):
+    """Config keys and world-model state names of before the redesign: the run resumes
+    with the same weights (config migrated, added settings at their old meaning)."""
+    run = tmp_path / "run"
+    args = ["collector.total_frames=192", "collector.init_random_frames=96", "updates.learning_starts=96",
+            "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=0",
+            "logger.progress=false", "buffer.storage=tensor", *SMALL_GDM, "world_model.learning_starts=96"]
+    trainer = GATSTrainer(load_config("gats_pong_cpu_short", args), run)
+    trainer.train()
+    _to_the_old_format(run)
+    resumed = GATSTrainer(load_config(run / "config.yaml", ["collector.total_frames=256"]), run, resume=True)
+    for a, b in zip(resumed.world_model.reward_predictor.parameters(), trainer.world_model.reward_predictor.parameters()):
+        assert torch.equal(a, b)
+    assert resumed.world_model.updates == trainer.world_model.updates > 0
+    assert main(["gats", "--resume", str(run), "collector.total_frames=256", "logger.progress=false"]) == 0
+
+
 def test_q_prime_learns_in_the_loop_and_bootstraps_the_leaves(tmp_path):
     small_gdm = [*SMALL_GDM, "world_model.learning_starts=96"]
     args = ["collector.total_frames=192", "collector.init_random_frames=96", "updates.learning_starts=96",
