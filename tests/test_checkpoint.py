@@ -150,3 +150,44 @@ def test_a_run_killed_before_its_first_checkpoint_resumes_from_zero_without_doub
         steps = [s for s, _ in rows]
         assert steps == sorted(set(steps)), f"{name} logs a step twice"
     assert not list((run / "state").iterdir()) or len(list((run / "state").iterdir())) == 1
+
+
+def test_a_killed_gats_run_with_dyna_keeps_both_buffers_with_its_checkpoint(tmp_path):
+    """GATS with Dyna-Q: the real and the generated buffer are saved with the checkpoint
+    as one state; killed inside the 2nd save, it resumes with both as checkpointed."""
+    run = tmp_path / "run"
+    args = ["collector.total_frames=2048", "collector.frames_per_batch=64", "collector.init_random_frames=256",
+            "updates.learning_starts=256", "eval.every_frames=0", "checkpoint.every_frames=512",
+            "checkpoint.save_buffer=true", "logger.progress=false", "env.num_envs=4", "dyna.enabled=true",
+            "env.goldfish.width=5", "env.goldfish.height=5", "env.goldfish.bucket=[4,0]"]
+    out = _cli(["gats", "--run-dir", str(run), *args], {"GATS_RL_CRASH_AT": "before_checkpoint:2"})
+    assert out.returncode == 86, out.stderr[-2000:]
+    state = load_checkpoint(run / "checkpoint.pt")
+    assert state["counters"]["frames"] == 512 and set(state["folders"]) == {"buffer", "generated_buffer"}
+    assert len(list((run / "state").iterdir())) == 2  # the checkpointed version and the killed save's
+    real, generated = make_replay_buffer(100_000, 64), make_replay_buffer(100_000, 64)
+    load_buffer(real, run / state["folders"]["buffer"])
+    load_buffer(generated, run / state["folders"]["generated_buffer"])
+    assert len(real) == 512 and len(generated) > 0
+    out = _cli(["gats", "--resume", str(run), "logger.progress=false"])
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert load_checkpoint(run / "checkpoint.pt")["counters"]["frames"] == 2048
+    assert len(list((run / "state").iterdir())) == 1
+
+
+def test_a_killed_gdm_run_resumes_at_its_checkpoint_with_logs_cut_back(data, tmp_path):
+    from tests.helpers import GDM_TRAIN_SMALL
+
+    run = tmp_path / "gdm"
+    args = ["gdm", "train", "--data", str(data["train"]), "--run-dir", str(run), *GDM_TRAIN_SMALL, "train.iterations=6"]
+    out = _cli(args, {"GATS_RL_CRASH_AT": "checkpoint_written:2"})  # inside the save at iteration 4
+    assert out.returncode == 86, out.stderr[-2000:]
+    assert load_checkpoint(run / "checkpoint.pt")["counters"]["iteration"] == 2
+    assert max(s for s, _ in _scalars(run)["logs/scalars/train/l2.csv"]) == 4  # logged before the kill
+    out = _cli(["gdm", "train", "--run-dir", str(run), "--resume", "logger.progress=false"])
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert load_checkpoint(run / "checkpoint.pt")["counters"]["iteration"] == 6
+    assert not list(run.glob("checkpoint.pt.*.tmp"))
+    for name, rows in _scalars(run).items():
+        steps = [s for s, _ in rows]
+        assert steps == sorted(set(steps)), f"{name} logs a step twice"
