@@ -76,14 +76,14 @@ def make_collector(cfg: dict, env, policy, *, frames_done: int = 0):
     init_random = max(0, int(c.get("init_random_frames") or 0) - frames_done)
     kwargs = dict(frames_per_batch=int(c["frames_per_batch"]), total_frames=int(c["total_frames"]) - frames_done,
                   init_random_frames=init_random or None, device=torch.device(cfg.get("device") or "cpu"),
-                  storing_device="cpu", track_traj_ids=False,
+                  storing_device="cpu",
                   # The policies here need no env transforms (a planner holds its own model env).
                   auto_register_policy_transforms=False)
     workers = int(c.get("num_workers", 1))
-    if workers > 1:
+    if workers > 1:  # (MultiSyncCollector takes no track_traj_ids: its workers always track them)
         seed = int(cfg.get("seed", 0))
         return MultiSyncCollector([_EnvFactory(cfg, seed + 1000 * (i + 1)) for i in range(workers)], policy, **kwargs)
-    return Collector(env, policy, **kwargs)
+    return Collector(env, policy, track_traj_ids=False, **kwargs)
 
 
 def pixel_key(cfg: dict) -> str | None:

@@ -3,7 +3,7 @@ import time
 import pytest
 import torch
 
-from gats_rl.checkpoint import load_checkpoint
+from gats_rl.checkpoint import load_checkpoint, rng_state
 from gats_rl.config import load_config
 from gats_rl.envs import GoldfishLayout
 from gats_rl.trainers.dqn import DQNTrainer, TrainingInterrupted
@@ -59,7 +59,27 @@ def test_seeded_runs_repeat_exactly(tmp_path):
     assert not all(torch.equal(p1, p3) for p1, p3 in zip(t1.q.parameters(), t3.q.parameters()))
 
 
-def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
+def _assert_equal_state(a, b, where=""):
+    """Nested dicts / lists of tensors and numbers are equal, leaf by leaf."""
+    if isinstance(a, dict):
+        assert set(a) == set(b), where
+        for k in a:
+            _assert_equal_state(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_equal_state(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, torch.as_tensor(b)), where
+    else:
+        assert a == b, where
+
+
+def test_killed_run_resumes_its_weights_target_optimiser_epsilon_rng_and_counters(tmp_path):
+    """Killed after its 2nd checkpoint (2048 frames), a run loads exactly what that
+    checkpoint saved: Q, the target network, the optimiser state, epsilon, the RNG
+    states, the counters and the buffer; then it runs to the same totals as an
+    uninterrupted run (not the same returns: the envs restart from a reset)."""
     ref, ref_summary = _short_run(tmp_path / "ref", "checkpoint.every_frames=1024")
 
     def crash(counters):
@@ -70,7 +90,25 @@ def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
         _short_run(tmp_path / "run", "checkpoint.every_frames=1024", stop_hook=crash)
     saved = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert saved["counters"]["frames"] == 2048  # the last checkpoint before the crash
-    resumed, summary = _short_run(tmp_path / "run", "checkpoint.every_frames=1024", resume=True)
+    resumed = DQNTrainer(small_cfg("collector.total_frames=4096", "checkpoint.save_buffer=true",
+                                   "checkpoint.every_frames=1024"), tmp_path / "run", resume=True)
+    loss_state = resumed.learner.loss.state_dict()
+    assert any(k.startswith("value_network_params.") for k in loss_state)
+    assert any(k.startswith("target_value_network_params.") for k in loss_state)
+    _assert_equal_state(loss_state, saved["loss"], "loss")  # Q and its target
+    # the target differs from Q here, so both had to be restored, not one copied to the other
+    q = {k.split(".", 1)[1]: v for k, v in loss_state.items() if k.startswith("value_network_params.")}
+    t = {k.split(".", 1)[1]: v for k, v in loss_state.items() if k.startswith("target_value_network_params.")}
+    assert any(not torch.equal(q[k], t[k]) for k in q)
+    _assert_equal_state(resumed.learner.optim.state_dict(), saved["optim"], "optim")
+    assert resumed.learner.optim.state_dict()["state"]  # momentum / RMSprop state is not empty
+    _assert_equal_state(resumed.greedy.state_dict(), saved["greedy"], "greedy")
+    assert float(resumed.greedy.eps) == float(saved["greedy"]["eps"]) < 1.0
+    assert resumed.learner.target_updater.counter == saved["target_updater"]["counter"]
+    _assert_equal_state(rng_state(), saved["rng"], "rng")
+    _assert_equal_state(resumed.counters, saved["counters"], "counters")
+    assert len(resumed.buffer) == 2048
+    summary = resumed.train()
     for key in ("frames", "updates", "buffer_size", "last_ckpt_frames", "last_eval_frames"):
         assert summary[key] == ref_summary[key], key
     assert len(resumed.buffer) == len(ref.buffer) == 4096
@@ -110,3 +148,21 @@ def test_dqn_pong_smoke(tmp_path):
     batch = trainer.buffer.sample()
     assert batch["pixels"].dtype == torch.uint8 and batch["next", "pixels"].shape[-3:] == (4, 84, 84)
     assert torch.equal(batch["next", "pixels"][:, :3], batch["pixels"][:, 1:])
+
+
+def test_two_collector_workers_count_every_frame_once_and_resume(tmp_path):
+    """collector.num_workers=2 runs TorchRL's MultiSyncCollector: every frame is stored
+    once, both workers' envs contribute, the weights reach the workers, and a resume
+    continues the counters."""
+    args = [*SMALL, "collector.num_workers=2", "collector.total_frames=1024", "collector.init_random_frames=256",
+            "updates.learning_starts=256", "eval.every_frames=0", "checkpoint.every_frames=512"]
+    trainer = DQNTrainer(small_cfg(*args[len(SMALL):]), tmp_path / "run")
+    summary = trainer.train()
+    assert summary["frames"] == 1024 and summary["buffer_size"] == 1024
+    assert summary["updates"] == (1024 - 256) // 4
+    stored = trainer.buffer[torch.arange(1024)]
+    # 2 workers x 16 fish: at least one trajectory id per env of both workers, none shared
+    assert stored["collector", "traj_ids"].unique().numel() >= 32 and summary["episodes"] > 0
+    resumed = DQNTrainer(small_cfg(*args[len(SMALL):], "collector.total_frames=1536"), tmp_path / "run", resume=True)
+    assert resumed.counters["frames"] == 1024 and len(resumed.buffer) == 1024
+    assert resumed.train()["frames"] == 1536
