@@ -194,7 +194,9 @@ def make_dyna(cfg: dict, planner: TreeSearchPolicy):
     if not planner.return_tree:
         return None, None
     dcfg = cfg["dyna"]
-    generated = make_replay_buffer(int(dcfg.get("buffer_size", 100_000)), int(cfg["buffer"]["batch_size"]))
+    # Frame stacks stored compactly, as in the real buffer (5 frames a transition, not 8).
+    generated = make_replay_buffer(int(dcfg.get("buffer_size", 100_000)), int(cfg["buffer"]["batch_size"]),
+                                   pixel_key=pixel_key(cfg))
     keys = transition_keys(planner.state_keys)
     name = dcfg.get("strategy", "leaves")
     kwargs = {"keys": keys}

@@ -164,3 +164,37 @@ def test_wasserstein_optimism_in_the_loop(tmp_path):
     torch.testing.assert_close(out["optimistic_value"], out["plan_value"] + trainer.c_net(td.clone())["action_value"])
     assert int(out["action"]) == int(out["optimistic_value"].argmax(-1))
     assert "optimism" in torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+
+
+def test_gats_on_the_gdm_with_q_prime_optimism_and_dyna_resumes_every_part(tmp_path):
+    """All of Algorithm 1 on at once (learned model, Q', Wasserstein optimism, Dyna-Q):
+    a resumed run holds the checkpoint's world model, Q', bonus network C (and its target
+    and optimiser) and both buffers; the Dyna buffer stores frame stacks compactly."""
+    from gats_rl.checkpoint import load_checkpoint
+
+    args = ["collector.total_frames=192", "collector.init_random_frames=96", "updates.learning_starts=96",
+            "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=0",
+            "logger.progress=false", "buffer.storage=tensor", "checkpoint.save_buffer=true", "q_prime.enabled=true",
+            "optimism.enabled=true", "dyna.enabled=true", "dyna.num=2", *SMALL_GDM, "world_model.learning_starts=96"]
+    trainer = GATSTrainer(load_config("gats_pong_cpu_short", args), tmp_path / "run")
+    trainer.train()
+    assert len(trainer.generated) > 0
+    stored = trainer.generated.storage[:1]
+    assert ("next", "pixels_newest") in stored.keys(True) and ("next", "pixels") not in stored.keys(True)
+    saved = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert {"world_model", "q_prime", "optimism"} <= set(saved) and set(saved["folders"]) == {"buffer",
+                                                                                              "generated_buffer"}
+    resumed = GATSTrainer(load_config("gats_pong_cpu_short", [*args, "collector.total_frames=256"]), tmp_path / "run",
+                          resume=True)
+    for name, a, b in (("Q'", resumed.q_prime.network, trainer.q_prime.network), ("C", resumed.c_net, trainer.c_net),
+                       ("generator", resumed.world_model.generator, trainer.world_model.generator)):
+        for x, y in zip(a.state_dict().values(), b.state_dict().values()):
+            assert torch.equal(x, y), name
+    for x, y in zip(resumed.c_learner.loss.state_dict().values(), trainer.c_learner.loss.state_dict().values()):
+        assert torch.equal(x, y)  # C's target network too
+    assert resumed.c_learner.optim.state_dict()["state"].keys() == trainer.c_learner.optim.state_dict()["state"].keys()
+    assert resumed.q_prime.optim.state_dict()["state"]  # Q''s Adam moments came back
+    assert len(resumed.generated) == len(trainer.generated) and len(resumed.buffer) == len(trainer.buffer) == 192
+    i = torch.arange(len(trainer.generated))
+    assert torch.equal(resumed.generated[i]["next", "pixels"], trainer.generated[i]["next", "pixels"])
+    assert resumed.train()["frames"] == 256
