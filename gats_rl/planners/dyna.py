@@ -57,13 +57,38 @@ def _cat(parts: list[TensorDictBase]) -> TensorDictBase:
     return torch.cat(parts, 0) if parts else None
 
 
+def _pick(n: int, num: int | None, generator=None, group: torch.Tensor | None = None) -> torch.Tensor:
+    """Indices of ``num`` of ``n`` rows drawn uniformly without replacement (all if ``num``
+    is None or larger), or, with ``group`` (``[n]``), ``num`` per distinct group value."""
+    if group is None:
+        if num is None or num >= n:
+            return torch.arange(n)
+        return torch.randperm(n, generator=generator)[:num]
+    if num is None:
+        return torch.arange(n)
+    # A random order, then stably by group: each group's rows come in random order, and
+    # the first `num` of each group are kept (one sort, no loop over groups).
+    order = torch.randperm(n, generator=generator)
+    order = order[torch.argsort(group[order], stable=True)]
+    g = group[order]
+    first = torch.ones(n, dtype=torch.bool)
+    first[1:] = g[1:] != g[:-1]
+    start = torch.cummax(torch.where(first, torch.arange(n), torch.zeros(n, dtype=torch.long)), 0).values
+    return order[(torch.arange(n) - start) < num]
+
+
+def _group(td: TensorDictBase, group_key) -> torch.Tensor | None:
+    return None if group_key is None else td.get(group_key).reshape(td.shape[0], -1)[:, 0]
+
+
 class LeafNodes:
     """Up to ``num`` random transitions into leaves: those of each root's deepest level
     (the deepest level of the tree when all roots have one depth; all of them if
-    ``num`` is None)."""
+    ``num`` is None). With ``group_key`` (e.g. ``"member"`` when one tree plans for
+    several agents), up to ``num`` per value of that key."""
 
-    def __init__(self, num: int | None = None, keys: Sequence | None = None, generator=None):
-        self.num, self.keys, self.generator = num, keys, generator
+    def __init__(self, num: int | None = None, keys: Sequence | None = None, generator=None, group_key=None):
+        self.num, self.keys, self.generator, self.group_key = num, keys, generator, group_key
 
     def __call__(self, levels, value_module=None):
         parts = []
@@ -77,21 +102,24 @@ class LeafNodes:
         leaves = _cat(parts)
         if leaves is None:
             return None
-        n = leaves.shape[0]
-        if self.num is None or self.num >= n:
-            index = torch.arange(n)
-        else:
-            index = torch.randperm(n, generator=self.generator)[: self.num]
+        index = _pick(leaves.shape[0], self.num, self.generator, _group(leaves, self.group_key))
         return _select(leaves, index, self.keys)
 
 
 class RandomNodes:
-    """``num`` transitions drawn uniformly from the whole tree (without replacement)."""
+    """``num`` transitions drawn uniformly from the whole tree (without replacement);
+    with ``group_key``, ``num`` per value of that key."""
 
-    def __init__(self, num: int, keys: Sequence | None = None, generator=None):
-        self.num, self.keys, self.generator = num, keys, generator
+    def __init__(self, num: int, keys: Sequence | None = None, generator=None, group_key=None):
+        self.num, self.keys, self.generator, self.group_key = num, keys, generator, group_key
 
     def __call__(self, levels, value_module=None):
+        if self.group_key is not None:
+            tree = _cat([lvl for lvl in levels])
+            if tree is None:
+                return None
+            return _select(tree, _pick(tree.shape[0], self.num, self.generator, _group(tree, self.group_key)),
+                           self.keys)
         sizes = torch.tensor([lvl.shape[0] for lvl in levels])
         total = int(sizes.sum())
         flat = torch.randperm(total, generator=self.generator)[: self.num]

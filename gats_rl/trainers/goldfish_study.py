@@ -137,9 +137,13 @@ def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = T
         keys = [*example.keys(True, True), "member"]
         kwargs = {"keys": keys, "generator": gen}
         name = dcfg.get("strategy", "leaves")
-        if name in ("leaves", "random", "geometric"):
+        if name in ("leaves", "random"):
+            # `dyna.num` transitions per decision and member (seed), each from its own tree.
             num = dcfg.get("num")
-            kwargs["num"] = None if num is None and name == "leaves" else int(num or 4) * M
+            kwargs["num"] = None if num is None and name == "leaves" else int(num or 4)
+            kwargs["group_key"] = "member"
+        elif name == "geometric":  # draws depths over the whole tree: num x members in all
+            kwargs["num"] = int(dcfg.get("num") or 4) * M
         strategy = make_dyna_strategy(name, **kwargs)
 
     member = torch.arange(M).unsqueeze(-1)

@@ -48,3 +48,42 @@ def test_cli_goldfish_quick(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "returns.png" in printed and (out / "table.md").exists()
     assert main(["goldfish", "--depths", "-1"]) == 2
+
+
+def test_the_study_feeds_each_dyna_member_its_own_generated_transitions_of_the_true_model(monkeypatch):
+    """GATS-2 and GATS-2+Dyna side by side: every step, each Dyna member's memory gets
+    ``dyna.num`` generated transitions from its own tree, each a true transition of the
+    Goldfish model; the plain GATS members get none."""
+    import torch
+
+    import gats_rl.trainers.goldfish_study as study
+    from gats_rl.envs import GoldfishEnv
+    from gats_rl.envs.factory import goldfish_layout
+
+    calls = []
+
+    class RecordingReplay(study.EnsembleReplay):
+        def add(self, member, rows):
+            calls.append((member.clone(), rows.clone()))
+            super().add(member, rows)
+
+    monkeypatch.setattr(study, "EnsembleReplay", RecordingReplay)
+    cfg = load_config("goldfish_study_quick", ["study.steps=200", "updates.learning_starts=100000", "study.eval_every=0",
+                                               "env.goldfish.width=4", "env.goldfish.height=4",
+                                               "env.goldfish.bucket=[3,0]", "dyna.num=3"])
+    agents = parse_agents(["gats-2", "gats-2+dyna"])
+    study.run_agents(agents, cfg, seeds=[0, 1], progress=False)
+    M = 4  # 2 agents x 2 seeds; members 2 and 3 are the Dyna agent's
+    real = [(m, r) for m, r in calls if m.numel() == M and torch.equal(m, torch.arange(M))]
+    generated = [(m, r) for m, r in calls if not (m.numel() == M and torch.equal(m, torch.arange(M)))]
+    assert len(real) == 200 and len(generated) == 200  # one generated batch before each real step
+    layout = goldfish_layout(cfg["env"]["goldfish"], cfg["loss"]["gamma"])
+    env = GoldfishEnv(layout)
+    for member, rows in generated:
+        assert set(member.tolist()) <= {2, 3}
+        assert [int((member == k).sum()) for k in (2, 3)] == [3, 3]  # dyna.num per Dyna member
+        pos = (rows["observation"] * env._scale).round().long()
+        nxt, reward, terminated = env.transition(pos, rows["action"])
+        torch.testing.assert_close(rows["next", "observation"], env.observation_from_position(nxt))
+        torch.testing.assert_close(rows["next", "reward"].squeeze(-1), reward)
+        assert torch.equal(rows["next", "terminated"].squeeze(-1), terminated)
