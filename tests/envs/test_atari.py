@@ -55,6 +55,18 @@ def test_difficulty_changes_the_game():
     assert not torch.equal(frames[0], frames[1])
 
 
+def test_mode_changes_the_game():
+    """Pong's mode 1 (the paper's domain-transfer setting) plays differently from mode 0
+    under the same seed and actions."""
+    acts = random_actions(120, 1, 6)
+    frames = {}
+    for m in (0, 1):
+        env = make_atari_env("Pong", mode=m, num_envs=1, noop_max=0)
+        env.set_seed(0)
+        frames[m] = play(env, acts)["next", "pixels"]
+    assert not torch.equal(frames[0], frames[1])
+
+
 def test_unknown_game_lists_the_games():
     with pytest.raises(ValueError, match="unknown Atari game 'Pnog'.*pong"):
         make_atari_env("Pnog")

@@ -45,7 +45,7 @@ def test_train_writes_logs_images_and_loadable_checkpoint(trained):
         assert torch.equal(state["generator"][key], value), key
 
 
-def test_resume_continues_the_iteration_count(trained, tmp_path):
+def test_resume_continues_the_iteration_count(trained, tmp_path, capsys):
     run, _, _ = trained
     before = load_checkpoint(run / "checkpoint.pt")
     assert main(["gdm", "train", "--run-dir", str(run), "--resume", "train.iterations=6"]) == 0
@@ -56,8 +56,11 @@ def test_resume_continues_the_iteration_count(trained, tmp_path):
     assert steps == [2, 4, 6]  # appended to, not restarted
     assert (run / "images" / "iter_0000006.png").exists()
     # Another architecture cannot resume this run.
+    capsys.readouterr()
     assert main(["gdm", "train", "--run-dir", str(run), "--resume", "train.iterations=8",
                  "world_model.model.noise_dim=10"]) == 2
+    assert "written by another config (world_model.model.noise_dim: checkpoint has 100, config has 10)" in \
+        capsys.readouterr().err
 
 
 # ----------------------------------------------------------------------- guard

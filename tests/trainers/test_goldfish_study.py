@@ -48,6 +48,7 @@ def test_cli_goldfish_quick(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "returns.png" in printed and (out / "table.md").exists()
     assert main(["goldfish", "--depths", "-1"]) == 2
+    assert "depths must be >= 0 (>= 1 with Dyna-Q), got [-1]" in capsys.readouterr().err
 
 
 def test_the_study_feeds_each_dyna_member_its_own_generated_transitions_of_the_true_model(monkeypatch):
