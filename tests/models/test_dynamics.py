@@ -108,7 +108,9 @@ def test_generator_noise_module_key():
     mod = make_gdm_generator_module(NA, noise_key="noise", **SMALL_G).eval()
     td = TensorDict({"pixels": _frames(2), "action": torch.tensor([0, 1]), "noise": torch.randn(2, 100)}, [2])
     out1 = mod(td.clone())["next_frame"]
-    assert torch.equal(out1, mod(td.clone())["next_frame"])
+    assert torch.equal(out1, mod(td.clone())["next_frame"])  # the noise is read from the key...
+    other = td.clone().set("noise", torch.randn(2, 100))
+    assert (mod(other)["next_frame"] - out1).abs().max() > 1e-4  # ...and other noise is another frame
 
 
 def test_generator_action_sequence():

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 
 from gats_rl.cli import main
 from gats_rl.config import load_config
@@ -49,6 +52,28 @@ def test_gats_planner_acts_on_real_goldfish_states(tmp_path):
     td = trainer.env.reset()
     out = trainer.planner(td.clone())
     assert out["plan_value"].shape == (16, 4) and out["action"].shape == (16,)
+    # Xi against enumerating all 4^3 action sequences on the true Goldfish model, with the
+    # trainer's own Q at the leaves (a terminal move ends the sum there).
+    env, gamma = trainer.env.base_env, float(cfg["loss"]["gamma"])
+
+    def q(pos):
+        return trainer.q(TensorDict({"observation": env.observation_from_position(pos)}, pos.shape[:1]))["action_value"]
+
+    start = td["position"][:1]
+    expected = torch.full((4,), -float("inf"))
+    for seq in itertools.product(range(4), repeat=3):
+        pos, ret, ended = start, 0.0, False
+        for h, a in enumerate(seq):
+            pos, r, term = env.transition(pos, torch.tensor([a]))
+            ret += gamma**h * float(r)
+            if bool(term):
+                ended = True
+                break
+        if not ended:
+            ret += gamma**3 * float(q(pos).max())
+        expected[seq[0]] = max(float(expected[seq[0]]), ret)
+    torch.testing.assert_close(out["plan_value"], expected.expand(16, 4), rtol=1e-5, atol=1e-5)
+    assert torch.equal(out["action"], out["plan_value"].argmax(-1))
     with pytest.raises(ValueError, match="needs an env with a known model"):
         GATSTrainer(load_config("gats_goldfish", ["env.name=Pong", "network.type=nature_cnn"]), tmp_path / "pong")
 
