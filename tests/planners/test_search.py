@@ -88,6 +88,11 @@ def test_goldfish_deep_tree_with_transpositions_finds_the_optimal_path():
     # q* from value iteration: depth-10 planning with Q = 0 is exact here (the bucket is 9 steps away)
     q_star = layout.q_star(0.99)
     assert float(root["plan_value"][0, 3]) == pytest.approx(float(q_star[0, 0, 3]), abs=1e-5)
+    # docs/planner.md: merged, each level steps at most 90 live cells x 4 actions, <= 100 nodes
+    res = tree_search(env.reset().unsqueeze(0), env, zero_q, depth=10, gamma=0.99, transposition_key="position")
+    nodes = [n // 4 for n in res.nodes_per_level]  # nodes expanded per level (4 transitions each)
+    assert len(nodes) == 10 and max(nodes) <= 100  # cells within d moves of the corner: 1, 3, 6, 10, ...
+    assert nodes[:4] == [1, 3, 6, 10]
     with pytest.raises(MemoryError):
         TreeSearchPolicy(env, zero_q, depth=10, gamma=0.99, max_tree_bytes=2**20)(env.reset().unsqueeze(0))
 
