@@ -172,6 +172,9 @@ class GDMTrainer:
         for k, v in self._nets_and_optims().items():
             v.load_state_dict(state[k])
         self.counters.update(state["counters"])
+        # The learning rates the guard has reached (a checkpoint written after the last
+        # rollback holds the optimisers of the last good state, with the older rates).
+        self._apply_lr_scale()
 
     def save(self) -> None:
         atomic_save(self.state_dict(), self.run_dir / "checkpoint.pt")

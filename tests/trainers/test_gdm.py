@@ -112,6 +112,11 @@ def test_exploding_critic_stops_after_max_rollbacks(data, tmp_path, capsys):
     assert "|wasserstein|" in err.out or "is nan" in err.out or "is inf" in err.out
     state = load_checkpoint(run / "checkpoint.pt")
     assert state["counters"]["rollbacks"] == 3
+    # The checkpoint holds the last good state: here the initial weights (same seed, fresh build).
+    fresh = GDMTrainer(load_config("gdm_pong", [*GDM_TRAIN_SMALL, "train.iterations=6"]), tmp_path / "fresh",
+                       data["train"])
+    for key, value in fresh.generator.state_dict().items():
+        assert torch.equal(state["generator"][key], value), key
     with pytest.raises(GDMDivergenceError):
         GDMTrainer(load_config("gdm_pong", [*GDM_TRAIN_SMALL, "train.iterations=6", "world_model.optim.critic.lr=1e6",
                                             "guard.max_rollbacks=0", "guard.max_abs_wasserstein=100"]),
@@ -156,3 +161,17 @@ def test_bf16_autocast_training_runs_and_learns_like_fp32(data, tmp_path):
     (first32, first16), (last32, last16) = first, last
     assert last16 < 0.7 * first16 and last32 < 0.7 * first32, l2
     assert last16 < 1.5 * last32, l2
+
+
+def test_guard_lr_factor_scales_the_rates_at_each_rollback_and_on_resume(data, tmp_path, capsys):
+    run = tmp_path / "run"
+    args = ["gdm", "train", "--data", str(data["train"]), "--run-dir", str(run), *GDM_TRAIN_SMALL, "train.iterations=6",
+            "world_model.optim.critic.lr=1e6", "guard.max_rollbacks=2", "guard.max_abs_wasserstein=100",
+            "guard.lr_factor=0.5"]
+    assert main(args) == 1
+    state = load_checkpoint(run / "checkpoint.pt")
+    assert state["counters"]["lr_scale"] == 0.5**3
+    resumed = GDMTrainer(load_config(run / "config.yaml", ["guard.max_rollbacks=5"]), run, resume=True)
+    base = resumed.cfg["world_model"]["optim"]
+    for opt, name in zip(resumed.learner.optimizers, ("generator", "critic", "reward_predictor")):
+        assert opt.param_groups[0]["lr"] == pytest.approx(float(base[name]["lr"]) * 0.5**3), name
