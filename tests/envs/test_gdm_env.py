@@ -86,3 +86,25 @@ def test_planner_on_the_world_model_env_matches_a_hand_computed_depth_one_value(
         torch.testing.assert_close(out["plan_value"][:, a], expected, atol=1e-5, rtol=1e-5)
     two = TreeSearchPolicy(env, q, depth=2, gamma=0.9, chunk_size=4)(root.clone())
     assert two["plan_value"].shape == (2, 3) and two["action"].shape == (2, 3)
+
+
+def test_planning_under_bf16_autocast_runs_the_generator_in_bf16_and_keeps_the_values():
+    """``model_dtype=torch.bfloat16`` (docs/planner.md): the GDM's convolutions run in
+    bf16 inside the search, the values come back float32 and close to the float32 search."""
+    from gats_rl.models import make_gdm_generator_module, make_reward_predictor_module
+
+    torch.manual_seed(0)
+    gen = make_gdm_generator_module(N_ACTIONS, channels=(8, 8, 16, 16, 32, 32, 32), noise_dim=0).eval()
+    rp = make_reward_predictor_module(N_ACTIONS, in_keys=("pixels", "action", "next_frame"), num_cells=(8, 8, 8),
+                                      hidden=(16,)).eval()
+    env = GATSWorldModelEnv(gen, rp, Categorical(N_ACTIONS))
+    q = make_nature_q_network(Categorical(N_ACTIONS)).eval()
+    root = TensorDict({"pixels": torch.randint(0, 255, (2, 4, 84, 84), dtype=torch.uint8)}, [2])
+    dtypes = []
+    hook = gen.module.register_forward_hook(lambda m, i, o: dtypes.append(o.dtype))
+    fp32 = TreeSearchPolicy(env, q, depth=2, gamma=0.9)(root.clone())["plan_value"]
+    bf16 = TreeSearchPolicy(env, q, depth=2, gamma=0.9, model_dtype=torch.bfloat16)(root.clone())["plan_value"]
+    hook.remove()
+    assert dtypes[:2] == [torch.float32, torch.float32] and set(dtypes[2:]) == {torch.bfloat16}
+    assert bf16.dtype == torch.float32
+    torch.testing.assert_close(bf16, fp32, atol=0.05 * float(fp32.abs().max()) + 1e-3, rtol=0)
