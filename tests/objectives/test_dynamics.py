@@ -112,8 +112,11 @@ def test_bf16_autocast_gradients_point_the_fp32_way():
         (out["loss_generator"] + out["loss_critic"]).backward()
         flat[dtype] = [torch.cat([p.grad.flatten() for p in net.parameters()]) for net in (gg, cc)]
         vals[dtype] = out.select("l2", "loss_generator", "wasserstein")
+    # An absolute tolerance well under each value (the Wasserstein estimate here is about
+    # -0.019; bf16 keeps it to about 2%).
     for key in ("l2", "loss_generator", "wasserstein"):
-        torch.testing.assert_close(vals[torch.bfloat16][key].float(), vals[None][key], rtol=2e-2, atol=2e-2)
+        assert abs(float(vals[None][key])) > 10 * 1e-3, key
+        torch.testing.assert_close(vals[torch.bfloat16][key].float(), vals[None][key], rtol=5e-2, atol=1e-3)
     for a, b in zip(flat[None], flat[torch.bfloat16]):
         assert torch.nn.functional.cosine_similarity(a, b, dim=0) > 0.95
 

@@ -160,7 +160,10 @@ def test_bf16_autocast_training_runs_and_learns_like_fp32(data, tmp_path):
     first, last = (sum(x[:3]) / 3 for x in l2.values()), (sum(x[-3:]) / 3 for x in l2.values())
     (first32, first16), (last32, last16) = first, last
     assert last16 < 0.7 * first16 and last32 < 0.7 * first32, l2
-    assert last16 < 1.5 * last32, l2
+    assert last16 < 1.1 * last32, l2  # measured: 1.0002
+    for name in ("opt_generator", "opt_critic", "opt_reward_predictor"):  # optimiser state stays float32
+        for slot in state[name]["state"].values():
+            assert all(v.dtype == torch.float32 for k, v in slot.items() if k != "step" and v.is_floating_point())
 
 
 def test_guard_lr_factor_scales_the_rates_at_each_rollback_and_on_resume(data, tmp_path, capsys):
