@@ -7,6 +7,7 @@ import json
 import matplotlib.image
 import pytest
 import torch
+from tensordict import TensorDict
 
 from gats_rl.cli import main
 from gats_rl.world_model import rollout_grid_size
@@ -45,3 +46,41 @@ def test_rollouts_png_has_grid_size(trained, data, tmp_path):
     assert main(["gdm", "rollouts", "--run-dir", str(run), "--data", str(data["test"]), "--out", str(out)]) == 0
     h, w = matplotlib.image.imread(out).shape[:2]
     assert (w, h) == rollout_grid_size(8, 5) == (660, 840)
+
+
+def test_eval_errors_equal_a_hand_computation_on_the_same_windows(trained, data, dqn_run, tmp_path):
+    """eval.json's per-step L1/L2 (GDM and copy-last) and the GDM's Q deviation at step 1,
+    recomputed here from the same seeded windows and noise."""
+    from gats_rl.data.frames import load_frame_buffer
+    from gats_rl.data.samplers import gdm_batch_from_sequences, sample_sequences
+    from gats_rl.models import frames_from_gdm, frames_to_gdm, gdm_rollout
+    from gats_rl.value.dqn import load_dqn_policy
+    from gats_rl.world_model import load_world_model
+
+    run, out, steps, n = trained[0], tmp_path / "eval", 4, 12
+    assert main(["gdm", "eval", "--run-dir", str(run), "--data", str(data["test"]), "--dqn", str(dqn_run[0]),
+                 "--steps", str(steps), "--sequences", str(n), "--out", str(out), "--seed", "3"]) == 0
+    res = json.loads((out / "eval.json").read_text())
+    gen, _, _, _ = load_world_model(run)
+    buffer, _ = load_frame_buffer(data["test"])
+    g = torch.Generator().manual_seed(3)
+    seqs = sample_sequences(buffer, n, steps, generator=g)  # action_seq_len 1: no history
+    batch = gdm_batch_from_sequences(seqs, history=0)
+    frames = frames_to_gdm(batch["pixels_seq"])  # [n, 4 + steps, 84, 84] in [-1, 1]
+    noise = torch.randn(n, steps, gen.noise_dim, generator=g)
+    with torch.no_grad():
+        fake = gdm_rollout(gen, frames[:, :4], batch["action_seq"], noise=noise)
+    target, last = frames[:, 4:], frames[:, 3:4].expand(n, steps, 84, 84)
+    for key, pred in (("l1", fake), ("copy_last_l1", last)):
+        torch.testing.assert_close(torch.tensor(res[key]), (pred - target).abs().mean((0, 2, 3)), rtol=1e-4, atol=1e-6)
+    for key, pred in (("l2", fake), ("copy_last_l2", last)):
+        torch.testing.assert_close(torch.tensor(res[key]), (pred - target).pow(2).mean((0, 2, 3)), rtol=1e-4, atol=1e-7)
+    q, _ = load_dqn_policy(dqn_run[0])
+    real = batch["pixels_seq"]
+    x = real[:, 1:5]  # the real stack after one step
+    xh = torch.cat([real[:, 1:4], frames_from_gdm(fake[:, :1])], 1)  # its newest frame generated
+    with torch.no_grad():
+        qx = q(TensorDict({"pixels": x}, [n]))["action_value"]
+        qh = q(TensorDict({"pixels": xh}, [n]))["action_value"]
+    ratio = float((qh - qx).abs().mean() / qx.abs().mean())
+    assert res["q_relative_deviation"]["gdm_ratio_of_means"][0] == pytest.approx(ratio, rel=1e-4)
