@@ -45,25 +45,16 @@ def test_mode_and_difficulty_use_ale_and_pass_specs():
     check_env_specs(env)
 
 
-def test_difficulty_changes_the_game():
-    acts = random_actions(60, 1, 6)
-    frames = {}
-    for d in (0, 1):
-        env = make_atari_env("Pong", difficulty=d, num_envs=1, noop_max=0)
-        env.set_seed(0)
-        frames[d] = play(env, acts)["next", "pixels"]
-    assert not torch.equal(frames[0], frames[1])
-
-
-def test_mode_changes_the_game():
-    """Pong's mode 1 (the paper's domain-transfer setting) plays differently from mode 0
-    under the same seed and actions."""
+@pytest.mark.parametrize("setting", ["difficulty", "mode"])
+def test_difficulty_and_mode_change_the_game(setting):
+    """Pong's difficulty 1 and mode 1 (the paper's domain-transfer settings) play
+    differently from the defaults under the same seed and actions."""
     acts = random_actions(120, 1, 6)
     frames = {}
-    for m in (0, 1):
-        env = make_atari_env("Pong", mode=m, num_envs=1, noop_max=0)
+    for value in (0, 1):
+        env = make_atari_env("Pong", num_envs=1, noop_max=0, **{setting: value})
         env.set_seed(0)
-        frames[m] = play(env, acts)["next", "pixels"]
+        frames[value] = play(env, acts)["next", "pixels"]
     assert not torch.equal(frames[0], frames[1])
 
 
