@@ -8,6 +8,10 @@ Python puts ``benchmarks/`` first on ``sys.path``.
 * :func:`steps_per_second`: a step function run for a fixed time, as a rate.
 * :func:`interleaved_medians`: several cases repeated in turn, so that machine noise hits
   every case alike; the samples and their medians.
+* :func:`interleaved_times`: several calls timed round-robin (warm-up first, optional
+  per-case budget, several calls per sample for short ones); :func:`summary` (median,
+  min, max, quartiles of samples) and :func:`paired_ratios` (per-round ratios of two cases,
+  their median and min-max), for a ratio with its spread.
 * :class:`Column`, :class:`Table`, :func:`print_table`: the results table, printed row by
   row as results arrive (flushed) or all at once.
 * :func:`machine_info`, :func:`write_results`: the JSON results file, with the date, the
@@ -88,30 +92,105 @@ def median_time(
     if cuda_timing not in ("wall", "events"):
         raise ValueError(f"cuda_timing must be 'wall' or 'events', got {cuda_timing!r}")
     device = _as_device(device)
-    on_cuda = device is not None and device.type == "cuda"
     for _ in range(warmup):  # warm-up (and compilation, with torch.compile)
         fn()
     times: list[float] = []
     t_end = time.perf_counter() + min_seconds
     while len(times) < repeats or time.perf_counter() < t_end:
-        if on_cuda and cuda_timing == "events":
-            import torch
-
-            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            start.record()
-            fn()
-            end.record()
-            torch.cuda.synchronize(device)
-            times.append(start.elapsed_time(end) / 1e3)
-        else:
-            _cuda_sync(device)
-            t0 = time.perf_counter()
-            fn()
-            _cuda_sync(device)  # wall time of the finished work, on GPUs too
-            times.append(time.perf_counter() - t0)
+        times.append(_time_once(fn, device, cuda_timing))
         if sum(times) > budget_s:
             break
     return statistics.median(times)
+
+
+def _time_once(fn: Callable[[], Any], device, cuda_timing: str = "wall", calls: int = 1) -> float:
+    """Seconds per call of ``calls`` back-to-back calls of ``fn()`` (see :func:`median_time`
+    for ``cuda_timing``)."""
+    if device is not None and device.type == "cuda" and cuda_timing == "events":
+        import torch
+
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        for _ in range(calls):
+            fn()
+        end.record()
+        torch.cuda.synchronize(device)
+        return start.elapsed_time(end) / 1e3 / calls
+    _cuda_sync(device)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    _cuda_sync(device)  # wall time of the finished work, on GPUs too
+    return (time.perf_counter() - t0) / calls
+
+
+def interleaved_times(
+    cases: Mapping[Hashable, Callable[[], Any]],
+    repeats: int,
+    *,
+    warmup: int = 1,
+    device=None,
+    cuda_timing: str = "wall",
+    min_sample_s: float = 0.0,
+    budget_s: Mapping[Hashable, float] | None = None,
+) -> dict[Hashable, list[float]]:
+    """Time every case once per round, ``repeats`` rounds, round-robin (so that machine noise
+    -- another job, frequency changes -- hits every case alike); each case's samples in
+    seconds per call.
+
+    ``warmup``: untimed calls of every case first (also compilation, caches). A case faster
+    than ``min_sample_s`` is called several times per sample (the count is fixed from the
+    last warm-up call, the same in every round) and the sample is the mean. ``budget_s``:
+    per case, stop sampling it (after at least one sample) once its samples sum past this;
+    it then has fewer samples than the others. ``cuda_timing`` as in :func:`median_time`.
+    """
+    if cuda_timing not in ("wall", "events"):
+        raise ValueError(f"cuda_timing must be 'wall' or 'events', got {cuda_timing!r}")
+    device = _as_device(device)
+    budget_s = dict(budget_s or {})
+    calls: dict[Hashable, int] = {}
+    for key, fn in cases.items():
+        t = math.inf
+        for _ in range(warmup):
+            t = _time_once(fn, device, cuda_timing)
+        calls[key] = 1 if not math.isfinite(t) or t <= 0 or t >= min_sample_s else math.ceil(min_sample_s / t)
+    samples: dict[Hashable, list[float]] = {k: [] for k in cases}
+    for _ in range(repeats):
+        for key, fn in cases.items():
+            if samples[key] and sum(samples[key]) * calls[key] > budget_s.get(key, math.inf):
+                continue
+            samples[key].append(_time_once(fn, device, cuda_timing, calls[key]))
+    return samples
+
+
+def _quantile(xs: Sequence[float], q: float) -> float:
+    xs = sorted(xs)
+    if len(xs) == 1:
+        return xs[0]
+    pos = q * (len(xs) - 1)
+    lo = math.floor(pos)
+    hi = min(lo + 1, len(xs) - 1)
+    return xs[lo] + (xs[hi] - xs[lo]) * (pos - lo)
+
+
+def summary(samples: Sequence[float]) -> dict[str, float]:
+    """Median, min, max and quartiles (linear interpolation) of ``samples``, and their count."""
+    return {"median": statistics.median(samples), "min": min(samples), "max": max(samples),
+            "q1": _quantile(samples, 0.25), "q3": _quantile(samples, 0.75), "n": len(samples)}
+
+
+def paired_ratios(num: Sequence[float], den: Sequence[float]) -> dict[str, float]:
+    """Per-round ratios ``num[i] / den[i]`` of two interleaved cases (over the rounds both
+    have), as :func:`summary`: the ratio's median and spread."""
+    return summary([a / b for a, b in zip(num, den)])
+
+
+def spread_cell(stats: Mapping[str, float] | None, fmt: str = ".2f", scale: float = 1.0) -> str:
+    """``median (min-max)`` of a :func:`summary`, for a table cell; ``-`` for ``None``."""
+    if stats is None:
+        return "-"
+    m, lo, hi = (stats[k] * scale for k in ("median", "min", "max"))
+    return f"{m:{fmt}} ({lo:{fmt}}-{hi:{fmt}})"
 
 
 def steps_per_second(step: Callable[[], int], seconds: float) -> float:

@@ -7,17 +7,32 @@ Training: one step at batch 128 (``--train-batch``) of ``GDMLoss`` + both optimi
 against the same arithmetic written bare (rollout, one critic pass on real + fake,
 W + L1 + L2): the overhead ratio. Also timed: ``GDMLoss(single_critic_pass=False)`` and
 the textbook bare form (three critic passes), and ``GDMLoss`` under bf16 autocast; peak RSS
-is read from the OS. Writes ``benchmarks/results/gdm.json``.
+is read from the OS. The variants compared are timed interleaved (one warm-up call of
+each, then ``--repeats`` / ``--train-repeats`` rounds of one call of each); every ratio is
+the median of the per-round ratios, with their min-max. Writes ``benchmarks/results/gdm.json``.
 
-    OMP_NUM_THREADS=1 python benchmarks/gdm.py [--batches 1 9 27 81 243] [--train-batch 128] [--device cuda]
+    OMP_NUM_THREADS=1 python benchmarks/gdm.py [--batches 1 9 27 81 243] [--train-batch 128] [--train-repeats 5]
+        [--device cuda]
 """
 
 from __future__ import annotations
 
 import resource
+import statistics
 
 import torch
-from _common import Column, Table, default_out, make_parser, median_time, print_table, write_results
+from _common import (
+    Column,
+    Table,
+    default_out,
+    interleaved_times,
+    make_parser,
+    paired_ratios,
+    print_table,
+    spread_cell,
+    summary,
+    write_results,
+)
 from tensordict import TensorDict
 
 from gats_rl.models import GDMCritic, GDMGenerator, make_gdm_generator_module
@@ -26,15 +41,16 @@ from gats_rl.objectives import GDMLoss, make_gdm_optimizers
 DEVICE = torch.device("cpu")
 
 
-def timeit(fn, repeats):
-    return median_time(fn, repeats, device=DEVICE)  # CUDA: synchronised wall time
+def interleaved(cases, repeats, min_sample_s=0.0):
+    # one warm-up call of each case, then `repeats` rounds of each; CUDA: synchronised wall time
+    return interleaved_times(cases, repeats, device=DEVICE, min_sample_s=min_sample_s)
 
 
 INFERENCE_COLUMNS = [
     Column("batch", "batch", "d", 5),
     Column("module samples/s", "module_samples_per_s", ".1f"),
     Column("bare samples/s", "bare_samples_per_s", ".1f"),
-    Column("module/bare", "module_over_bare", ".3f"),
+    Column("module/bare (min-max)", lambda r: spread_cell(r["module_over_bare_spread"], ".3f"), width=21),
 ]
 
 
@@ -42,16 +58,19 @@ INFERENCE_COLUMNS = [
 def bench_inference(gen, num_actions, batches, repeats):
     module = make_gdm_generator_module(num_actions, generator=gen)
     rows = []
-    table = Table(INFERENCE_COLUMNS, title=f"inference (median of {repeats}):")
+    table = Table(INFERENCE_COLUMNS, title=f"inference (median of {repeats} interleaved rounds, >= 0.2 s each):")
     table.header()
     for b in batches:
         frames = torch.randint(0, 256, (b, 4, 84, 84), dtype=torch.uint8, device=DEVICE)
         action = torch.randint(num_actions, (b,), device=DEVICE)
         td = TensorDict({"pixels": frames, "action": action}, [b], device=DEVICE)
-        t_mod = timeit(lambda td=td: module(td.copy()), repeats)
-        t_bare = timeit(lambda f=frames, a=action: gen(f, a), repeats)
+        samples = interleaved({"module": lambda td=td: module(td.copy()),
+                               "bare": lambda f=frames, a=action: gen(f, a)}, repeats, min_sample_s=0.2)
+        t_mod, t_bare = statistics.median(samples["module"]), statistics.median(samples["bare"])
+        ratio = paired_ratios(samples["module"], samples["bare"])
         rows.append({"batch": b, "module_samples_per_s": b / t_mod, "bare_samples_per_s": b / t_bare,
-                     "module_over_bare": t_mod / t_bare})
+                     "module_s": summary(samples["module"]), "bare_s": summary(samples["bare"]),
+                     "module_over_bare": ratio["median"], "module_over_bare_spread": ratio})
         table.row(rows[-1])
     return rows
 
@@ -131,34 +150,40 @@ def bench_train(gen, critic, num_actions, batch, repeats, k=3):
         opt_g.step()
         opt_c.step()
 
-    times = {
-        "gdmloss_s": timeit(lambda: step_loss(loss), repeats),
-        "bare_one_pass_s": timeit(lambda: bare_step(gen, critic, opt_g, opt_c, seq, acts, k), repeats),
-        "gdmloss_two_pass_s": timeit(lambda: step_loss(two_pass), repeats),
-        "bare_textbook_s": timeit(lambda: bare_step(gen, critic, opt_g, opt_c, seq, acts, k, one_pass=False),
-                                  repeats),
-        "gdmloss_bf16_s": timeit(lambda: step_loss(loss, torch.bfloat16), repeats),
+    cases = {
+        "gdmloss_s": lambda: step_loss(loss),
+        "bare_one_pass_s": lambda: bare_step(gen, critic, opt_g, opt_c, seq, acts, k),
+        "gdmloss_two_pass_s": lambda: step_loss(two_pass),
+        "bare_textbook_s": lambda: bare_step(gen, critic, opt_g, opt_c, seq, acts, k, one_pass=False),
+        "gdmloss_bf16_s": lambda: step_loss(loss, torch.bfloat16),
     }
-    ratios = {
-        "gdmloss_over_bare": times["gdmloss_s"] / times["bare_one_pass_s"],
-        "two_pass_over_one_pass": times["gdmloss_two_pass_s"] / times["gdmloss_s"],
-        "textbook_over_one_pass": times["bare_textbook_s"] / times["bare_one_pass_s"],
-        "fp32_over_bf16": times["gdmloss_s"] / times["gdmloss_bf16_s"],
+    samples = interleaved(cases, repeats)
+    times = {name: statistics.median(v) for name, v in samples.items()}
+    pairs = {
+        "gdmloss_over_bare": ("gdmloss_s", "bare_one_pass_s"),
+        "two_pass_over_one_pass": ("gdmloss_two_pass_s", "gdmloss_s"),
+        "textbook_over_one_pass": ("bare_textbook_s", "bare_one_pass_s"),
+        "fp32_over_bf16": ("gdmloss_s", "gdmloss_bf16_s"),
     }
-    print_table([{"step": name[:-2], "seconds": v} for name, v in times.items()],
-                [Column("step", "step", align="<", width=24), Column("seconds", "seconds", ".2f", 7)],
-                title=f"training step, batch {batch}, {k}-step loss (median of {repeats}):")
-    print_table([{"ratio": name, "value": v} for name, v in ratios.items()],
-                [Column("ratio", "ratio", align="<", width=24), Column("value", "value", ".3f", 7)])
-    return {"batch": batch, "rollout_steps": k, **times, **ratios}
+    spreads = {name: paired_ratios(samples[a], samples[b]) for name, (a, b) in pairs.items()}
+    ratios = {name: v["median"] for name, v in spreads.items()}
+    print_table([{"step": name[:-2], "seconds": summary(samples[name])} for name in times],
+                [Column("step", "step", align="<", width=24),
+                 Column("seconds (min-max)", lambda r: spread_cell(r["seconds"], ".2f"), width=18)],
+                title=f"training step, batch {batch}, {k}-step loss (median of {repeats} interleaved rounds):")
+    print_table([{"ratio": name, "value": v} for name, v in spreads.items()],
+                [Column("ratio (per round)", "ratio", align="<", width=24),
+                 Column("median (min-max)", lambda r: spread_cell(r["value"], ".3f"), width=21)])
+    extra = {"samples": samples, "ratio_spread": spreads}
+    return {"batch": batch, "rollout_steps": k, "repeats": repeats, **times, **ratios, **extra}
 
 
 def main():
     ap = make_parser(__doc__)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 9, 27, 81, 243])
     ap.add_argument("--train-batch", type=int, default=128)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--train-repeats", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved inference rounds (after a warm-up)")
+    ap.add_argument("--train-repeats", type=int, default=5, help="interleaved training-step rounds (after a warm-up)")
     ap.add_argument("--actions", type=int, default=6)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default=default_out("gdm"))

@@ -7,20 +7,34 @@ For depth H in 1..4 and A in {3, 6} actions, one root (a decision), it times:
   (c) node-by-node: a depth-first Python search calling the networks once per node (batch 1),
                     as a per-node implementation would (run only where it takes < ~20 s).
 
-and reports decisions/s, latency, planner/floor (the planner's overhead; goal <= 1.15 at
-depth >= 2) and node-by-node/planner. Options: chunk size (large levels in chunks) and
-bf16 autocast for the model. Writes ``benchmarks/results/planner.json``.
+The three are timed interleaved: one warm-up call of each, then ``--repeats`` rounds of
+one call of each (noise hits all alike). Reports decisions/s, latency (median, min-max),
+planner/floor (the planner's overhead; goal <= 1.15 at depth >= 2) and node-by-node/planner,
+each ratio as the median of the per-round ratios with their min-max. Options: chunk size
+(large levels in chunks; ``--compare-whole-levels`` also times the planner without chunks in
+the same rounds) and bf16 autocast for the model. Writes ``benchmarks/results/planner.json``.
 
-    python benchmarks/planner.py [--depths 1 2 3 4] [--actions 3 6] [--chunk 27] [--bf16] [--device cpu]
+    OMP_NUM_THREADS=1 python benchmarks/planner.py [--repeats 5] [--depths 1 2 3 4] [--actions 3 6] [--chunk 27] [--bf16] [--device cpu]
 """
 
 from __future__ import annotations
 
 import contextlib
+import statistics
 from functools import partial
 
 import torch
-from _common import Column, Table, default_out, make_parser, median_time, write_results
+from _common import (
+    Column,
+    Table,
+    default_out,
+    interleaved_times,
+    make_parser,
+    paired_ratios,
+    spread_cell,
+    summary,
+    write_results,
+)
 from tensordict import TensorDict
 from torchrl.data import OneHot
 
@@ -97,24 +111,23 @@ def node_by_node(stack, gen, rp, qnet, num_actions, depth, gamma, autocast):
     return [None if depth == 0 else value(stack, 0)]
 
 
-def timed(fn, device, repeats, budget_s):
-    # CUDA events: GPU time, not host launch time
-    return median_time(fn, repeats, device=device, cuda_timing="events", budget_s=budget_s)
-
-
 def _ms(key):
-    return lambda r: None if r[key] is None else r[key] * 1e3
+    return lambda r: spread_cell(r.get(key), ".1f", 1e3)
+
+
+def _ratio(key):
+    return lambda r: spread_cell(r.get(key), ".2f")
 
 
 COLUMNS = [
     Column("A", "actions", "d"),
     Column("H", "depth", "d"),
     Column("nodes", "nodes", "d", 5),
-    Column("planner ms", _ms("planner_s"), ".1f", 9),
-    Column("floor ms", _ms("floor_s"), ".1f", 9),
-    Column("node-by-node ms", _ms("node_by_node_s"), ".1f", 9),
-    Column("planner/floor", "planner_over_floor", ".2f", 5),
-    Column("node/planner", "node_by_node_over_planner", ".2f", 5),
+    Column("planner ms", _ms("planner"), width=22),
+    Column("floor ms", _ms("floor"), width=22),
+    Column("node-by-node ms", _ms("node_by_node"), width=22),
+    Column("planner/floor", _ratio("planner_over_floor"), width=16),
+    Column("node/planner", _ratio("node_by_node_over_planner"), width=16),
 ]
 
 
@@ -124,8 +137,10 @@ def main():
     ap.add_argument("--actions", type=int, nargs="+", default=[3, 6])
     ap.add_argument("--chunk", type=int, default=27, help="nodes per model call (0: whole level)")
     ap.add_argument("--bf16", action="store_true", help="run the model under bf16 autocast")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved rounds (after one warm-up call of each)")
     ap.add_argument("--node-budget-s", type=float, default=20.0, help="skip node-by-node where it would take longer")
+    ap.add_argument("--compare-whole-levels", action="store_true",
+                    help="also time the planner without chunks in the same rounds (whole levels / chunked)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--compile", action="store_true", help="torch.compile the generator (dynamic shapes)")
     ap.add_argument("--out", default=default_out("planner"))
@@ -138,7 +153,9 @@ def main():
         return torch.autocast(device.type, dtype=dtype) if dtype is not None else contextlib.nullcontext()
 
     rows = []
-    table = Table(COLUMNS)
+    columns = COLUMNS + ([Column("whole/chunked", _ratio("whole_levels_over_chunked"), width=16)]
+                         if args.compare_whole_levels and args.chunk else [])
+    table = Table(columns, title=f"median (min-max) of {args.repeats} interleaved rounds; ratios per round:")
     table.header()
     for num_actions in args.actions:
         gen, rp, q, env = build(num_actions, device, args.compile)
@@ -150,17 +167,34 @@ def main():
         for depth in args.depths:
             nodes = tree_size(1, num_actions, depth)
             policy = TreeSearchPolicy(env, q, depth=depth, gamma=0.99, chunk_size=args.chunk or None, model_dtype=dtype)
-            t_plan = timed(partial(lambda p, r: p(r.clone()), policy, root), device, args.repeats, 60)
-            t_floor = timed(partial(floor_plan, stack, gen, rp, qnet, num_actions, depth, 0.99, args.chunk or None,
-                                    autocast), device, args.repeats, 60)
-            t_node = None
+            cases = {
+                "planner": partial(lambda p, r: p(r.clone()), policy, root),
+                "floor": partial(floor_plan, stack, gen, rp, qnet, num_actions, depth, 0.99, args.chunk or None,
+                                 autocast),
+            }
+            if args.compare_whole_levels and args.chunk:
+                whole = TreeSearchPolicy(env, q, depth=depth, gamma=0.99, chunk_size=None, model_dtype=dtype)
+                cases["planner_whole_levels"] = partial(lambda p, r: p(r.clone()), whole, root)
             if per_node_s is None or per_node_s * nodes < args.node_budget_s:
-                t_node = timed(partial(node_by_node, stack, gen, rp, qnet, num_actions, depth, 0.99, autocast),
-                               device, 1 if depth >= 3 else args.repeats, args.node_budget_s)
+                cases["node_by_node"] = partial(node_by_node, stack, gen, rp, qnet, num_actions, depth, 0.99, autocast)
+            # Interleaved rounds: one call of each variant per round, after a warm-up call of
+            # each; CUDA events on a GPU (GPU time, not host launch time).
+            samples = interleaved_times(cases, args.repeats, device=device, cuda_timing="events",
+                                        budget_s={"planner": 60, "floor": 60, "node_by_node": args.node_budget_s})
+            t_plan, t_floor = (statistics.median(samples[k]) for k in ("planner", "floor"))
+            row = dict(actions=num_actions, depth=depth, nodes=nodes, repeats=args.repeats,
+                       planner=summary(samples["planner"]), floor=summary(samples["floor"]),
+                       planner_s=t_plan, floor_s=t_floor, decisions_per_s=1 / t_plan,
+                       planner_over_floor=paired_ratios(samples["planner"], samples["floor"]),
+                       node_by_node=None, node_by_node_s=None, node_by_node_over_planner=None)
+            if "node_by_node" in samples:
+                t_node = statistics.median(samples["node_by_node"])
                 per_node_s = t_node / nodes
-            row = dict(actions=num_actions, depth=depth, nodes=nodes, planner_s=t_plan, floor_s=t_floor,
-                       node_by_node_s=t_node, decisions_per_s=1 / t_plan, planner_over_floor=t_plan / t_floor,
-                       node_by_node_over_planner=None if t_node is None else t_node / t_plan)
+                row.update(node_by_node=summary(samples["node_by_node"]), node_by_node_s=t_node,
+                           node_by_node_over_planner=paired_ratios(samples["node_by_node"], samples["planner"]))
+            if "planner_whole_levels" in samples:
+                row.update(planner_whole_levels=summary(samples["planner_whole_levels"]),
+                           whole_levels_over_chunked=paired_ratios(samples["planner_whole_levels"], samples["planner"]))
             rows.append(row)
             table.row(row)
     write_results(args.out, dict(chunk=args.chunk, bf16=args.bf16, compile=args.compile, rows=rows), device=device)
