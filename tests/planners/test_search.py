@@ -111,3 +111,49 @@ def test_per_root_depths_equal_separate_searches(merge):
         torch.testing.assert_close(mixed.values[i], expected, atol=1e-5, rtol=1e-5)
     # levels record each transition's root depth; the first level holds only the roots of depth >= 1
     assert mixed.levels[0].shape[0] == 3 * 4 and set(mixed.levels[0]["depth_limit"].tolist()) == {1, 2, 3}
+
+
+def test_node_budget_counts_bytes_per_node_and_per_root_depths_exactly():
+    """The guard's arithmetic: Goldfish nodes hold 24 bytes (float32[2] + int64[2]); a
+    tree of exactly the budget runs, one byte less raises, with one depth or one per root."""
+    env = TrueModelEnv.from_goldfish(GoldfishLayout())
+    zero_q = TensorDictModule(lambda o: torch.zeros(*o.shape[:-1], 4), in_keys=["observation"], out_keys=["action_value"])
+    root = env.reset(TensorDict({}, [2])).select("observation", "position")
+    for depth, leaves in ((3, 2 * 4**3), (torch.tensor([1, 3]), 4 + 4**3)):
+        tree_search(root, env, zero_q, depth=depth, gamma=0.9, max_tree_bytes=24 * leaves)
+        with pytest.raises(MemoryError, match=f"has {leaves:,} leaves"):
+            tree_search(root, env, zero_q, depth=depth, gamma=0.9, max_tree_bytes=24 * leaves - 1)
+
+
+def test_returned_levels_hold_each_childs_backed_up_value():
+    """``node_value`` of a returned transition: 0 when it terminates, else the value of the
+    node it reaches (max Q at the deepest level, max of the backed-up bracket above)."""
+    nxt, rew, term, q = random_mdp(7, 3, seed=4, p_terminal=0.3)
+    env = TableModelEnv(nxt, rew, term)
+    root = TensorDict({"state": torch.arange(7).unsqueeze(-1)}, [7])
+    res = tree_search(root, env, q_module(q), depth=2, gamma=0.9, return_levels=True)
+    v1 = torch.where(term, 0.0, q.max(-1).values[nxt])  # value of each (state, action)'s child at the last level
+    bracket = rew + 0.9 * v1  # [state, action] at depth 1
+    for d, lvl in enumerate(res.levels):
+        s = lvl["state"].squeeze(-1)
+        a, s2 = lvl["action"], lvl["next", "state"].squeeze(-1)
+        value_of_child = q[s2].max(-1).values if d == 1 else bracket[s2].max(-1).values
+        expected = torch.where(term[s, a], 0.0, value_of_child)
+        torch.testing.assert_close(lvl["node_value"], expected)
+
+
+def test_merging_on_a_float_key_takes_the_general_path_and_equals_the_integer_merge():
+    """Float keys cannot be folded into one integer: they go through ``torch.unique(dim=0)``
+    and merge exactly the same nodes as the integer position."""
+    env = TrueModelEnv.from_goldfish(GoldfishLayout())
+    q = torch.randn(10, 10, 4, generator=torch.Generator().manual_seed(0))
+    q_mod = TensorDictModule(lambda p: q[p[..., 0], p[..., 1]], in_keys=["position"], out_keys=["action_value"])
+    root = env.reset(TensorDict({}, [3])).select("observation", "position")
+    root["position"] = torch.tensor([[0, 0], [4, 2], [9, 8]])
+    root["observation"] = root["position"].float() / 9
+    by_int = tree_search(root, env, q_mod, depth=4, gamma=0.9, transposition_key="position")
+    by_float = tree_search(root, env, q_mod, depth=4, gamma=0.9, transposition_key="observation")
+    plain = tree_search(root, env, q_mod, depth=4, gamma=0.9)
+    torch.testing.assert_close(by_float.values, plain.values)
+    torch.testing.assert_close(by_int.values, plain.values)
+    assert by_float.nodes_per_level == by_int.nodes_per_level < plain.nodes_per_level
