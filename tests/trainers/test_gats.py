@@ -182,7 +182,22 @@ def test_wasserstein_optimism_in_the_loop(tmp_path):
     trainer = GATSTrainer(load_config("gats_pong_cpu_short", args), tmp_path / "run")
     assert float(trainer.greedy.eps) == 0.0  # optimism replaces epsilon-greedy
     before = [p.detach().clone() for p in trainer.c_net.parameters()]
+    # C learns "the same way we learn Q" on the bonus: every Q update is followed by one
+    # C update whose reward is the Wasserstein bonus of that same batch.
+    # (The generator draws its own noise, so the bonus is read where it is computed.)
+    seen, bonuses, c_update = [], [], trainer.c_learner.update
+    hook = trainer.bonus.register_forward_hook(lambda m, i, out: bonuses.append(out["bonus"].clone()))
+
+    def spy(batch):
+        reward = batch["next", "reward"].reshape(-1)
+        seen.append(bool(bonuses) and torch.equal(reward, bonuses[-1].reshape(-1).to(reward.dtype))
+                    and not torch.equal(reward, reward.new_zeros(reward.shape)))
+        return c_update(batch)
+
+    trainer.c_learner.update = spy
     trainer.train()
+    hook.remove()
+    assert len(seen) == len(bonuses) == trainer.counters["updates"] > 0 and all(seen)
     assert any(not torch.equal(a, b) for a, b in zip(before, trainer.c_net.parameters()))
     td = trainer.env.reset()
     out = trainer.actor(td.clone())
