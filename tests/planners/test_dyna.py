@@ -8,7 +8,13 @@ import torch
 from tensordict import TensorDict
 
 from gats_rl.planners import tree_search
-from gats_rl.planners.dyna import DYNA_STRATEGIES, make_dyna_strategy, transition_keys
+from gats_rl.planners.dyna import (
+    DYNA_STRATEGIES,
+    LeafNodes,
+    RandomNodes,
+    make_dyna_strategy,
+    transition_keys,
+)
 from tests.helpers import (
     TableModelEnv,
     q_module,
@@ -70,3 +76,53 @@ def test_unknown_strategy_lists_the_known_ones():
     with pytest.raises(ValueError, match=r"unknown Dyna-Q strategy 'leafs'.*'leaves'"):
         make_dyna_strategy("leafs")
     assert set(DYNA_STRATEGIES) == {"leaves", "random", "greedy_path", "eps_greedy_path", "geometric"}
+
+
+def test_pick_draws_num_per_group_uniformly_without_replacement():
+    from gats_rl.planners.dyna import _pick
+
+    g = torch.Generator().manual_seed(0)
+    group = torch.tensor([0] * 5 + [1] * 2 + [2] * 9 + [3])
+    hits = torch.zeros(group.numel())
+    for _ in range(3000):
+        idx = _pick(group.numel(), 3, g, group)
+        assert idx.unique().numel() == idx.numel()  # without replacement
+        counts = torch.bincount(group[idx], minlength=4)
+        assert counts.tolist() == [3, 2, 3, 1]  # num per group, all of a smaller group
+        hits[idx] += 1
+    expected = torch.tensor([3 / 5] * 5 + [1.0] * 2 + [3 / 9] * 9 + [1.0])
+    torch.testing.assert_close(hits / 3000, expected, atol=0.04, rtol=0)  # uniform within each group
+    assert torch.equal(_pick(6, None, g, group[:6]), torch.arange(6))
+    assert torch.equal(_pick(6, 10, g), torch.arange(6)) and _pick(6, 4, g).unique().numel() == 4
+
+
+def test_leaf_and_random_nodes_with_a_group_key_pick_per_group():
+    """Grouped by the node's ``state``: min(num, available) transitions of each state."""
+    _, _, res = _tree()
+    leaves, whole = res.levels[-1], torch.cat(res.levels, 0)
+    for strategy, pool in ((LeafNodes(num=2, group_key="state"), leaves), (RandomNodes(num=3, group_key="state"), whole)):
+        picked = strategy(res.levels)
+        available = torch.bincount(pool["state"].reshape(-1), minlength=8)
+        got = torch.bincount(picked["state"].reshape(-1), minlength=8)
+        assert torch.equal(got, available.clamp(max=strategy.num)), (got, available)
+
+
+def test_dyna_stage_stores_into_a_buffer_and_drops_the_tree_when_not_recording():
+    from tensordict.nn import TensorDictSequential
+
+    from gats_rl.data.replay import make_replay_buffer
+    from gats_rl.planners import TreeSearchPolicy
+    from gats_rl.planners.dyna import DynaQStage
+
+    nxt, rew, term, q = random_mdp(6, 3, seed=2)
+    planner = TreeSearchPolicy(TableModelEnv(nxt, rew, term), q_module(q), depth=2, gamma=0.9, return_tree=True)
+    buffer = make_replay_buffer(100, 4)
+    stage = DynaQStage(LeafNodes(num=4), buffer, keys=KEYS)
+    policy = TensorDictSequential(planner, stage)
+    root = TensorDict({"state": torch.arange(6).unsqueeze(-1)}, [6])
+    out = policy(root.clone())
+    assert len(buffer) == 4 and "search_tree" not in out.keys()
+    stage.recording = False
+    out = policy(root.clone())
+    assert len(buffer) == 4 and "search_tree" not in out.keys()  # dropped, not stored
+    assert "search_tree" not in stage(root.clone()).keys()  # no tree: passes through
