@@ -158,11 +158,15 @@ def test_a_gats_run_folder_of_the_older_format_resumes_from_the_command_line(tmp
     assert main(["gats", "--resume", str(run), "collector.total_frames=256", "logger.progress=false"]) == 0
 
 
+def _tiny_pong(*extra):
+    """gats_pong_cpu_short at test size: planning and learning from frame 96, small GDM, no eval or checkpoints."""
+    return ["collector.init_random_frames=96", "updates.learning_starts=96", "planner.start_frames=96",
+            "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=0", "logger.progress=false",
+            "buffer.storage=tensor", *SMALL_GDM, "world_model.learning_starts=96", *extra]
+
+
 def test_q_prime_learns_in_the_loop_and_bootstraps_the_leaves(tmp_path):
-    small_gdm = [*SMALL_GDM, "world_model.learning_starts=96"]
-    args = ["collector.total_frames=192", "collector.init_random_frames=96", "updates.learning_starts=96",
-            "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=0",
-            "logger.progress=false", "buffer.storage=tensor", "q_prime.enabled=true", *small_gdm]
+    args = _tiny_pong("collector.total_frames=192", "q_prime.enabled=true")
     trainer = GATSTrainer(load_config("gats_pong_cpu_short", args), tmp_path / "run")
     assert trainer.planner.value_module is trainer.q_prime.network
     before = [p.detach().clone() for p in trainer.q_prime.network.parameters()]
@@ -175,10 +179,7 @@ def test_q_prime_learns_in_the_loop_and_bootstraps_the_leaves(tmp_path):
 
 
 def test_wasserstein_optimism_in_the_loop(tmp_path):
-    small_gdm = [*SMALL_GDM, "world_model.learning_starts=96"]
-    args = ["collector.total_frames=160", "collector.init_random_frames=96", "updates.learning_starts=96",
-            "planner.start_frames=96", "buffer.size=1000", "eval.every_frames=0", "checkpoint.every_frames=0",
-            "logger.progress=false", "buffer.storage=tensor", "optimism.enabled=true", *small_gdm]
+    args = _tiny_pong("collector.total_frames=160", "optimism.enabled=true")
     trainer = GATSTrainer(load_config("gats_pong_cpu_short", args), tmp_path / "run")
     assert float(trainer.greedy.eps) == 0.0  # optimism replaces epsilon-greedy
     before = [p.detach().clone() for p in trainer.c_net.parameters()]
