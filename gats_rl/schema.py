@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["ConfigError", "validate_config", "SCHEMA", "Number", "Choice", "Flag", "Text", "Items"]
+__all__ = ["ConfigError", "validate_config", "SCHEMA", "Number", "Choice", "Flag", "Text", "Items", "AnyOf"]
 
 
 class ConfigError(ValueError):
@@ -114,6 +114,19 @@ class Keys:
             isinstance(v, list) and len(v) > 0 and all(isinstance(k, str) and k for k in v))
 
 
+@dataclass(frozen=True)
+class AnyOf:
+    """A value any of ``specs`` allows."""
+
+    specs: tuple
+
+    def describe(self) -> str:
+        return " or ".join(spec.describe() for spec in self.specs)
+
+    def ok(self, v: Any) -> bool:
+        return any(spec.ok(v) for spec in self.specs)
+
+
 POS_INT, NONNEG_INT = Number(1, integer=True), Number(0, integer=True)
 POS, PROB = Number(0, open_low=True), Number(0, 1)
 LR = Number(0, open_low=True)
@@ -142,6 +155,8 @@ SCHEMA: dict[str, Any] = {
     "env.goldfish.width": Number(2, integer=True), "env.goldfish.height": Number(2, integer=True),
     "env.goldfish.step_cost": Number(0), "env.goldfish.max_steps": POS_INT,
     "env.goldfish.start": Items(NONNEG_INT, min_len=2), "env.goldfish.bucket": Items(NONNEG_INT, min_len=2),
+    "env.goldfish.sharks": Items(Items(NONNEG_INT, min_len=2), nullable=True),
+    "env.goldfish.observation": Choice(("unit", "raw")), "env.goldfish.reward_on": Choice(("arrival", "departure")),
     "env.atari.frame_skip": POS_INT, "env.atari.noop_max": NONNEG_INT, "env.atari.sticky_actions": PROB,
     "env.atari.action_set": Choice(("minimal", "reduced", "full")), "env.atari.fire_reset": Flag(),
     "env.atari.clip_rewards": Flag(), "env.atari.max_episode_frames": Number(1, integer=True, nullable=True),
@@ -152,7 +167,7 @@ SCHEMA: dict[str, Any] = {
     "collector.init_random_frames": NONNEG_INT, "collector.num_workers": POS_INT,
     "exploration.eps_init": PROB, "exploration.eps_end": PROB, "exploration.annealing_frames": POS_INT,
     "exploration.eps": PROB,
-    "buffer.size": POS_INT, "buffer.batch_size": POS_INT, "buffer.storage": Choice(("tensor", "memmap")),
+    "buffer.size": AnyOf((POS_INT, Choice(("all",)))), "buffer.batch_size": POS_INT, "buffer.storage": Choice(("tensor", "memmap")),
     "buffer.scratch_dir": Text(nullable=True),
     "loss.gamma": Number(0, 1), "loss.double_dqn": Flag(), "loss.loss_function": Choice(("l1", "l2", "smooth_l1")),
     "optim.name": Choice(("adam", "rmsprop", "sgd", "Adam", "RMSprop", "SGD")), "optim.lr": LR,
@@ -181,7 +196,7 @@ SCHEMA: dict[str, Any] = {
     "guard.max_abs_critic_loss": Number(0, open_low=True, nullable=True), "guard.max_rollbacks": NONNEG_INT,
     "guard.lr_factor": POS,
     "study.agents": Items(Text()), "study.seeds": POS_INT, "study.steps": POS_INT, "study.eval_every": NONNEG_INT,
-    "study.smooth": POS_INT, "study.workers": POS_INT,
+    "study.smooth": POS_INT, "study.workers": POS_INT, "study.engine": Choice(("table", "tree")),
     **{f"world_model.{k}": v for k, v in _WORLD_MODEL.items()},
 }
 

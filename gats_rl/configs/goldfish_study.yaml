@@ -1,15 +1,18 @@
 # The paper's Goldfish study (section "Hypothesis on negative results", figure fig:goldfish(c)):
-# GATS with the true model at depths 0 (DQN), 1, 2, 4, 10 and GATS + Dyna-Q at 1 and 2.
-# Sources: "paper" = the paper's text; "notebook" = the authors' public notebook.
+# GATS with the true model at depths 0 (DQN), 1, 2, 4, 10 and GATS + Dyna-Q at 1 and 2,
+# at the authors' notebook's length and settings (docs/goldfish.md lists each with its source).
+# Sources: "paper" = the paper's text; "notebook" = the authors' public notebook (kazizzad/GATS,
+# synthetic/Grid.ipynb; ../shared/notes/goldfish-notebook.md).
 # The notebook's tree-depth argument also clamps the grid's height (a bug): not copied here.
 seed: 0
 study:
   agents: [dqn, gats-1, gats-2, gats-4, gats-10, gats-1+dyna, gats-2+dyna]   # paper's agents + GATS-10 (panel c)
   seeds: 5                   # issue: at least 5 seeds per agent
-  steps: 300000              # env steps per seed
+  steps: 2100000             # notebook: 2,100,000 steps per run
   eval_every: 10000          # e_Q and planner error vs Q* (value iteration)
-  smooth: 50                 # episodes in the curves' moving mean
+  smooth: 50                 # (unused by the binned figures; kept for old configs)
   workers: 2                 # processes (1 thread each); agents are split so each step costs about the same
+  engine: table              # table (fast) | tree (the reference on TrueModelEnv; same results, ~20x slower)
 env:
   name: goldfish
   goldfish:
@@ -19,27 +22,29 @@ env:
     bucket: [9, 0]           # notebook
     sharks: null             # notebook: every cell of the row y = 9
     step_cost: 0.05          # paper: "cost of living is 0.05"
-    max_steps: 100           # paper
+    max_steps: 100           # paper; notebook: t < 100
+    observation: raw         # notebook: the Q network reads the integer (x, y) as floats, unscaled
+    reward_on: arrival       # paper's text; notebook pays on departure (option `departure`, docs/goldfish.md)
 network:
   type: mlp
-  num_cells: [50]            # notebook: 2 -> 50 -> 4 on the (x, y) position
+  num_cells: [50]            # notebook: 2 -> 50 -> 4 on the (x, y) position, PyTorch's default init
 optim:
   name: sgd                  # notebook: SGD, lr 1e-4, momentum 0.9
   lr: 0.0001
   momentum: 0.9
 loss:
-  gamma: 0.99                # paper
+  gamma: 0.99                # paper, notebook
 buffer:
-  size: 100000
+  size: all                  # notebook: every transition since the start, never overwritten, sampled uniformly
   batch_size: 64             # notebook
 updates:
   update_every: 4            # notebook: one update every 4 steps
   learning_starts: 5000      # notebook: after 5,000 steps
-  target_update_steps: 10000 # notebook: target synced every 10,000 env steps (not updates)
+  target_update_steps: 10000 # notebook: target copied every 10,000 env steps (not updates)
 exploration:
   eps: 0.1                   # notebook: fixed epsilon 0.1
 dyna:
-  strategy: leaves           # generated leaf transitions into the replay buffer
-  num: 4                     # per decision and seed
+  strategy: leaves           # paper: generated leaf transitions into the replay buffer (notebook has no Dyna-Q)
+  num: 4                     # choice (paper silent): per decision and seed
 logger:
   progress: true

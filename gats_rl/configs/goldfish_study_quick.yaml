@@ -1,7 +1,7 @@
-# The quick Goldfish study (README's main job): same agents and settings, fewer seeds and steps.
+# The quick Goldfish study (README's main job): same agents and settings, 3 seeds and
+# 100k steps per seed instead of 5 and 2.1M (about 2 minutes on 2 cores).
 defaults: [goldfish_study]
 study:
   seeds: 3
-  steps: 25000
-  eval_every: 5000
-  smooth: 20
+  steps: 100000
+  eval_every: 10000

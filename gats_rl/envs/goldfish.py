@@ -25,7 +25,16 @@ from torchrl.envs import EnvBase
 
 from gats_rl.actions import decode_actions
 
-__all__ = ["GoldfishLayout", "GoldfishEnv", "ACTION_NAMES", "ACTION_DELTAS"]
+__all__ = ["GoldfishLayout", "GoldfishEnv", "ACTION_NAMES", "ACTION_DELTAS", "OBSERVATIONS", "REWARD_TIMINGS"]
+
+#: ``GoldfishEnv(observation=...)``: ``"unit"`` scales the position to [0, 1]; ``"raw"``
+#: feeds the integer coordinates as floats (the authors' notebook).
+OBSERVATIONS = ("unit", "raw")
+#: ``GoldfishLayout(reward_on=...)``: ``"arrival"`` pays a cell's reward on the move into
+#: it and ends the episode there; ``"departure"`` pays it on the state before the move,
+#: the life cost included, and ends the episode on the step taken *from* the bucket or a
+#: shark (the authors' notebook).
+REWARD_TIMINGS = ("arrival", "departure")
 
 #: Action index -> name. ``down`` moves towards the default shark row.
 ACTION_NAMES = ("up", "down", "left", "right")
@@ -52,6 +61,7 @@ class GoldfishLayout:
     step_cost: float = 0.05
     max_steps: int = 100
     gamma: float = 0.99
+    reward_on: str = "arrival"
     _shark_cells: tuple[tuple[int, int], ...] = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -73,6 +83,8 @@ class GoldfishLayout:
             raise ValueError(f"the start {tuple(self.start)} must not be a terminal cell")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.reward_on not in REWARD_TIMINGS:
+            raise ValueError(f"reward_on must be one of {REWARD_TIMINGS}, got {self.reward_on!r}")
         object.__setattr__(self, "_shark_cells", sharks)
 
     @property
@@ -91,6 +103,25 @@ class GoldfishLayout:
         grid[self.bucket[0], self.bucket[1]] = 1
         return grid
 
+    def all_cells(self) -> torch.Tensor:
+        """Every cell ``(x, y)``, int64 ``[width * height, 2]``; cell ``(x, y)`` is row
+        ``x * height + y`` (:meth:`cell_index`)."""
+        xs, ys = torch.meshgrid(torch.arange(self.width), torch.arange(self.height), indexing="ij")
+        return torch.stack([xs, ys], -1).reshape(-1, 2)
+
+    def cell_index(self, position: torch.Tensor) -> torch.Tensor:
+        """Row of ``position`` ``[..., 2]`` in :meth:`all_cells`."""
+        return position[..., 0] * self.height + position[..., 1]
+
+    def live_cells(self) -> torch.Tensor:
+        """The cells a fish can act from: all but the bucket and sharks when rewards come on
+        arrival (the episode ends on entering them); every cell when they come on departure."""
+        cells = self.all_cells()
+        if self.reward_on == "departure":
+            return cells
+        grid = self.terminal_grid()
+        return cells[grid[cells[:, 0], cells[:, 1]] == 0]
+
     def transition(
         self, position: torch.Tensor, action: torch.Tensor, grid: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -104,10 +135,38 @@ class GoldfishLayout:
             grid = self.terminal_grid(position.device)
         deltas, upper, rewards = self._constants(position.device, position.dtype)
         nxt = torch.minimum((position + deltas[action]).clamp_(min=0), upper)
-        cell = grid[nxt[..., 0], nxt[..., 1]]
+        # Arrival: the reward of the cell moved into; departure: of the cell moved from.
+        paid = nxt if self.reward_on == "arrival" else position
+        cell = grid[paid[..., 0], paid[..., 1]]
         # cell codes 0 (water), 1 (bucket), -1 (shark) index rewards[0], [1], [-1].
         reward = rewards[cell.long()]
         return nxt, reward, cell != 0
+
+    def terminal_kind(self, position: torch.Tensor, next_position: torch.Tensor,
+                      grid: torch.Tensor | None = None) -> torch.Tensor:
+        """Cell code (1 bucket, -1 shark, 0 none) of the cell that ends a step
+        ``position -> next_position``: the cell arrived in or departed from."""
+        grid = self.terminal_grid(position.device) if grid is None else grid
+        paid = next_position if self.reward_on == "arrival" else position
+        return grid[paid[..., 0], paid[..., 1]]
+
+    def best_and_worst_return(self) -> tuple[float, float]:
+        """The highest and lowest undiscounted episode return any policy can get from the
+        start within ``max_steps`` (exact, by dynamic programming): the range a return,
+        and a confidence interval of a mean return, lies in."""
+        cells = self.all_cells()
+        grid = self.terminal_grid()
+        steps = [self.transition(cells, torch.full((cells.shape[0],), a), grid) for a in range(len(ACTION_DELTAS))]
+        nxt = torch.stack([self.cell_index(s[0]) for s in steps], 1)
+        reward = torch.stack([s[1] for s in steps], 1).double()
+        cont = (~torch.stack([s[2] for s in steps], 1)).double()
+        best = torch.zeros(cells.shape[0], dtype=torch.float64)
+        worst = best.clone()
+        for _ in range(self.max_steps):
+            best = (reward + cont * best[nxt]).max(-1).values
+            worst = (reward + cont * worst[nxt]).min(-1).values
+        start = int(self.cell_index(torch.tensor(self.start)))
+        return float(best[start]), float(worst[start])
 
     def _constants(self, device, dtype):
         # Cached: building these tensors on every call cost more than the step itself.
@@ -126,16 +185,14 @@ class GoldfishLayout:
         """Exact optimal action values by value iteration, ``[width, height, 4]``
         (indexed ``[x, y, action]``), for the model without its time limit.
 
-        Terminal transitions (bucket, shark) end the sum; the values of the bucket and
-        shark cells themselves are never used and are left as computed.
+        Terminal transitions end the sum. With rewards on arrival the values of the bucket
+        and shark cells themselves are never used and are left as computed.
         """
         gamma = self.gamma if gamma is None else gamma
-        xs, ys = torch.meshgrid(torch.arange(self.width), torch.arange(self.height), indexing="ij")
-        pos = torch.stack([xs, ys], -1).reshape(-1, 2)
+        pos = self.all_cells()
         grid = self.terminal_grid()
         steps = [self.transition(pos, torch.full((pos.shape[0],), a), grid) for a in range(len(ACTION_DELTAS))]
-        nxt = torch.stack([s[0] for s in steps], 1).double()
-        nxt_index = (nxt[..., 0] * self.height + nxt[..., 1]).long()
+        nxt_index = torch.stack([self.cell_index(s[0]) for s in steps], 1)
         reward = torch.stack([s[1] for s in steps], 1).double()
         cont = (~torch.stack([s[2] for s in steps], 1)).double()
         q = torch.zeros_like(reward)
@@ -185,7 +242,8 @@ class GoldfishEnv(EnvBase):
 
     Reads ``"action"`` (categorical int64 index in ``ACTION_NAMES`` order, or a
     one-hot vector when ``action_encoding="one_hot"``).
-    Writes ``"observation"`` (float32 ``[*B, 2]``: the position scaled to [0, 1]),
+    Writes ``"observation"`` (float32 ``[*B, 2]``: the position scaled to [0, 1], or
+    with ``observation="raw"`` the integer coordinates as floats),
     ``"position"`` (int64 ``[*B, 2]``, the exact state, usable as a hash key),
     ``"step_count"`` (int64 ``[*B, 1]``), ``"reward"`` (float32 ``[*B, 1]``) and
     ``"done"``/``"terminated"``/``"truncated"`` (bool ``[*B, 1]``).
@@ -195,6 +253,7 @@ class GoldfishEnv(EnvBase):
         batch_size: number of independent fish, e.g. ``[16]``.
         device: any torch device; all work stays on it.
         action_encoding: ``"categorical"`` (default) or ``"one_hot"``.
+        observation: ``"unit"`` (default) or ``"raw"`` (see :data:`OBSERVATIONS`).
     """
 
     def __init__(
@@ -204,15 +263,21 @@ class GoldfishEnv(EnvBase):
         batch_size: Sequence[int] | torch.Size = (),
         device: torch.device | str | None = "cpu",
         action_encoding: str = "categorical",
+        observation: str = "unit",
     ):
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         self.layout = layout if layout is not None else GoldfishLayout()
         if action_encoding not in ("categorical", "one_hot"):
             raise ValueError(f"action_encoding must be 'categorical' or 'one_hot', got {action_encoding!r}")
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
         self.action_encoding = action_encoding
+        self.observation = observation
         self._grid = self.layout.terminal_grid(self.device)
+        # "raw" divides by 1: one code path, and the raw coordinates pass unchanged.
         self._scale = torch.tensor(
-            [max(self.layout.width - 1, 1), max(self.layout.height - 1, 1)], dtype=torch.float32, device=self.device
+            [max(self.layout.width - 1, 1), max(self.layout.height - 1, 1)] if observation == "unit" else [1, 1],
+            dtype=torch.float32, device=self.device,
         )
         self._make_specs()
 
@@ -225,7 +290,11 @@ class GoldfishEnv(EnvBase):
         else:
             self.action_spec = Categorical(n, shape=bs, device=self.device)
         self.observation_spec = Composite(
-            observation=Bounded(0.0, 1.0, shape=(*bs, 2), dtype=torch.float32, device=self.device),
+            observation=Bounded(
+                torch.zeros(*bs, 2),
+                (torch.tensor([lay.width - 1, lay.height - 1], dtype=torch.float32) / self._scale).expand(*bs, 2).clone(),
+                shape=(*bs, 2), dtype=torch.float32, device=self.device,
+            ),
             position=Bounded(
                 torch.zeros(*bs, 2, dtype=torch.int64),
                 torch.tensor([lay.width - 1, lay.height - 1], dtype=torch.int64).expand(*bs, 2).clone(),

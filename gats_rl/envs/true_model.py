@@ -104,16 +104,18 @@ class TrueModelEnv(ModelBasedEnvBase):
         cls, layout: GoldfishLayout | GoldfishEnv | None = None, *, action_encoding: str = "categorical",
         device: torch.device | str = "cpu", ensemble_members: int | None = None,
     ) -> TrueModelEnv:
-        """The Goldfish gridworld's exact model. Its state keys are ``"observation"``
+        """The Goldfish gridworld's exact model (pass the real ``GoldfishEnv`` to match its
+        action encoding and observation form). Its state keys are ``"observation"``
         (what a Q network reads) and ``"position"`` (the exact state, a transposition key).
 
         With ``ensemble_members=K`` the state also holds ``"member"`` (int64 ``[1]``,
         carried unchanged), so one tree can plan for the fish of ``K`` independently
         trained agents: merge transpositions on ``["member", "position"]``."""
+        observation = "unit"
         if isinstance(layout, GoldfishEnv):
-            action_encoding = layout.action_encoding
+            action_encoding, observation = layout.action_encoding, layout.observation
             layout = layout.layout
-        env = GoldfishEnv(layout, action_encoding=action_encoding, device=device)
+        env = GoldfishEnv(layout, action_encoding=action_encoding, device=device, observation=observation)
         model = GoldfishTrueModel(env)
         obs_spec = Composite(observation=env.observation_spec["observation"], position=env.observation_spec["position"])
         start = env.reset().select("observation", "position")

@@ -62,10 +62,32 @@ class StackedEnsemble(nn.Module):
             return self._base(x)
 
     def forward(self, x: torch.Tensor, params: TensorDictBase | None = None) -> torch.Tensor:
-        return torch.vmap(self._call)(self.params if params is None else params, x)
+        params = self.params if params is None else params
+        if self._mlp_layers is not None and x.dim() == 3:
+            return self._mlp_stacked(x, params)
+        return torch.vmap(self._call)(params, x)
 
     def all_members(self, x: torch.Tensor, params: TensorDictBase | None = None) -> torch.Tensor:
-        return torch.vmap(self._call, in_dims=(0, None))(self.params if params is None else params, x)
+        params = self.params if params is None else params
+        if self._mlp_layers is not None and x.dim() == 2:
+            return self._mlp_stacked(x.expand(self.num_members, *x.shape), params)
+        return torch.vmap(self._call, in_dims=(0, None))(params, x)
+
+    def _mlp_stacked(self, x, params):
+        # [K, N, in] through each member's layers with one batched matmul per layer:
+        # a third of vmap's time for the study's 2-50-4 MLP (forward and backward).
+        h = x
+        for name, layer in self._mlp_layers:
+            if name is None:
+                h = layer(h)
+                continue
+            weight = params.get((name, "weight"))  # [K, out, in]
+            bias = params.get((name, "bias"), None)
+            if bias is None:
+                h = torch.bmm(h, weight.transpose(1, 2))
+            else:
+                h = torch.baddbmm(bias.unsqueeze(1), h, weight.transpose(1, 2))
+        return h
 
     def per_sample(self, x: torch.Tensor, member: torch.Tensor, params: TensorDictBase | None = None) -> torch.Tensor:
         """Sample ``i`` of ``x`` ``[N, ...]`` through member ``member[i]``: the members'

@@ -91,12 +91,19 @@ def pixel_key(cfg: dict) -> str | None:
     return cfg["network"].get("in_key", "pixels") if cfg["network"]["type"] == "nature_cnn" else None
 
 
+def buffer_capacity(cfg: dict) -> int:
+    """``buffer.size``; ``"all"`` keeps every transition of the run (``collector.total_frames``),
+    as the authors' Goldfish notebook does."""
+    size = cfg["buffer"]["size"]
+    return int(cfg["collector"]["total_frames"]) if size == "all" else int(size)
+
+
 def make_buffer(cfg: dict, scratch_dir: str | Path | None = None):
     """The uniform replay buffer of ``cfg["buffer"]``; frame stacks are stored compactly
     (uint8, 5 frames a transition); ``memmap`` storage lives in ``buffer.scratch_dir``
     (default ``scratch_dir``)."""
     b = cfg["buffer"]
-    return make_replay_buffer(int(b["size"]), int(b["batch_size"]), storage=b.get("storage", "tensor"),
+    return make_replay_buffer(buffer_capacity(cfg), int(b["batch_size"]), storage=b.get("storage", "tensor"),
                               scratch_dir=b.get("scratch_dir") or scratch_dir, pixel_key=pixel_key(cfg))
 
 

@@ -45,6 +45,7 @@ from gats_rl.data.persist import load_buffer, save_buffer
 from gats_rl.envs.factory import make_env
 from gats_rl.schema import validate_config
 from gats_rl.trainers.builders import (
+    buffer_capacity,
     evaluate_policy,
     make_buffer,
     make_collector,
@@ -161,7 +162,7 @@ class DQNTrainer:
         buf_dir = self._state_folder(state, "buffer")
         if self.cfg["checkpoint"].get("save_buffer", False) and buf_dir is not None:
             load_buffer(self.buffer, buf_dir, "the run's saved replay buffer")
-            expected = min(self.counters["frames"], int(self.cfg["buffer"]["size"]))
+            expected = min(self.counters["frames"], buffer_capacity(self.cfg))
             if len(self.buffer) != expected:
                 raise CheckpointError(
                     f"{buf_dir} holds {len(self.buffer)} transitions, but the checkpoint's {self.counters['frames']} "

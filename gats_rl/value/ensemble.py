@@ -29,16 +29,28 @@ class EnsembleDQN:
             raise ValueError(f"optim must be 'sgd' or 'adam', got {optim!r}")
 
     def loss(self, batch: TensorDict) -> torch.Tensor:
-        """Per-member mean Huber loss ``[K]`` on a ``[K, B]`` batch."""
-        q = self.ensemble(batch["observation"])  # [K, B, A]
-        q_sa = q.gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)
+        """Per-member mean Huber loss ``[K]`` on a ``[K, B]`` batch (keys ``"observation"``,
+        ``"action"``, ``("next", "observation")``, ``("next", "reward")``, ``("next", "terminated")``)."""
+        return self.loss_from(batch["observation"], batch["action"], batch["next", "observation"],
+                              batch["next", "reward"].squeeze(-1), batch["next", "terminated"].squeeze(-1))
+
+    def loss_from(self, obs, action, next_obs, reward, terminated) -> torch.Tensor:
+        """:meth:`loss` on plain tensors ``[K, B, ...]`` (reward and terminated ``[K, B]``)."""
+        q = self.ensemble(obs)  # [K, B, A]
+        q_sa = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)
         with torch.no_grad():
-            q_next = self.ensemble(batch["next", "observation"], self.target).max(-1).values
-            target = batch["next", "reward"].squeeze(-1) + self.gamma * (~batch["next", "terminated"].squeeze(-1)) * q_next
+            q_next = self.ensemble(next_obs, self.target).max(-1).values
+            target = reward + self.gamma * (~terminated) * q_next
         return nn.functional.smooth_l1_loss(q_sa, target, reduction="none").mean(-1)
 
     def update(self, batch: TensorDict) -> torch.Tensor:
-        per_member = self.loss(batch)
+        return self.step(self.loss(batch))
+
+    def update_from(self, obs, action, next_obs, reward, terminated) -> torch.Tensor:
+        """:meth:`update` on plain tensors (see :meth:`loss_from`)."""
+        return self.step(self.loss_from(obs, action, next_obs, reward, terminated))
+
+    def step(self, per_member: torch.Tensor) -> torch.Tensor:
         self.opt.zero_grad(set_to_none=True)
         per_member.sum().backward()
         self.opt.step()
