@@ -11,11 +11,17 @@
       ``--python-budget-s``, else extrapolated by its measured growth per level).
       Planner and baselines are timed interleaved (a warm-up, then ``--repeats`` rounds);
       medians with min-max, speed-ups as per-round ratios;
-  (3) the quick study's wall time (``gats-rl goldfish`` defaults), unless ``--no-study``.
+  (3) the study's step (plan + env + replay + update, one agent's ``--seeds`` seeds as one
+      ensemble, the study's preset with updates from step 200): steps/s of the reference
+      ``tree`` engine (``TreeSearchPolicy`` on ``TrueModelEnv``, ``GoldfishEnv.step``,
+      TensorDict replay) and of the ``table`` engine, interleaved rounds, per agent of
+      ``--study-agents`` (default GATS-4 and GATS-10); the speed-up is the per-round ratio;
+  (4) the quick study's wall time (``gats-rl goldfish`` defaults), unless ``--no-study``.
 
 Writes ``benchmarks/results/goldfish.json``.
 
-    OMP_NUM_THREADS=1 python benchmarks/goldfish.py [--batch 35] [--depths 1 2 4 6 10] [--repeats 5] [--no-study]
+    OMP_NUM_THREADS=1 python benchmarks/goldfish.py [--batch 35] [--depths 1 2 4 6 10] [--repeats 5]
+        [--study-agents gats-4 gats-10] [--seeds 5] [--tree-steps 600] [--table-steps 20000] [--no-study]
 """
 
 from __future__ import annotations
@@ -201,6 +207,55 @@ def bench_planner(batch, depths, repeats, py_budget_s, min_sample_s=0.2):
     return rows
 
 
+def bench_study_step(agent_names, seeds, repeats, tree_steps, table_steps):
+    """Seconds per study step of each engine, for each agent alone (its seeds as one ensemble)."""
+    from gats_rl.config import load_config
+    from gats_rl.trainers.goldfish_study import parse_agents, run_agents
+
+    rows = []
+    table = Table(STUDY_COLUMNS, title=f"study step, {seeds} seeds per agent (median (min-max) of {repeats} "
+                                       "interleaved rounds):")
+    table.header()
+    for agent in parse_agents(agent_names):
+        def case(engine, steps, agent=agent):
+            cfg = load_config("goldfish_study", [f"study.steps={steps}", "updates.learning_starts=200",
+                                                 "study.eval_every=0"])
+
+            def run():
+                t0 = time.perf_counter()
+                run_agents([agent], cfg, list(range(seeds)), progress=False, engine=engine)
+                return (time.perf_counter() - t0) / steps
+            return run
+
+        tree, fast = case("tree", tree_steps), case("table", table_steps)
+        per_step = {"tree": [], "table": []}
+        tree()  # warm-up (imports, allocator)
+        fast()
+        for _ in range(repeats):
+            per_step["tree"].append(tree())
+            per_step["table"].append(fast())
+        row = {
+            "agent": agent.name, "seeds": seeds, "tree_steps": tree_steps, "table_steps": table_steps,
+            "tree_s_per_step": summary(per_step["tree"]), "table_s_per_step": summary(per_step["table"]),
+            "tree_steps_per_s": 1 / statistics.median(per_step["tree"]),
+            "table_steps_per_s": 1 / statistics.median(per_step["table"]),
+            "speedup": paired_ratios(per_step["tree"], per_step["table"]),
+        }
+        rows.append(row)
+        table.row(row)
+    return rows
+
+
+STUDY_COLUMNS = [
+    Column("agent", "agent", "s", 8),
+    Column("tree ms/step", lambda r: spread_cell(r["tree_s_per_step"], ".2f", 1e3), width=20),
+    Column("tree steps/s", "tree_steps_per_s", ",.0f"),
+    Column("table ms/step", lambda r: spread_cell(r["table_s_per_step"], ".3f", 1e3), width=22),
+    Column("table steps/s", "table_steps_per_s", ",.0f"),
+    Column("speed-up", lambda r: spread_cell(r["speedup"], ".1f"), width=18),
+]
+
+
 def _num(x):
     return f"{x:,.0f}" if x >= 100 else f"{x:.3g}"
 
@@ -244,6 +299,11 @@ def main():
     ap.add_argument("--python-budget-s", type=float, default=30.0,
                     help="time the unmerged Python search at a depth only if its warm-up + repeats are "
                          "estimated to fit this (seconds); deeper, it is extrapolated")
+    ap.add_argument("--study-agents", nargs="+", default=["gats-4", "gats-10"])
+    ap.add_argument("--seeds", type=int, default=5, help="seeds per agent in the study-step rows")
+    ap.add_argument("--tree-steps", type=int, default=600, help="steps per timed run of the tree engine")
+    ap.add_argument("--table-steps", type=int, default=20000, help="steps per timed run of the table engine")
+    ap.add_argument("--study-repeats", type=int, default=3)
     ap.add_argument("--no-study", action="store_true")
     ap.add_argument("--out", default=default_out("goldfish"))
     args = ap.parse_args()
@@ -251,6 +311,7 @@ def main():
     env = bench_env(args.batch)
     print_table([{"batch": args.batch, **env}], ENV_COLUMNS, title="env, batched vs plain Python:")
     rows = bench_planner(args.batch, args.depths, args.repeats, args.python_budget_s)
+    steps = bench_study_step(args.study_agents, args.seeds, args.study_repeats, args.tree_steps, args.table_steps)
     study = None
     if not args.no_study:
         import tempfile
@@ -263,7 +324,8 @@ def main():
             run_study(load_config("goldfish_study_quick"), d, progress=False)
             study = time.perf_counter() - t0
         print(f"quick study (goldfish_study_quick): {study:.0f} s")
-    write_results(args.out, {"env": env, "planner": rows, "planner_repeats": args.repeats, "quick_study_s": study})
+    write_results(args.out, {"env": env, "planner": rows, "planner_repeats": args.repeats, "study_step": steps,
+                             "quick_study_s": study})
 
 
 if __name__ == "__main__":

@@ -64,6 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "without Dyna-Q, several seeds each trained as one batch; writes the return curves, a table, "
                        "raw CSVs and the e_Q / Proposition 1 plot.")
     p.add_argument("--full", action="store_true", help="the full study (preset goldfish_study) instead of the quick one")
+    p.add_argument("--report", metavar="DIR", default=None,
+                   help="redraw the table and figures of a finished study in DIR from its CSV files, without running")
     p.add_argument("--preset", default=None, help="preset name or YAML path (overrides --full)")
     p.add_argument("--depths", type=int, nargs="+", default=None, help="depths of the plain agents (0 = DQN)")
     p.add_argument("--dyna-depths", type=int, nargs="*", default=None, help="depths of the GATS + Dyna-Q agents")
@@ -175,6 +177,8 @@ def _cmd_goldfish(args) -> int:
     from gats_rl.schema import validate_config
     from gats_rl.trainers.goldfish_study import parse_agents
 
+    if args.report:
+        return _report_goldfish(Path(args.report))
     preset = args.preset or ("goldfish_study" if args.full else "goldfish_study_quick")
     cfg = load_config(preset, args.overrides)
     scfg = cfg["study"]
@@ -208,8 +212,42 @@ def _cmd_goldfish(args) -> int:
     result = run_study(cfg, out)
     print(result["table"])
     print(f"wall time: {result['summary']['wall_s']:.0f} s")
-    print(f"figure: {out / 'returns.png'}\nerrors vs Proposition 1: {out / 'errors.png'}\ntable: {out / 'table.md'}\n"
-          f"raw returns: {out / 'returns.csv'}")
+    _print_goldfish_files(out)
+    return 0
+
+
+def _print_goldfish_files(out: Path) -> None:
+    print(f"figure: {out / 'returns.png'}\noutcomes: {out / 'outcomes.png'}\nerrors vs Proposition 1: "
+          f"{out / 'errors.png'}\ntable: {out / 'table.md'}\nevery episode: {out / 'returns.csv'}")
+
+
+def _report_goldfish(out: Path) -> int:
+    """Re-reports a finished study from its files (its config and CSVs; nothing is unpickled)."""
+    import json
+
+    import yaml
+
+    from gats_rl.trainers.goldfish_report import load_results
+    from gats_rl.trainers.goldfish_study import report_study
+
+    if (out / "config.yaml").exists():
+        cfg = yaml.safe_load((out / "config.yaml").read_text())
+        wall = None
+    elif (out / "summary.json").exists():
+        summary = json.loads((out / "summary.json").read_text())
+        cfg, wall = summary["config"], summary.get("wall_s")
+    else:
+        raise ValueError(f"{out} holds no study: it needs config.yaml or summary.json next to returns.csv")
+    if not (out / "returns.csv").exists():
+        raise ValueError(f"{out} has no returns.csv to report from")
+    results = load_results(out / "returns.csv", out / "errors.csv")
+    if (out / "summary.json").exists():
+        walls = {r["agent"]: r.get("wall_s") for r in json.loads((out / "summary.json").read_text())["agents"]}
+        wall = json.loads((out / "summary.json").read_text()).get("wall_s")
+        for res in results:
+            res["wall_s"] = walls.get(res["agent"], float("nan"))
+    print(report_study(results, cfg, out, wall)["table"])
+    _print_goldfish_files(out)
     return 0
 
 

@@ -140,7 +140,10 @@ class GoldfishLayout:
         cell = grid[paid[..., 0], paid[..., 1]]
         # cell codes 0 (water), 1 (bucket), -1 (shark) index rewards[0], [1], [-1].
         reward = rewards[cell.long()]
-        return nxt, reward, cell != 0
+        terminated = cell != 0
+        if self.reward_on == "departure":  # the notebook charges the life cost on the last step too
+            reward = reward - self.step_cost * terminated
+        return nxt, reward, terminated
 
     def terminal_kind(self, position: torch.Tensor, next_position: torch.Tensor,
                       grid: torch.Tensor | None = None) -> torch.Tensor:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -126,9 +127,16 @@ def _bins(steps: int, n: int = 100) -> np.ndarray:
     return np.linspace(0, steps, n + 1)
 
 
+def _nanmean(a: np.ndarray) -> np.ndarray:
+    # A bin where no seed ended an episode is NaN, on purpose: no warning for it.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(a, 0)
+
+
 def _band(per_seed: np.ndarray, low: float, high: float):
     """Mean over seeds (ignoring NaN) and a bootstrap 95% band per column."""
-    mean = np.nanmean(per_seed, 0)
+    mean = _nanmean(per_seed)
     lo, hi = np.full_like(mean, np.nan), np.full_like(mean, np.nan)
     for j in range(per_seed.shape[1]):
         col = per_seed[:, j]
@@ -164,7 +172,18 @@ def plot_curves(results: list[dict], path: Path, *, steps: int, best: float, wor
         ax.set_title(f"{res['agent']} ({per_seed.shape[0]} seeds)", fontsize=9)
         ax.set_ylim(worst - 0.1, best + 0.2)
         ax.grid(alpha=0.3)
-    for ax in axes.flat[n:]:
+    spare = list(axes.flat[n:])
+    if spare:  # every agent's mean on one axes, for comparison
+        ax = spare.pop(0)
+        for i, res in enumerate(results):
+            per_seed = np.stack([binned(eps, edges)["return"] for eps in res["episodes"]])
+            ax.plot(mid, _nanmean(per_seed), "--" if res["dyna"] else "-", lw=1.2, color=f"C{i}",
+                    label=res["agent"])
+        ax.axhline(best, ls="--", lw=0.8, color="k")
+        ax.set_title("all agents (means)", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, ncol=2)
+    for ax in spare:
         ax.axis("off")
     for ax in axes[-1]:
         ax.set_xlabel("env steps (per seed)")
@@ -192,7 +211,7 @@ def plot_outcomes(results: list[dict], path: Path, *, steps: int, bins: int = 50
         per = [binned(eps, edges) for eps in res["episodes"]]
         style = "--" if res["dyna"] else "-"
         for ax, name in zip(axes, OUTCOMES.values()):
-            share = np.nanmean(np.stack([p[name] for p in per]), 0)
+            share = _nanmean(np.stack([p[name] for p in per]))
             ax.plot(mid, share, style, color=f"C{i}", lw=1.4, label=res["agent"])
     for ax, name in zip(axes, ("reach the bucket", "hit a shark", "time out (100 steps)")):
         ax.set_title(f"share of episodes that {name}", fontsize=9)

@@ -442,6 +442,10 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
     validate_config(cfg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    # First, so that a study can be re-reported (`gats-rl goldfish --report`) from its files alone.
+    import yaml
+
+    (out / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     scfg = cfg["study"]
     agents = parse_agents(scfg["agents"])
     seeds = list(range(int(cfg.get("seed", 0)), int(cfg.get("seed", 0)) + int(scfg["seeds"])))

@@ -147,3 +147,54 @@ def test_q_star_matches_hand_computed_values_on_3x3():
     torch.testing.assert_close(q[0, 1, 1], torch.tensor(-1.0))  # (0,1) down: shark
     torch.testing.assert_close(q[0, 0, 0], torch.tensor(-c + g * v00))  # up: wall, stays at (0,0)
     torch.testing.assert_close(q[2, 1, 0], torch.tensor(1.0))  # (2,1) up: bucket
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+def test_raw_observation_is_the_integer_position_and_passes_the_specs(batch):
+    env = GoldfishEnv(batch_size=batch, observation="raw")
+    check_env_specs(env)
+    td = env.rollout(30)
+    assert torch.equal(td["next", "observation"], td["next", "position"].float())
+    assert float(env.observation_spec["observation"].space.high.max()) == 9.0
+    unit = GoldfishEnv(observation="unit")
+    torch.testing.assert_close(unit.observation_from_position(torch.tensor([9, 3])), torch.tensor([1.0, 3 / 9]))
+    with pytest.raises(ValueError, match=r"observation must be one of \('unit', 'raw'\), got 'scaled'"):
+        GoldfishEnv(observation="scaled")
+
+
+def test_departure_timing_pays_the_cell_left_with_the_life_cost_and_ends_one_step_later():
+    layout = GoldfishLayout(reward_on="departure")
+    env = GoldfishEnv(layout)
+    # moving into the bucket is an ordinary step; acting from it pays 1 - 0.05 and ends
+    nxt = step_from(env, (8, 0), RIGHT)
+    assert nxt["position"].tolist() == [[9, 0]] and not nxt["terminated"].item()
+    assert nxt["reward"].item() == pytest.approx(-0.05)
+    nxt = step_from(env, (9, 0), LEFT)
+    assert nxt["terminated"].item() and nxt["reward"].item() == pytest.approx(0.95)
+    nxt = step_from(env, (3, 9), UP)
+    assert nxt["terminated"].item() and nxt["reward"].item() == pytest.approx(-1.05)
+    # the notebook's numbers: best 0.5, diving straight down -1.5, and the bucket cell is a live state
+    assert layout.best_and_worst_return()[0] == pytest.approx(0.5)
+    assert GoldfishLayout().best_and_worst_return()[0] == pytest.approx(0.6)
+    assert layout.live_cells().shape[0] == 100 and GoldfishLayout().live_cells().shape[0] == 89
+    with pytest.raises(ValueError, match=r"reward_on must be one of \('arrival', 'departure'\), got 'later'"):
+        GoldfishLayout(reward_on="later")
+
+
+@pytest.mark.parametrize("reward_on", ["arrival", "departure"])
+def test_best_and_worst_return_match_every_action_sequence(reward_on):
+    import itertools
+
+    layout = GoldfishLayout(width=3, height=2, start=(0, 0), bucket=(2, 0), sharks=((1, 1),), max_steps=5,
+                            reward_on=reward_on)
+    returns = []
+    for seq in itertools.product(range(4), repeat=layout.max_steps):
+        pos, total = torch.tensor(layout.start), 0.0
+        for a in seq:
+            pos, r, t = layout.transition(pos, torch.tensor(a))
+            total += float(r)
+            if t:
+                break
+        returns.append(total)
+    best, worst = layout.best_and_worst_return()
+    assert best == pytest.approx(max(returns)) and worst == pytest.approx(min(returns))

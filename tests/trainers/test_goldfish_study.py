@@ -25,12 +25,13 @@ TINY = ["study.steps=1200", "study.seeds=2", "study.agents=[dqn, gats-2, gats-1+
 def test_study_writes_curves_table_and_csv_and_repeats_exactly(tmp_path):
     cfg = load_config("goldfish_study_quick", TINY)
     a = run_study(cfg, tmp_path / "a", progress=False)
-    for name in ("returns.csv", "errors.csv", "returns.png", "errors.png", "table.md", "summary.json"):
+    for name in ("returns.csv", "errors.csv", "curves.csv", "returns.png", "outcomes.png", "errors.png", "table.md",
+                 "summary.json", "config.yaml"):
         assert (tmp_path / "a" / name).stat().st_size > 0, name
     table = (tmp_path / "a" / "table.md").read_text()
     assert [line.split("|")[1].strip() for line in table.splitlines()[2:5]] == ["DQN", "GATS-2", "GATS-1+Dyna"]
     rows = (tmp_path / "a" / "returns.csv").read_text().splitlines()
-    assert rows[0] == "agent,seed,episode,step,return" and len(rows) > 20
+    assert rows[0] == "agent,depth,dyna,seed,episode,step,return,outcome" and len(rows) > 20
     # the errors: measured planner error within Proposition 1's bound gamma^H e_Q (exact model)
     for res in a["results"]:
         for _, e_q, e_plan in res["errors"]:
@@ -39,6 +40,58 @@ def test_study_writes_curves_table_and_csv_and_repeats_exactly(tmp_path):
     b = run_study(cfg, tmp_path / "b", progress=False)
     assert (tmp_path / "b" / "returns.csv").read_text() == (tmp_path / "a" / "returns.csv").read_text()
     assert b["summary"]["agents"][0]["last_10pct"] == a["summary"]["agents"][0]["last_10pct"]
+    # re-reported from its files alone, the same table
+    (tmp_path / "a" / "table.md").unlink()
+    assert main(["goldfish", "--report", str(tmp_path / "a")]) == 0
+    assert (tmp_path / "a" / "table.md").read_text() == table
+
+
+def test_the_table_engine_runs_the_same_study_as_the_tree_engine_on_trueModelEnv():
+    """Same seeds: the same episodes (steps, returns, outcomes), e_Q and final weights."""
+    import torch
+
+    import gats_rl.trainers.goldfish_study as study
+
+    cfg = load_config("goldfish_study_quick", ["study.steps=2500", "updates.learning_starts=300", "study.eval_every=1250",
+                                               "updates.target_update_steps=500"])
+    agents = parse_agents(["dqn", "gats-2", "gats-4"])
+    fast = study.run_agents(agents, cfg, seeds=[0, 1], progress=False, engine="table")
+    ref = study.run_agents(agents, cfg, seeds=[0, 1], progress=False, engine="tree")
+    for f, r in zip(fast, ref):
+        assert f["episodes"] == r["episodes"] and len(f["episodes"][0]) > 10, f["agent"]
+        assert {o for eps in f["episodes"] for _, _, o in eps} >= {-1, 0}  # sharks and timeouts both happen
+        for (sf, qf, pf), (sr, qr, pr) in zip(f["errors"], r["errors"]):
+            assert sf == sr
+            torch.testing.assert_close(torch.tensor(qf), torch.tensor(qr))
+            torch.testing.assert_close(torch.tensor(pf), torch.tensor(pr), atol=1e-5, rtol=0)
+        for key, value in f["params"].items(True, True):
+            assert torch.equal(value, r["params"][key]), key
+
+
+def test_raw_observations_reach_the_q_network_unchanged(monkeypatch):
+    """With ``env.goldfish.observation: raw`` (the study's default) everything the Q network
+    reads, acting, learning and measuring, is an integer (x, y) inside the grid."""
+    import torch
+
+    import gats_rl.trainers.goldfish_study as study
+    from gats_rl.models.ensemble import StackedEnsemble
+
+    seen = []
+    for name in ("forward", "all_members"):
+        original = getattr(StackedEnsemble, name)
+
+        def record(self, x, params=None, _original=original):
+            seen.append(x.detach().reshape(-1, 2).clone())
+            return _original(self, x, params)
+
+        monkeypatch.setattr(StackedEnsemble, name, record)
+    cfg = load_config("goldfish_study_quick", ["study.steps=400", "updates.learning_starts=100", "study.eval_every=200"])
+    assert cfg["env"]["goldfish"]["observation"] == "raw"
+    study.run_agents(parse_agents(["dqn", "gats-2"]), cfg, seeds=[0], progress=False)
+    x = torch.cat(seen)
+    assert torch.equal(x, x.round()) and x.min() == 0 and x[:, 0].max() == 9 and x[:, 1].max() == 9
+    # the replay's batches hold visited positions, not only the table of all cells
+    assert len(seen) > 100
 
 
 def test_cli_goldfish_quick(tmp_path, capsys):
@@ -51,15 +104,44 @@ def test_cli_goldfish_quick(tmp_path, capsys):
     assert "depths must be >= 0 (>= 1 with Dyna-Q), got [-1]" in capsys.readouterr().err
 
 
-def test_the_study_feeds_each_dyna_member_its_own_generated_transitions_of_the_true_model(monkeypatch):
+def test_the_table_engine_feeds_each_dyna_member_its_own_generated_transitions_of_the_true_model(monkeypatch):
     """GATS-2 and GATS-2+Dyna side by side: every step, each Dyna member's memory gets
-    ``dyna.num`` generated transitions from its own tree, each a true transition of the
-    Goldfish model; the plain GATS members get none."""
+    ``dyna.num`` generated transitions drawn from its own tree's leaf edges, each a true
+    transition of the Goldfish model; the plain GATS members get none."""
     import torch
 
     import gats_rl.trainers.goldfish_study as study
-    from gats_rl.envs import GoldfishEnv
     from gats_rl.envs.factory import goldfish_layout
+
+    calls = []
+
+    class RecordingReplay(study.IndexedEnsembleReplay):
+        def add(self, member, *rows):
+            calls.append((member.clone(), [r.clone() for r in rows]))
+            super().add(member, *rows)
+
+    monkeypatch.setattr(study, "IndexedEnsembleReplay", RecordingReplay)
+    cfg = load_config("goldfish_study_quick", ["study.steps=200", "updates.learning_starts=100000", "study.eval_every=0",
+                                               "env.goldfish.width=4", "env.goldfish.height=4",
+                                               "env.goldfish.bucket=[3,0]", "dyna.num=3"])
+    study.run_agents(parse_agents(["gats-2", "gats-2+dyna"]), cfg, seeds=[0, 1], progress=False)
+    assert len(calls) == 200  # one generated batch per step
+    layout = goldfish_layout(cfg["env"]["goldfish"], cfg["loss"]["gamma"])
+    cells = layout.all_cells()
+    for member, (state, action, nxt, reward, term) in calls:
+        assert set(member.tolist()) <= {2, 3}  # members 2 and 3 are the Dyna agent's
+        assert [int((member == k).sum()) for k in (2, 3)] == [3, 3]  # dyna.num per Dyna member
+        true_next, true_reward, true_term = layout.transition(cells[state], action)
+        assert torch.equal(cells[nxt], true_next) and torch.equal(reward, true_reward) and torch.equal(term, true_term)
+    assert any(bool(t.any()) for _, (*_, t) in calls)  # leaves next to the sharks or the bucket are drawn too
+
+
+def test_the_tree_engine_feeds_each_dyna_member_its_own_generated_transitions_of_the_true_model(monkeypatch):
+    """The same check on the reference engine (``DynaQStage`` over the tree)."""
+    import torch
+
+    import gats_rl.trainers.goldfish_study as study
+    from gats_rl.envs.factory import goldfish_env, goldfish_layout
 
     calls = []
 
@@ -71,15 +153,15 @@ def test_the_study_feeds_each_dyna_member_its_own_generated_transitions_of_the_t
     monkeypatch.setattr(study, "EnsembleReplay", RecordingReplay)
     cfg = load_config("goldfish_study_quick", ["study.steps=200", "updates.learning_starts=100000", "study.eval_every=0",
                                                "env.goldfish.width=4", "env.goldfish.height=4",
-                                               "env.goldfish.bucket=[3,0]", "dyna.num=3"])
+                                               "env.goldfish.bucket=[3,0]", "dyna.num=3", "study.engine=tree"])
     agents = parse_agents(["gats-2", "gats-2+dyna"])
     study.run_agents(agents, cfg, seeds=[0, 1], progress=False)
     M = 4  # 2 agents x 2 seeds; members 2 and 3 are the Dyna agent's
     real = [(m, r) for m, r in calls if m.numel() == M and torch.equal(m, torch.arange(M))]
     generated = [(m, r) for m, r in calls if not (m.numel() == M and torch.equal(m, torch.arange(M)))]
     assert len(real) == 200 and len(generated) == 200  # one generated batch before each real step
-    layout = goldfish_layout(cfg["env"]["goldfish"], cfg["loss"]["gamma"])
-    env = GoldfishEnv(layout)
+    env = goldfish_env(cfg["env"]["goldfish"], cfg["loss"]["gamma"])
+    assert env.layout == goldfish_layout(cfg["env"]["goldfish"], cfg["loss"]["gamma"])
     for member, rows in generated:
         assert set(member.tolist()) <= {2, 3}
         assert [int((member == k).sum()) for k in (2, 3)] == [3, 3]  # dyna.num per Dyna member
@@ -88,3 +170,26 @@ def test_the_study_feeds_each_dyna_member_its_own_generated_transitions_of_the_t
         torch.testing.assert_close(rows["next", "observation"], env.observation_from_position(nxt))
         torch.testing.assert_close(rows["next", "reward"].squeeze(-1), reward)
         assert torch.equal(rows["next", "terminated"].squeeze(-1), terminated)
+
+
+def test_a_custom_layout_runs_end_to_end_through_overrides(tmp_path, capsys):
+    """Size, start, bucket and sharks from the command line: the study runs on that grid,
+    and the table's best return is that layout's (around the wall of sharks: 12 moves, 1 - 11 x 0.05)."""
+    out = tmp_path / "custom"
+    args = ["goldfish", "env.goldfish.width=7", "env.goldfish.height=5", "env.goldfish.start=[0,4]",
+            "env.goldfish.bucket=[6,4]", "env.goldfish.sharks=[[3,4],[3,3],[3,2]]", "updates.learning_starts=200",
+            "study.eval_every=500", "--out", str(out), "--steps", "1000", "--seeds", "2", "--depths", "0", "6",
+            "--dyna-depths", "2"]
+    assert main(args) == 0
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["best_return"] == pytest.approx(1 - 11 * 0.05)
+    assert [r["agent"] for r in summary["agents"]] == ["DQN", "GATS-6", "GATS-2+Dyna"]
+    import csv
+
+    with open(out / "returns.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["outcome"] for r in rows} >= {"shark"}
+    assert max(float(r["return"]) for r in rows) <= summary["best_return"] + 1e-6
+    assert "GATS-6" in capsys.readouterr().out
