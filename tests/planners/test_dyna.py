@@ -126,3 +126,79 @@ def test_dyna_stage_stores_into_a_buffer_and_drops_the_tree_when_not_recording()
     out = policy(root.clone())
     assert len(buffer) == 4 and "search_tree" not in out.keys()  # dropped, not stored
     assert "search_tree" not in stage(root.clone()).keys()  # no tree: passes through
+
+
+def _paths(nxt, term, root, length):
+    """Every non-terminal action path of ``length`` steps from ``root``: the tree's nodes at that depth."""
+    out = [root]
+    for _ in range(length):
+        out = [int(nxt[s, a]) for s in out for a in range(nxt.shape[1]) if not bool(term[s, a])]
+    return out
+
+
+def test_leaf_nodes_with_per_root_depths_take_each_roots_own_deepest_level():
+    """Roots of depths 1, 2 and 3 in one tree: the leaves of root i are the transitions of its
+    level depth_i - 1 (A per node of that level), counted against a brute-force enumeration."""
+    nxt, rew, term, q = random_mdp(8, 3, seed=5, p_terminal=0.2)
+    env = TableModelEnv(nxt, rew, term)
+    depth = torch.tensor([1, 2, 3])
+    root = TensorDict({"state": torch.tensor([[0], [1], [2]])}, [3])
+    res = tree_search(root, env, q_module(q), depth=depth, gamma=0.9, return_levels=True)
+    leaves = LeafNodes(keys=[*KEYS, "depth_limit"])(res.levels)
+    expected = sum(3 * len(_paths(nxt, term, r, int(d) - 1)) for r, d in zip(range(3), depth))
+    assert leaves.shape[0] == expected
+    # a leaf transition is one whose child would sit at its root's depth limit
+    from collections import Counter
+
+    got = Counter(zip(leaves["state"].squeeze(-1).tolist(), leaves["depth_limit"].tolist()))
+    want = Counter()
+    for r, d in zip(range(3), depth.tolist()):
+        for s in _paths(nxt, term, r, d - 1):
+            want[(s, d)] += 3
+    assert got == want
+
+
+def test_greedy_path_infers_the_state_keys_and_reads_extra_ones():
+    """Without ``state_keys`` the path strategy finds the node's state keys in the levels
+    (all but the tree's own bookkeeping and "next"), including a second key the value
+    module reads; passing them explicitly gives the same path."""
+    nxt, rew, term, q = random_mdp(8, 3, seed=2)
+    env = TableModelEnv(nxt, rew, term)
+    root = TensorDict({"state": torch.arange(4).unsqueeze(-1)}, [4])
+    res = tree_search(root, env, q_module(q), depth=3, gamma=0.9, return_levels=True)
+    for lvl in res.levels:  # a key carried along with the state, as "member" is in the study
+        lvl.set("bias", torch.ones(lvl.shape[0], 1))
+    seen = []
+
+    def q_of(s, bias):
+        seen.append(bias)
+        return q[s.squeeze(-1)] + 0 * bias
+
+    from tensordict.nn import TensorDictModule
+
+    value = TensorDictModule(q_of, in_keys=["state", "bias"], out_keys=["action_value"])
+    inferred = make_dyna_strategy("greedy_path", keys=KEYS)(res.levels, value)
+    explicit = make_dyna_strategy("greedy_path", keys=KEYS, state_keys=["state", "bias"])(res.levels, value)
+    assert seen and torch.equal(inferred["state"], explicit["state"]) and torch.equal(inferred["action"], explicit["action"])
+    assert torch.equal(inferred["action"], q[inferred["state"].squeeze(-1)].argmax(-1))
+
+
+def test_eps_greedy_path_takes_random_actions_at_the_rate_eps_and_stays_a_path():
+    nxt, rew, term, q = random_mdp(8, 4, seed=3, p_terminal=0.0)
+    env = TableModelEnv(nxt, rew, term)
+    root = TensorDict({"state": torch.arange(8).unsqueeze(-1)}, [8])
+    res = tree_search(root, env, q_module(q), depth=3, gamma=0.9, return_levels=True)
+    g = torch.Generator().manual_seed(0)
+    for eps, low, high in ((0.0, 1.0, 1.0), (0.5, 0.55, 0.70), (1.0, 0.17, 0.33)):
+        strategy = make_dyna_strategy("eps_greedy_path", eps=eps, keys=KEYS, generator=g)
+        greedy = total = 0
+        for _ in range(60 if eps else 1):
+            picked = strategy(res.levels, q_module(q))
+            assert picked.shape[0] == 8 * 3  # no terminals: every path has its 3 steps
+            s = picked["state"].squeeze(-1).reshape(3, 8)
+            # each step starts where the previous one of its root ended
+            assert torch.equal(s[1:], picked["next", "state"].squeeze(-1).reshape(3, 8)[:-1])
+            greedy += int((picked["action"] == q[s.reshape(-1)].argmax(-1)).sum())
+            total += picked.shape[0]
+        # greedy with prob 1 - eps + eps / A
+        assert low <= greedy / total <= high, (eps, greedy / total)

@@ -75,3 +75,30 @@ def test_bonus_network_learns_its_fixed_point_with_dqn_loss():
         opt.step()
         updater.step()
     torch.testing.assert_close(table.weight.detach(), c_star, atol=0.05, rtol=0.05)
+
+
+def test_optimism_stages_work_with_their_default_keys():
+    """The defaults name the GATS Pong keys: pixels, next_frame, critic_score, bonus for the
+    bonus; plan_value, action_value, optimistic_value, action for acting."""
+    gen = TensorDictModule(lambda p, a: torch.zeros(p.shape[0], 84, 84), in_keys=["pixels", "action"],
+                           out_keys=["next_frame"])
+    critic = TensorDictModule(lambda p, f, a: f.mean((-1, -2)).unsqueeze(-1) + 0.25,
+                              in_keys=["pixels", "next_frame", "action"], out_keys=["critic_score"])
+    td = TensorDict({"pixels": torch.zeros(2, 4, 84, 84, dtype=torch.uint8), "action": torch.zeros(2, dtype=torch.long),
+                     ("next", "pixels"): torch.full((2, 4, 84, 84), 255, dtype=torch.uint8)}, [2])
+    bonus = WassersteinBonus(gen, critic)
+    assert bonus.in_keys == ["pixels", "action", ("next", "pixels")]
+    assert bonus.out_keys == ["wasserstein", "pseudo_count", "bonus"]
+    out = bonus(td)
+    torch.testing.assert_close(out["wasserstein"], torch.full((2, 1), 1.0))  # (1 + .25) - (0 + .25)
+    torch.testing.assert_close(out["bonus"], torch.full((2, 1), 1.0))  # c = 1 at W = w_scale = 1
+    # eps: a non-positive gap counts as W = eps, a bonus of c * eps / w_scale
+    td["next", "pixels"].zero_()
+    torch.testing.assert_close(bonus(td)["bonus"], torch.full((2, 1), 1e-6))
+    c_net = TensorDictModule(lambda s: torch.tensor([[0.0, 5.0]]).expand(s.shape[0], 2), in_keys=["state"],
+                             out_keys=["action_value"])
+    act = OptimisticAction(c_net, Categorical(2))
+    assert act.in_keys == ["plan_value", "state"] and act.out_keys == ["optimistic_value", "action"]
+    out = act(TensorDict({"plan_value": torch.tensor([[1.0, 0.0], [9.0, 0.0]]), "state": torch.zeros(2, 1)}, [2]))
+    assert out["action"].tolist() == [1, 0]
+    torch.testing.assert_close(out["optimistic_value"], torch.tensor([[1.0, 5.0], [9.0, 5.0]]))
