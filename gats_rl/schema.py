@@ -197,6 +197,7 @@ SCHEMA: dict[str, Any] = {
     "guard.lr_factor": POS,
     "study.agents": Items(Text()), "study.seeds": POS_INT, "study.steps": POS_INT, "study.eval_every": NONNEG_INT,
     "study.smooth": POS_INT, "study.workers": POS_INT, "study.engine": Choice(("table", "tree")),
+    "study.early_steps": Number(1, integer=True, nullable=True),
     **{f"world_model.{k}": v for k, v in _WORLD_MODEL.items()},
 }
 

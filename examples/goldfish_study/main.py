@@ -4,11 +4,14 @@ without Dyna-Q, several seeds each, trained side by side (see config.yaml).
     python examples/goldfish_study/main.py [key=value ...]    # e.g. study.agents=[dqn,gats-2] study.steps=50000
 
 The library does the work: :func:`gats_rl.trainers.goldfish_study.run_study` batches
-every agent x seed as one ensemble (one tree search per step plans for all of them, each
-to its own depth, on the exact model) and writes the curves, table and CSVs; this
+every agent x seed as one ensemble (one search per step plans for all of them, each to
+its own depth, on the exact model; ``study.engine=tree`` runs the reference
+``TreeSearchPolicy`` instead of the table) and writes the curves, table and CSVs; this
 script is what ``gats-rl goldfish`` runs, spelled out. Writes under ``out_dir``:
-``returns.png``, ``errors.png`` (Proposition 1's bound vs the measured planner error),
-``table.md``, ``returns.csv``, ``errors.csv``, ``summary.json`` and ``layout.png``.
+``returns.png`` (per agent: seeds, mean, bootstrap band), ``outcomes.png`` (bucket /
+shark / timeout shares), ``errors.png`` (Proposition 1's bound vs the measured planner
+error), ``table.md``, ``returns.csv`` (every episode), ``curves.csv``, ``errors.csv``,
+``summary.json``, ``config.yaml`` and ``layout.png``.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ def main(argv=None):
     plot_layout(out / "layout.png", goldfish_layout(cfg["env"]["goldfish"], cfg["loss"]["gamma"]))
     result = run_study(cfg, out, progress=bool(cfg["logger"].get("progress", True)))
     print(result["table"])
-    print(f"figures: {out / 'returns.png'}, {out / 'errors.png'}")
+    print(f"figures: {out / 'returns.png'}, {out / 'outcomes.png'}, {out / 'errors.png'}")
     return result
 
 

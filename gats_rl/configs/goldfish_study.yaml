@@ -10,6 +10,7 @@ study:
   seeds: 5                   # issue: at least 5 seeds per agent
   steps: 2100000             # notebook: 2,100,000 steps per run
   eval_every: 10000          # e_Q and planner error vs Q* (value iteration)
+  early_steps: 100000        # the table also reports the episodes of the first 100k steps (the start, by steps)
   smooth: 50                 # (unused by the binned figures; kept for old configs)
   workers: 2                 # processes (1 thread each); agents are split so each step costs about the same
   engine: table              # table (fast) | tree (the reference on TrueModelEnv; same results, ~20x slower)

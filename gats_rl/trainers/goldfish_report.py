@@ -54,20 +54,26 @@ def _window(n: int, frac: float, last: bool) -> slice:
 
 
 def summarize(results: list[dict], *, best: float = math.inf, worst: float = -math.inf, gamma: float = 1.0,
-              frac: float = 0.1, reference: str = "DQN") -> list[dict]:
+              frac: float = 0.1, reference: str = "DQN", early_steps: int | None = None) -> list[dict]:
     """Per agent: mean return over the first and last ``frac`` of each seed's episodes
     (mean over seeds, bootstrap interval over seeds), the same in the notebook's unit
     (``gamma`` x the undiscounted return), the share of the last ``frac`` that reach the
     bucket / hit a shark / time out, the per-seed difference of the last-``frac`` return
     to agent ``reference`` (same seeds, so the same initial Q) with its interval, the
-    final ``e_Q`` and planner error, and the wall time."""
-    per_agent = {}
+    final ``e_Q`` and planner error, and the wall time. With ``early_steps``, also the mean
+    return of the episodes that end within the first ``early_steps`` env steps, and its
+    difference to ``reference`` (the start of training by steps, the same span for every
+    agent, where the first 10% of episodes is a different span per agent)."""
+    per_agent, early = {}, {}
     for res in results:
         firsts, lasts, shares = {}, {}, {}
+        early[res["agent"]] = {}
         for seed, eps in zip(res["seeds"], res["episodes"]):
-            _, ret, out = _arrays(eps)
+            steps_, ret, out = _arrays(eps)
             if ret.size == 0:
                 continue
+            if early_steps is not None and (steps_ <= early_steps).any():
+                early[res["agent"]][seed] = ret[steps_ <= early_steps].mean()
             firsts[seed] = ret[_window(ret.size, frac, False)].mean()
             w = _window(ret.size, frac, True)
             lasts[seed] = ret[w].mean()
@@ -87,6 +93,16 @@ def summarize(results: list[dict], *, best: float = math.inf, worst: float = -ma
             "episodes_per_seed": float(np.mean([len(e) for e in res["episodes"]])),
             "wall_s": res.get("wall_s", float("nan")),
         }
+        if early_steps is not None:
+            e = early[res["agent"]]
+            row["early_steps"] = int(early_steps)
+            row["early"] = float(np.mean(list(e.values()))) if e else float("nan")
+            row["early_ci95"] = bootstrap_ci(list(e.values()), low=worst, high=best)
+            ref_e = early.get(reference, {})
+            if res["agent"] != reference and ref_e:
+                d = [e[s] - ref_e[s] for s in sorted(set(e) & set(ref_e))]
+                row["early_minus_reference"] = float(np.mean(d)) if d else float("nan")
+                row["early_minus_reference_ci95"] = bootstrap_ci(d, low=worst - best, high=best - worst)
         row["last_10pct_notebook_unit"] = gamma * row["last_10pct"]
         row["first_10pct_notebook_unit"] = gamma * row["first_10pct"]
         for name in OUTCOMES.values():
@@ -268,12 +284,23 @@ def write_table(rows: list[dict], path: Path, *, gamma: float, best: float) -> s
         "| final max abs(Xi − Q*) | wall time |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    if rows and "early" in rows[0]:
+        k = rows[0]["early_steps"]
+        lines[0] = lines[0].replace("| last 10% [95% CI] |", f"| first {k:,} steps [95% CI] | first {k:,} steps − DQN, "
+                                    "per seed | last 10% [95% CI] |")
+        lines[1] = "|---|---|---|---|---|---|---|---|---|---|---|---|"
     for r in rows:
         diff = "—"
         if "last_10pct_minus_reference" in r:
             diff = f"{r['last_10pct_minus_reference']:+.2f} {_ci(r['last_10pct_minus_reference_ci95'])}"
+        early = ""
+        if "early" in r:
+            ed = "—"
+            if "early_minus_reference" in r:
+                ed = f"{r['early_minus_reference']:+.2f} {_ci(r['early_minus_reference_ci95'])}"
+            early = f"{r['early']:.3f} {_ci(r['early_ci95'])} | {ed} | "
         lines.append(
-            f"| {r['agent']} | {r['first_10pct']:.3f} {_ci(r['first_10pct_ci95'])} | {r['last_10pct']:.3f} "
+            f"| {r['agent']} | {r['first_10pct']:.3f} {_ci(r['first_10pct_ci95'])} | {early}{r['last_10pct']:.3f} "
             f"{_ci(r['last_10pct_ci95'])} | {r['last_10pct_notebook_unit']:.3f} | "
             f"{r['last_10pct_bucket']:.0%} / {r['last_10pct_shark']:.0%} / {r['last_10pct_timeout']:.0%} | {diff} | "
             f"{r['episodes_per_seed']:.0f} | {r['final_e_q']:.3f} | {r['final_planner_error']:.3f} | {r['wall_s']:.0f} s |")
