@@ -1,5 +1,5 @@
 # The quick Goldfish study (README's main job): same agents and settings, 3 seeds and
-# 150k steps per seed instead of 5 and 2.1M (about 2 minutes on 2 cores).
+# 150k steps per seed instead of 5 and 2.1M (154 s on the 2-core dev machine).
 defaults: [goldfish_study]
 study:
   seeds: 3
