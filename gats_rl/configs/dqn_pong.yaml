@@ -23,6 +23,16 @@ collector:
   frames_per_batch: 16
   init_random_frames: 50000  # Mnih: replay start size 50,000 (uniform random policy)
   num_workers: 1
+  backend: direct            # direct (this process) | process (TorchRL multi-process workers) | ray (Ray actors, pip install -e '.[ray]')
+  sync_every: 1              # send the learner's weights to the workers every this many batches
+  worker_threads: 1          # intra-op threads per worker (OMP_NUM_THREADS inside workers)
+  log_checksum: false        # write "policy_checksum" (sum of the acting policy's weights) into each transition
+  ray:
+    address: null            # null: start a local cluster; "auto" or "ray://host:10001": join an existing one
+    num_cpus: null           # CPUs of a local cluster (null: all)
+    num_cpus_per_worker: 1
+    memory_per_worker_gb: 2
+    include_dashboard: false
 exploration:
   eps_init: 1.0              # Mnih: initial exploration 1
   eps_end: 0.01              # van Hasselt 2016 (tuned): 0.01 (Mnih: 0.1)

@@ -162,13 +162,22 @@ class TreeSearchPolicy(TensorDictModuleBase):
 
 
 class PlanningSwitch(TensorDictModuleBase):
-    """Acts with ``q`` until ``ready()`` is true, then with ``planner`` (same keys): the
-    authors' code plans only after a warm-up (``planner.start_frames``)."""
+    """Acts with ``q`` until the switch is on, then with ``planner`` (same keys): the
+    authors' code plans only after a warm-up (``planner.start_frames``).
 
-    def __init__(self, q: TensorDictModuleBase, planner: TensorDictModuleBase, ready):
+    The switch is the bool buffer ``active`` (set it with :meth:`set_active`), so that it
+    travels with the weights to collector workers in other processes; or, when given,
+    the callable ``ready()`` (in this process only)."""
+
+    def __init__(self, q: TensorDictModuleBase, planner: TensorDictModuleBase, ready=None):
         super().__init__()
         self.q, self.planner, self.ready = q, planner, ready
+        self.register_buffer("active", torch.zeros((), dtype=torch.bool))
         self.in_keys, self.out_keys = planner.in_keys, planner.out_keys
 
+    def set_active(self, on: bool) -> None:
+        self.active.fill_(bool(on))
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self.planner(tensordict) if self.ready() else self.q(tensordict)
+        on = self.ready() if self.ready is not None else bool(self.active)
+        return self.planner(tensordict) if on else self.q(tensordict)

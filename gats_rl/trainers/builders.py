@@ -13,8 +13,8 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector, MultiSyncCollector
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import EGreedyModule
 
@@ -33,6 +33,10 @@ __all__ = [
     "evaluate_policy",
     "make_buffer",
     "make_collector",
+    "collector_backend",
+    "COLLECTOR_BACKENDS",
+    "WeightChecksum",
+    "label_workers",
     "make_dyna",
     "make_egreedy",
     "make_model_env",
@@ -60,30 +64,144 @@ def make_egreedy(cfg: dict, action_spec, *, eps: float | None = None) -> EGreedy
 
 
 class _EnvFactory:
-    """Picklable env constructor for multi-process collectors."""
+    """Picklable env constructor for collector workers (spawned processes or Ray actors).
 
-    def __init__(self, cfg, seed):
-        self.cfg, self.seed = cfg, seed
+    It runs in the worker, so it also sets the worker's intra-op threads
+    (``collector.worker_threads``, default 1): small networks on several workers of a few
+    cores only lose to threads that contend."""
+
+    def __init__(self, cfg, seed, threads: int | None = 1):
+        self.cfg, self.seed, self.threads = cfg, seed, threads
 
     def __call__(self):
+        if self.threads:
+            torch.set_num_threads(int(self.threads))
         return make_env(self.cfg, seed=self.seed)
 
 
-def make_collector(cfg: dict, env, policy, *, frames_done: int = 0):
-    """A TorchRL ``Collector`` (``MultiSyncCollector`` for ``collector.num_workers > 1``) of
-    ``policy`` on ``env`` for what is left of ``collector.total_frames`` after ``frames_done``."""
+#: ``collector.backend`` values: one process, TorchRL's multi-process collector, Ray actors.
+COLLECTOR_BACKENDS = ("direct", "process", "ray")
+
+
+def collector_backend(cfg: dict) -> tuple[str, int]:
+    """``(backend, workers)`` of ``cfg["collector"]``; ``num_workers > 1`` without a backend
+    means ``process`` (what older presets meant)."""
     c = cfg["collector"]
+    workers = int(c.get("num_workers", 1) or 1)
+    backend = c.get("backend") or ("process" if workers > 1 else "direct")
+    if backend not in COLLECTOR_BACKENDS:
+        raise ValueError(f"collector.backend must be one of {COLLECTOR_BACKENDS}, got {backend!r}")
+    if backend == "direct" and workers != 1:
+        raise ValueError(f"collector.backend 'direct' runs one worker in this process, got collector.num_workers="
+                         f"{workers}: use backend 'process' or 'ray' for several")
+    if backend != "direct" and int(c["frames_per_batch"]) % workers:
+        raise ValueError(f"collector.frames_per_batch ({c['frames_per_batch']}) must be a multiple of "
+                         f"collector.num_workers ({workers}): each worker collects an equal share of a batch")
+    if backend == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            raise ValueError("collector.backend 'ray' needs Ray, which is not installed: pip install -e '.[ray]' "
+                             "(or pip install 'ray>=2.50')")
+    return backend, workers
+
+
+def ray_init_config(cfg: dict) -> dict:
+    """``ray.init`` keywords from ``collector.ray``: a local cluster of ``num_cpus`` with no
+    dashboard by default, or an existing one at ``address`` ("auto", "ray://host:10001")."""
+    r = dict(cfg["collector"].get("ray") or {})
+    threads = str(int(cfg["collector"].get("worker_threads", 1) or 1))
+    out = {"include_dashboard": bool(r.get("include_dashboard", False)), "ignore_reinit_error": True,
+           # Ray's workers get one intra-op thread each unless told otherwise.
+           "runtime_env": {"env_vars": {"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}}}
+    if r.get("address"):
+        out["address"] = r["address"]
+    elif r.get("num_cpus"):
+        out["num_cpus"] = int(r["num_cpus"])
+    return out
+
+
+def make_collector(cfg: dict, env, policy, *, frames_done: int = 0):
+    """A TorchRL ``Collector`` of ``policy`` for what is left of ``collector.total_frames``
+    after ``frames_done``, on ``collector.backend``:
+
+    * ``direct``: one ``Collector`` on ``env``, in this process;
+    * ``process``: ``Collector(backend="process", sync=True)`` (TorchRL's
+      ``MultiSyncCollector``): ``collector.num_workers`` spawned processes, each with its own
+      env (seeds ``seed + 1000 * (i + 1)``) and a copy of the policy whose weights share
+      memory with this process's;
+    * ``ray``: ``Collector(backend="ray", sync=True)`` (TorchRL's ``RayCollector``): one Ray
+      actor per worker (``collector.ray.num_cpus_per_worker`` CPUs each), weights sent on
+      :meth:`update_policy_weights_`.
+
+    Several workers yield one batch ``[workers, envs, frames_per_batch / (workers * envs)]``
+    per iteration, every worker's share of it.
+    """
+    c = cfg["collector"]
+    backend, workers = collector_backend(cfg)
     init_random = max(0, int(c.get("init_random_frames") or 0) - frames_done)
     kwargs = dict(frames_per_batch=int(c["frames_per_batch"]), total_frames=int(c["total_frames"]) - frames_done,
                   init_random_frames=init_random or None, device=torch.device(cfg.get("device") or "cpu"),
                   storing_device="cpu",
                   # The policies here need no env transforms (a planner holds its own model env).
                   auto_register_policy_transforms=False)
-    workers = int(c.get("num_workers", 1))
-    if workers > 1:  # (MultiSyncCollector takes no track_traj_ids: its workers always track them)
-        seed = int(cfg.get("seed", 0))
-        return MultiSyncCollector([_EnvFactory(cfg, seed + 1000 * (i + 1)) for i in range(workers)], policy, **kwargs)
-    return Collector(env, policy, track_traj_ids=False, **kwargs)
+    if backend == "direct":
+        return Collector(env, policy, track_traj_ids=False, **kwargs)
+    seed = int(cfg.get("seed", 0))
+    threads = c.get("worker_threads", 1)
+    factories = [_EnvFactory(cfg, seed + 1000 * (i + 1), threads) for i in range(workers)]
+    if backend == "process":
+        # (the multi-process collector takes no track_traj_ids: its workers always track them)
+        return Collector(factories, policy, backend="process", num_collectors=workers, sync=True, **kwargs)
+    r = dict(c.get("ray") or {})
+    # RayCollector passes these to the Collector inside each actor, not to itself.
+    inner = {"auto_register_policy_transforms": kwargs.pop("auto_register_policy_transforms")}
+    if kwargs["init_random_frames"] is None:
+        kwargs.pop("init_random_frames")
+    options = {"ray_init_config": ray_init_config(cfg), "collector_kwargs": inner,
+               "remote_configs": {"num_cpus": float(r.get("num_cpus_per_worker", 1)),
+                                  "memory": int(float(r.get("memory_per_worker_gb", 2)) * 2**30)}}
+    collector = Collector(factories, policy, backend="ray", num_collectors=workers, sync=True,
+                          backend_options=options, **kwargs)
+    # Ray's first weight sync is lazy: send the current weights before the first batch.
+    collector.update_policy_weights_()
+    return collector
+
+
+class WeightChecksum(TensorDictModuleBase):
+    """A last policy stage that writes ``out_key`` (float64 ``[*B, 1]``): the sum of every
+    parameter of ``module``, as the policy that acted saw them. In a batch from several
+    collector workers it shows which weights each worker planned with (on
+    ``collector.log_checksum``; the scale-out tests compare it with the learner's)."""
+
+    def __init__(self, module: torch.nn.Module, out_key="policy_checksum"):
+        super().__init__()
+        self.module, self.out_key = module, out_key
+        self.in_keys, self.out_keys = [], [out_key]
+
+    @torch.no_grad()
+    def checksum(self) -> float:
+        return float(sum(p.detach().double().sum() for p in self.module.parameters()))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        value = torch.full((*tensordict.batch_size, 1), self.checksum(), dtype=torch.float64)
+        tensordict.set(self.out_key, value)
+        return tensordict
+
+
+def label_workers(data: TensorDictBase, workers: int, offset: int) -> TensorDictBase:
+    """A batch ``[workers, ...]`` from several collector workers, labelled: ``("collector",
+    "worker")`` is the worker of each transition, and ``("collector", "traj_ids")`` becomes
+    ``offset + id * workers + worker``. TorchRL's multi-process workers draw their ids from one
+    shared counter, but Ray's each count from 0, and a resumed collector starts again at 0:
+    this keeps ids unique across workers and across a resume (``offset``: one past the
+    largest id before it)."""
+    shape = data.batch_size
+    w = torch.arange(workers).view(workers, *([1] * (len(shape) - 1))).expand(shape)
+    data.set(("collector", "worker"), w.clone())
+    tid = data.get(("collector", "traj_ids"))
+    data.set(("collector", "traj_ids"), offset + tid * workers + w)
+    return data
 
 
 def pixel_key(cfg: dict) -> str | None:

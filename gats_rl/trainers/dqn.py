@@ -1,7 +1,8 @@
 """DQN / Double DQN on TorchRL parts, for Atari and the Goldfish gridworld.
 
 The loop is the one of TorchRL's ``sota-implementations/dqn``: a ``Collector``
-(``MultiSyncCollector`` with several workers) runs an epsilon-greedy
+(on ``collector.backend``: in this process, on TorchRL's multi-process workers, or on
+Ray actors; see ``docs/scaling.md``) runs an epsilon-greedy
 ``QValueActor``; batches go to a ``TensorDictReplayBuffer``; ``DQNLoss`` (with
 ``double_dqn``) and a ``HardUpdate``/``SoftUpdate`` target network learn from
 uniform samples. What is added here: checkpoints that resume a killed run,
@@ -45,8 +46,11 @@ from gats_rl.data.persist import load_buffer, save_buffer
 from gats_rl.envs.factory import make_env
 from gats_rl.schema import validate_config
 from gats_rl.trainers.builders import (
+    WeightChecksum,
     buffer_capacity,
+    collector_backend,
     evaluate_policy,
+    label_workers,
     make_buffer,
     make_collector,
     make_egreedy,
@@ -59,7 +63,11 @@ __all__ = ["DQNTrainer", "train_dqn", "TrainingInterrupted", "RESUMABLE_CHANGES"
            "make_env", "make_q_network", "make_optimizer", "load_dqn_policy"]
 
 #: Settings that may change between a checkpoint and its resumed run.
-RESUMABLE_CHANGES = ("collector.total_frames", "logger", "checkpoint", "eval", "run_dir", "device")
+RESUMABLE_CHANGES = ("collector.total_frames", "logger", "checkpoint", "eval", "run_dir", "device",
+                     # Where and how many workers collect is not what is learned: a run may
+                     # resume on another backend or worker count.
+                     "collector.backend", "collector.num_workers", "collector.sync_every",
+                     "collector.worker_threads", "collector.log_checksum", "collector.ray")
 
 
 class TrainingInterrupted(RuntimeError):
@@ -100,11 +108,17 @@ class DQNTrainer:
         self.greedy = make_egreedy(cfg, self.env.action_spec)
         # What picks the greedy action: Q itself here, a tree-search planner in GATS.
         self.actor = self._make_actor()
-        self.policy = TensorDictSequential(self.actor, self.greedy)
+        stages = [self.actor, self.greedy]
+        if cfg["collector"].get("log_checksum", False):
+            self.checksum = WeightChecksum(self.actor)
+            stages.append(self.checksum)
+        self.policy = TensorDictSequential(*stages)
+        self.backend, self.num_workers = collector_backend(self.cfg)
         self.learner = DQNLearner(self.q, self.env.action_spec, cfg)
         self.buffer = make_buffer(cfg, scratch_dir=self.run_dir / "buffer_storage")
         self.counters = {"frames": 0, "updates": 0, "episodes": 0, "update_credit": 0.0, "evals": 0,
-                         "last_eval_frames": 0, "last_ckpt_frames": 0, "wall_time": 0.0}
+                         "last_eval_frames": 0, "last_ckpt_frames": 0, "wall_time": 0.0, "batches": 0,
+                         "weight_syncs": 0, "traj_id_offset": 0}
         self.episode_log: list[tuple[int, int, float, float]] = []  # (episode, frames, return, raw return)
         self.eval_log: list[tuple[int, float]] = []
         self._logger = None
@@ -211,6 +225,9 @@ class DQNTrainer:
     def _sample_batch(self):
         return self.buffer.sample().to(self.device)
 
+    def _before_collect(self) -> None:
+        """Called once before the collector is built (GATS sets its planning switch here)."""
+
     def _after_batch(self, data) -> None:
         """Called after each collected batch is stored (GATS stores its generated transitions here)."""
 
@@ -244,6 +261,10 @@ class DQNTrainer:
         ckpt_every = int(cfg["checkpoint"].get("every_frames", 0) or 0)
         if self.counters["frames"] >= total:
             return self.summary()
+        self._before_collect()
+        sync_every = int(ccfg.get("sync_every", 1) or 1)
+        # Trajectory ids of this collector start after every id stored before (a resume).
+        self._traj_offset_at_start = int(self.counters.get("traj_id_offset", 0))
         collector = self._make_collector()
         # Redraw less often when the bar goes to a file (CI logs, nohup).
         bar = tqdm(total=total, initial=self.counters["frames"], unit="frame", dynamic_ncols=True,
@@ -254,8 +275,13 @@ class DQNTrainer:
         try:
             t_batch = time.time()
             for data in collector:
+                if self.backend != "direct":
+                    data = label_workers(data, self.num_workers, self._traj_offset_at_start)
+                    self.counters["traj_id_offset"] = max(self.counters["traj_id_offset"],
+                                                          int(data["collector", "traj_ids"].max()) + 1)
                 data = data.reshape(-1)
                 n = data.numel()
+                self.counters["batches"] += 1
                 # The policy's outputs are recomputed by the loss: no need to store them.
                 self.buffer.extend(data.exclude(*self.policy_output_keys))
                 self.counters["frames"] += n
@@ -269,7 +295,11 @@ class DQNTrainer:
                     k, self.counters["update_credit"] = updates_earned(self.counters["update_credit"], frames, n,
                                                                        update_every, learning_starts)
                     loss = self._update(k)
+                if self.backend != "direct" and self.counters["batches"] % sync_every == 0:
+                    # The learner's weights to the workers (process backend: in place, into
+                    # the memory the workers' policies read; Ray: sent to each actor).
                     collector.update_policy_weights_()
+                    self.counters["weight_syncs"] += 1
                 self.counters["wall_time"] = wall0 + (time.time() - t_start)
                 if loss is not None:
                     self._log("train/loss", loss, frames)

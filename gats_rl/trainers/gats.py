@@ -81,16 +81,34 @@ class GATSTrainer(DQNTrainer):
         # Evaluation acts greedily on Xi: no optimism bonus, and the Dyna stage (recording
         # off during evaluate) only drops the tree.
         self.eval_actor = TensorDictSequential(self.planner, self.dyna) if self.dyna is not None else self.planner
-        start = int(self.cfg["planner"].get("start_frames", 0) or 0)
-        if start > 0:
-            actor = PlanningSwitch(self.q, actor, lambda: self.counters["frames"] >= start)
+        from gats_rl.trainers.builders import collector_backend
+
+        backend, _ = collector_backend(self.cfg)
+        if self.dyna is not None and backend != "direct":
+            raise ValueError(
+                f"dyna.enabled with collector.backend {backend!r} is not supported yet: the workers' planners "
+                "would pick the generated transitions in their own processes, away from the learner's Dyna "
+                "buffer. Use collector.backend=direct for GATS + Dyna-Q.")
+        self.switch = None
+        self.start_frames = int(self.cfg["planner"].get("start_frames", 0) or 0)
+        if self.start_frames > 0:
+            # A buffer, not a callable on this trainer: it reaches remote workers with the weights.
+            actor = self.switch = PlanningSwitch(self.q, actor)
         return actor
+
+    def _before_collect(self) -> None:
+        self._update_switch()
+
+    def _update_switch(self) -> None:
+        if self.switch is not None:
+            self.switch.set_active(self.counters["frames"] >= self.start_frames)
 
     def _after_update(self, batch) -> None:
         if self.bonus is not None:
             update_bonus_network(self.bonus, self.c_learner, batch)
 
     def _after_batch(self, data) -> None:
+        self._update_switch()
         if self.world_model is None:
             return
         wcfg = self.cfg["world_model"]

@@ -151,10 +151,11 @@ def test_dqn_pong_smoke(tmp_path):
 
 
 def test_two_collector_workers_count_every_frame_once_and_resume(tmp_path):
-    """collector.num_workers=2 runs TorchRL's MultiSyncCollector: every frame is stored
-    once, both workers' envs contribute, the weights reach the workers, and a resume
-    continues the counters."""
-    args = [*SMALL, "collector.num_workers=2", "collector.total_frames=1024", "collector.init_random_frames=256",
+    """collector.backend=process with 2 workers runs TorchRL's multi-process collector: every
+    frame is stored once, both workers' envs contribute, the weights reach the workers, and a
+    resume continues the counters."""
+    args = [*SMALL, "collector.backend=process", "collector.num_workers=2", "collector.total_frames=1024",
+            "collector.init_random_frames=256",
             "updates.learning_starts=256", "eval.every_frames=0", "checkpoint.every_frames=512"]
     trainer = DQNTrainer(small_cfg(*args[len(SMALL):]), tmp_path / "run")
     summary = trainer.train()
