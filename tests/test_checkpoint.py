@@ -191,3 +191,67 @@ def test_a_killed_gdm_run_resumes_at_its_checkpoint_with_logs_cut_back(data, tmp
     for name, rows in _scalars(run).items():
         steps = [s for s, _ in rows]
         assert steps == sorted(set(steps)), f"{name} logs a step twice"
+
+
+def test_crash_point_exits_on_the_nth_visit_of_its_label_only(monkeypatch):
+    """In process, with ``os._exit`` replaced: the hook the kill tests drive."""
+    import gats_rl.checkpoint as ck
+
+    exits = []
+    monkeypatch.setattr(ck.os, "_exit", lambda code: exits.append(code))
+    monkeypatch.setattr(ck, "_CRASH_COUNTS", {})
+    monkeypatch.delenv("GATS_RL_CRASH_AT", raising=False)
+    ck.crash_point("save")
+    assert exits == []
+    monkeypatch.setenv("GATS_RL_CRASH_AT", "save:3")
+    for _ in range(2):
+        ck.crash_point("save")
+        ck.crash_point("load")  # another label never counts
+    assert exits == []
+    ck.crash_point("save")
+    assert exits == [86]
+    monkeypatch.setenv("GATS_RL_CRASH_AT", "before_folder:buffer")  # a label with a colon, no count: the 1st
+    ck.crash_point("before_folder")
+    assert exits == [86]
+    ck.crash_point("before_folder:buffer")
+    assert exits == [86, 86]
+
+
+def test_check_config_compatible_names_every_difference_outside_the_mutable_settings():
+    from gats_rl.checkpoint import check_config_compatible
+
+    saved = {"a": {"b": 1, "c": [1, 2]}, "lr": 0.1, "collector": {"total_frames": 10}}
+    check_config_compatible(saved, {"a": {"b": 1, "c": [1, 2]}, "lr": 0.1, "collector": {"total_frames": 99}},
+                            mutable=("collector.total_frames",))
+    with pytest.raises(ValueError) as err:
+        check_config_compatible(saved, {"a": {"b": 2, "c": [1, 2], "new": 0}, "lr": 0.1,
+                                        "collector": {"total_frames": 10}}, mutable=("collector",))
+    msg = str(err.value)
+    assert "a.b: checkpoint has 1, config has 2" in msg and "a.new: checkpoint has '<missing>', config has 0" in msg
+    assert "lr" not in msg and "start a new run directory" in msg
+    # a mutable prefix covers its sub-keys but not a longer sibling name
+    with pytest.raises(ValueError, match="collector_x"):
+        check_config_compatible({"collector_x": 1}, {"collector_x": 2}, mutable=("collector",))
+    # an added setting: its absence means the given value, on either side
+    check_config_compatible({"a": {"b": 1}}, {"a": {"b": 1, "new": False}}, mutable=(), added={"a.new": False})
+    check_config_compatible({"a": {"b": 1, "new": False}}, {"a": {"b": 1}}, mutable=(), added={"a.new": False})
+    with pytest.raises(ValueError, match="a.new: checkpoint has False, config has True"):
+        check_config_compatible({"a": {"b": 1}}, {"a": {"b": 1, "new": True}}, mutable=(), added={"a.new": False})
+
+
+def test_state_folder_and_recover_dir(tmp_path):
+    from gats_rl.checkpoint import CheckpointError, recover_dir, state_folder
+
+    run = tmp_path / "run"
+    (run / "state" / "v1" / "buffer").mkdir(parents=True)
+    assert state_folder(run, {"folders": {"buffer": "state/v1/buffer"}}, "buffer") == run / "state" / "v1" / "buffer"
+    assert state_folder(run, {"folders": {}}, "buffer") is None and state_folder(run, {}, "buffer") is None
+    for bad in ("/etc", "state/../../x", "other/v1/buffer"):
+        with pytest.raises(CheckpointError, match="not a version folder inside"):
+            state_folder(run, {"folders": {"buffer": bad}}, "buffer")
+    # recover_dir: a folder caught mid-swap (only "NAME.old" left) comes back; otherwise nothing moves
+    (run / "buf.old").mkdir()
+    assert recover_dir(run / "buf") == run / "buf" and (run / "buf").is_dir() and not (run / "buf.old").exists()
+    (run / "buf.old").mkdir()
+    recover_dir(run / "buf")
+    assert (run / "buf.old").is_dir()  # both exist: the current one wins, the old one stays for clean-up

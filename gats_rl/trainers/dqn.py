@@ -109,6 +109,9 @@ class DQNTrainer:
         # What picks the greedy action: Q itself here, a tree-search planner in GATS.
         self.actor = self._make_actor()
         stages = [self.actor, self.greedy]
+        self.checksum = None
+        #: (batch count, checksum of the weights sent) at every weight sync, with log_checksum.
+        self.sync_log: list[tuple[int, float]] = []
         if cfg["collector"].get("log_checksum", False):
             self.checksum = WeightChecksum(self.actor)
             stages.append(self.checksum)
@@ -300,6 +303,8 @@ class DQNTrainer:
                     # the memory the workers' policies read; Ray: sent to each actor).
                     collector.update_policy_weights_()
                     self.counters["weight_syncs"] += 1
+                    if self.checksum is not None:  # what the workers act with from the next batch on
+                        self.sync_log.append((self.counters["batches"], self.checksum.checksum()))
                 self.counters["wall_time"] = wall0 + (time.time() - t_start)
                 if loss is not None:
                     self._log("train/loss", loss, frames)

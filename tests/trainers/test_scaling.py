@@ -1,0 +1,116 @@
+"""Collection on several workers: TorchRL's multi-process collector and Ray actors, for
+DQN and GATS-2 on Goldfish. Every frame is counted once and stored once, both workers
+contribute, trajectory ids never collide (across workers and across a resume), and the
+workers act with the learner's weights as of the last sync (a checksum every transition
+carries)."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import pytest
+import torch
+
+from gats_rl.config import load_config
+from gats_rl.trainers.dqn import DQNTrainer, TrainingInterrupted
+from gats_rl.trainers.gats import GATSTrainer
+from tests.helpers import SMALL_GOLDFISH
+
+HAS_RAY = importlib.util.find_spec("ray") is not None
+needs_ray = pytest.mark.skipif(not HAS_RAY, reason="ray is not installed (pip install -e '.[ray]')")
+
+RUN = [*SMALL_GOLDFISH, "env.num_envs=4", "collector.frames_per_batch=64", "collector.total_frames=768",
+       "collector.init_random_frames=128", "updates.learning_starts=128", "exploration.annealing_frames=2000",
+       "updates.target_update_interval=100", "eval.every_frames=0", "logger.progress=false",
+       "checkpoint.every_frames=0", "collector.num_workers=2", "collector.log_checksum=true",
+       "collector.ray.num_cpus=2"]
+
+
+def recording(trainer_cls):
+    class Recording(trainer_cls):
+        """Keeps, per batch, the checksums the workers wrote and the learner's at that time."""
+
+        def _after_batch(self, data):
+            self.seen = getattr(self, "seen", [])
+            self.planned = getattr(self, "planned", []) + ["plan_value" in data.keys()]
+            self.seen.append((self.counters["batches"], data["policy_checksum"].reshape(-1).unique().tolist(),
+                              self.checksum.checksum()))
+            super()._after_batch(data)
+
+    return Recording
+
+
+def check_run(trainer, summary, total, sync_every):
+    assert summary["frames"] == total and len(trainer.buffer) == total  # counted once, stored once
+    stored = trainer.buffer[torch.arange(total)]
+    worker = stored["collector", "worker"]
+    assert worker.unique().tolist() == [0, 1] and int((worker == 0).sum()) == total // 2
+    ids = stored["collector", "traj_ids"]
+    for t in ids.unique():  # a trajectory id belongs to one worker only
+        assert worker[ids == t].unique().numel() == 1
+    assert ids.unique().numel() >= 2 * 4  # at least one trajectory per env of each worker
+    # The workers act with the weights of the last sync (checksum of what was sent).
+    assert summary["updates"] > 0 and len(trainer.sync_log) == summary["batches"] // sync_every
+    # before the first logged sync, the workers hold the initial weights (the learner's
+    # checksum at the first batch: updates come after it)
+    sent = {0: trainer.seen[0][2], **dict(trainer.sync_log)}
+    changed = 0
+    random_batches = 128 // 64  # collector.init_random_frames: a random policy writes no checksum
+    assert all(sums == [0.0] for _, sums, _ in trainer.seen[:random_batches])
+    for batch, worker_sums, _ in trainer.seen[random_batches:]:
+        last_sync = max(b for b in sent if b < batch)
+        assert worker_sums == pytest.approx([sent[last_sync]] * len(worker_sums), rel=0, abs=1e-9), batch
+        changed += sent[last_sync] != trainer.seen[0][2]
+    assert changed > 0  # the weights did change between syncs, and the workers followed
+
+
+@pytest.mark.parametrize("backend", ["process", pytest.param("ray", marks=needs_ray)])
+def test_dqn_on_two_workers_counts_stores_labels_and_syncs_exactly(tmp_path, backend):
+    cfg = load_config("dqn_goldfish", [*RUN, f"collector.backend={backend}"])
+    trainer = recording(DQNTrainer)(cfg, tmp_path / "run")
+    check_run(trainer, trainer.train(), 768, 1)
+
+
+@pytest.mark.parametrize("backend, sync_every", [("process", 1), pytest.param("ray", 2, marks=needs_ray)])
+def test_gats2_planner_on_two_workers_plans_with_the_synced_weights(tmp_path, backend, sync_every):
+    cfg = load_config("gats_goldfish", [*RUN, f"collector.backend={backend}", f"collector.sync_every={sync_every}"])
+    trainer = recording(GATSTrainer)(cfg, tmp_path / "run")
+    summary = trainer.train()
+    assert summary["planner_depth"] == 2
+    check_run(trainer, summary, 768, sync_every)
+    assert all(trainer.planned)  # every batch came from the workers' planners (their Xi is in it)
+
+
+@pytest.mark.parametrize("backend", ["process", pytest.param("ray", marks=needs_ray)])
+def test_a_killed_multi_worker_run_resumes_its_counters_and_new_trajectory_ids(tmp_path, backend):
+    args = [*RUN, f"collector.backend={backend}", "checkpoint.every_frames=256", "checkpoint.save_buffer=true"]
+
+    def crash(counters):
+        if counters["frames"] >= 448:
+            raise TrainingInterrupted("simulated kill")
+
+    with pytest.raises(TrainingInterrupted):
+        DQNTrainer(load_config("dqn_goldfish", args), tmp_path / "run", stop_hook=crash).train()
+    resumed = DQNTrainer(load_config("dqn_goldfish", args), tmp_path / "run", resume=True)
+    assert resumed.counters["frames"] == 256 and len(resumed.buffer) == 256
+    before = resumed.buffer[torch.arange(256)]["collector", "traj_ids"]
+    assert resumed.counters["traj_id_offset"] == int(before.max()) + 1
+    summary = resumed.train()
+    assert summary["frames"] == 768 and len(resumed.buffer) == 768
+    after = resumed.buffer[torch.arange(256, 768)]["collector", "traj_ids"]
+    assert int(after.min()) > int(before.max())  # ids after the resume do not reuse earlier ones
+
+
+def test_bad_collector_settings_say_what_is_allowed(tmp_path, monkeypatch):
+    with pytest.raises(ValueError, match="collector.backend 'direct' runs one worker .* got collector.num_workers=2"):
+        DQNTrainer(load_config("dqn_goldfish", [*RUN, "collector.backend=direct"]), tmp_path / "a")
+    with pytest.raises(ValueError, match=r"frames_per_batch \(63\) must be a multiple of collector.num_workers \(2\)"):
+        DQNTrainer(load_config("dqn_goldfish", [*RUN, "collector.backend=process", "collector.frames_per_batch=63"]),
+                   tmp_path / "b")
+    with pytest.raises(ValueError, match="dyna.enabled with collector.backend 'process' is not supported yet"):
+        GATSTrainer(load_config("gats_goldfish", [*RUN, "collector.backend=process", "dyna.enabled=true"]),
+                    tmp_path / "c")
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
+    with pytest.raises(ValueError, match=r"needs Ray, which is not installed: pip install -e '\.\[ray\]'"):
+        DQNTrainer(load_config("dqn_goldfish", [*RUN, "collector.backend=ray"]), tmp_path / "d")
