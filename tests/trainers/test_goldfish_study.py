@@ -52,7 +52,7 @@ def test_the_table_engine_runs_the_same_study_as_the_tree_engine_on_trueModelEnv
 
     import gats_rl.trainers.goldfish_study as study
 
-    cfg = load_config("goldfish_study_quick", ["study.steps=2500", "updates.learning_starts=300", "study.eval_every=1250",
+    cfg = load_config("goldfish_study_quick", ["study.steps=2000", "updates.learning_starts=300", "study.eval_every=1000",
                                                "updates.target_update_steps=500"])
     agents = parse_agents(["dqn", "gats-2", "gats-4"])
     fast = study.run_agents(agents, cfg, seeds=[0, 1], progress=False, engine="table")

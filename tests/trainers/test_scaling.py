@@ -64,9 +64,9 @@ def check_run(trainer, summary, total, sync_every):
     assert changed > 0  # the weights did change between syncs, and the workers followed
 
 
-@pytest.mark.parametrize("backend", ["process", pytest.param("ray", marks=needs_ray)])
-def test_dqn_on_two_workers_counts_stores_labels_and_syncs_exactly(tmp_path, backend):
-    cfg = load_config("dqn_goldfish", [*RUN, f"collector.backend={backend}"])
+def test_dqn_on_two_workers_counts_stores_labels_and_syncs_exactly(tmp_path):
+    """(DQN on Ray is checked by the kill-and-resume test; GATS-2 on Ray by the full check.)"""
+    cfg = load_config("dqn_goldfish", [*RUN, "collector.backend=process"])
     trainer = recording(DQNTrainer)(cfg, tmp_path / "run")
     check_run(trainer, trainer.train(), 768, 1)
 
@@ -97,8 +97,13 @@ def test_a_killed_multi_worker_run_resumes_its_counters_and_new_trajectory_ids(t
     assert resumed.counters["traj_id_offset"] == int(before.max()) + 1
     summary = resumed.train()
     assert summary["frames"] == 768 and len(resumed.buffer) == 768
-    after = resumed.buffer[torch.arange(256, 768)]["collector", "traj_ids"]
+    stored = resumed.buffer[torch.arange(768)]
+    after = stored["collector", "traj_ids"][256:]
     assert int(after.min()) > int(before.max())  # ids after the resume do not reuse earlier ones
+    worker = stored["collector", "worker"]
+    assert int((worker == 0).sum()) == int((worker == 1).sum()) == 384  # both workers, half each
+    for t in stored["collector", "traj_ids"].unique():
+        assert worker[stored["collector", "traj_ids"] == t].unique().numel() == 1
 
 
 def test_bad_collector_settings_say_what_is_allowed(tmp_path, monkeypatch):
