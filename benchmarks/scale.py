@@ -26,14 +26,22 @@ import tempfile
 import time
 
 import torch
-from _common import Column, default_out, make_parser, print_table, spread_cell, summary, write_results
+from _common import (
+    Column,
+    default_out,
+    make_parser,
+    print_table,
+    spread_cell,
+    summary,
+    write_results,
+)
 
 from gats_rl.config import load_config
 from gats_rl.trainers.builders import make_collector
 from gats_rl.trainers.gats import GATSTrainer
 
 CASES = {
-    # name: (preset, overrides, frames per batch for 2 workers, batches timed)
+    # name: (preset, overrides, frames per batch)
     "goldfish-1": ("gats_goldfish", ["planner.depth=1", "env.num_envs=4"], 64),
     "goldfish-2": ("gats_goldfish", ["planner.depth=2", "env.num_envs=4"], 64),
     "pong-1": ("gats_pong", ["planner.depth=1", "planner.start_frames=0", "env.num_envs=1", "device=cpu"], 8),

@@ -153,17 +153,23 @@ class GoldfishLayout:
         paid = next_position if self.reward_on == "arrival" else position
         return grid[paid[..., 0], paid[..., 1]]
 
-    def best_and_worst_return(self) -> tuple[float, float]:
-        """The highest and lowest undiscounted episode return any policy can get from the
-        start within ``max_steps`` (exact, by dynamic programming): the range a return,
-        and a confidence interval of a mean return, lies in."""
+    def transition_table(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The true model over every cell (rows of :meth:`all_cells`) and action:
+        ``(next row [C, A] int64, reward [C, A] float64, 1 - terminated [C, A] float64)``."""
         cells = self.all_cells()
         grid = self.terminal_grid()
         steps = [self.transition(cells, torch.full((cells.shape[0],), a), grid) for a in range(len(ACTION_DELTAS))]
         nxt = torch.stack([self.cell_index(s[0]) for s in steps], 1)
         reward = torch.stack([s[1] for s in steps], 1).double()
         cont = (~torch.stack([s[2] for s in steps], 1)).double()
-        best = torch.zeros(cells.shape[0], dtype=torch.float64)
+        return nxt, reward, cont
+
+    def best_and_worst_return(self) -> tuple[float, float]:
+        """The highest and lowest undiscounted episode return any policy can get from the
+        start within ``max_steps`` (exact, by dynamic programming): the range a return,
+        and a confidence interval of a mean return, lies in."""
+        nxt, reward, cont = self.transition_table()
+        best = torch.zeros(nxt.shape[0], dtype=torch.float64)
         worst = best.clone()
         for _ in range(self.max_steps):
             best = (reward + cont * best[nxt]).max(-1).values
@@ -192,12 +198,7 @@ class GoldfishLayout:
         and shark cells themselves are never used and are left as computed.
         """
         gamma = self.gamma if gamma is None else gamma
-        pos = self.all_cells()
-        grid = self.terminal_grid()
-        steps = [self.transition(pos, torch.full((pos.shape[0],), a), grid) for a in range(len(ACTION_DELTAS))]
-        nxt_index = torch.stack([self.cell_index(s[0]) for s in steps], 1)
-        reward = torch.stack([s[1] for s in steps], 1).double()
-        cont = (~torch.stack([s[2] for s in steps], 1)).double()
+        nxt_index, reward, cont = self.transition_table()
         q = torch.zeros_like(reward)
         for _ in range(max_iters):
             new = reward + gamma * cont * q.max(-1).values[nxt_index]
