@@ -81,22 +81,28 @@ def test_gats2_planner_on_two_workers_plans_with_the_synced_weights(tmp_path, ba
     assert all(trainer.planned)  # every batch came from the workers' planners (their Xi is in it)
 
 
-@pytest.mark.parametrize("backend", ["process", pytest.param("ray", marks=needs_ray)])
-def test_a_killed_multi_worker_run_resumes_its_counters_and_new_trajectory_ids(tmp_path, backend):
+@pytest.mark.parametrize("backend, trainer_cls", [("process", DQNTrainer), ("process", GATSTrainer),
+                                                  pytest.param("ray", DQNTrainer, marks=needs_ray)])
+def test_a_killed_multi_worker_run_resumes_its_counters_and_new_trajectory_ids(tmp_path, backend, trainer_cls):
     args = [*RUN, f"collector.backend={backend}", "checkpoint.every_frames=256", "checkpoint.save_buffer=true"]
+    preset = "gats_goldfish" if trainer_cls is GATSTrainer else "dqn_goldfish"
 
     def crash(counters):
         if counters["frames"] >= 448:
             raise TrainingInterrupted("simulated kill")
 
     with pytest.raises(TrainingInterrupted):
-        DQNTrainer(load_config("dqn_goldfish", args), tmp_path / "run", stop_hook=crash).train()
-    resumed = DQNTrainer(load_config("dqn_goldfish", args), tmp_path / "run", resume=True)
+        trainer_cls(load_config(preset, args), tmp_path / "run", stop_hook=crash).train()
+    resumed = trainer_cls(load_config(preset, args), tmp_path / "run", resume=True)
+    saved_q = {k: v.clone() for k, v in resumed.q.state_dict().items()}
     assert resumed.counters["frames"] == 256 and len(resumed.buffer) == 256
     before = resumed.buffer[torch.arange(256)]["collector", "traj_ids"]
     assert resumed.counters["traj_id_offset"] == int(before.max()) + 1
     summary = resumed.train()
     assert summary["frames"] == 768 and len(resumed.buffer) == 768
+    # the resumed run learned on from the checkpoint's weights, and its workers acted with them
+    assert any(not torch.equal(v, resumed.q.state_dict()[k]) for k, v in saved_q.items())
+    assert summary["updates"] == (768 - 128) // 4
     stored = resumed.buffer[torch.arange(768)]
     after = stored["collector", "traj_ids"][256:]
     assert int(after.min()) > int(before.max())  # ids after the resume do not reuse earlier ones
