@@ -165,19 +165,38 @@ class PlanningSwitch(TensorDictModuleBase):
     """Acts with ``q`` until the switch is on, then with ``planner`` (same keys): the
     authors' code plans only after a warm-up (``planner.start_frames``).
 
+    Reads what ``planner`` reads; writes ``planner.out_keys`` on both branches, so that a
+    collector, which fixes its batch's keys from one policy call at construction, keeps
+    the planner's outputs once planning starts. Before it does, each planner key of
+    ``warmup_values`` holds the value of a key ``q`` writes: by default
+    ``plan_value`` and ``optimistic_value`` hold Q (the depth-0 tree, no bonus) and
+    ``chosen_plan_value`` holds max Q. Planner keys that neither branch maps (the
+    ``search_tree`` of Dyna-Q, which its stage removes) are left out.
+
     The switch is the bool buffer ``active`` (set it with :meth:`set_active`), so that it
     travels with the weights to collector workers in other processes; or, when given,
     the callable ``ready()`` (in this process only)."""
 
-    def __init__(self, q: TensorDictModuleBase, planner: TensorDictModuleBase, ready=None):
+    DEFAULT_WARMUP_VALUES = {"plan_value": "action_value", "chosen_plan_value": "chosen_action_value",
+                             "optimistic_value": "action_value"}
+
+    def __init__(self, q: TensorDictModuleBase, planner: TensorDictModuleBase, ready=None,
+                 warmup_values: dict | None = None):
         super().__init__()
         self.q, self.planner, self.ready = q, planner, ready
         self.register_buffer("active", torch.zeros((), dtype=torch.bool))
         self.in_keys, self.out_keys = planner.in_keys, planner.out_keys
+        mapping = self.DEFAULT_WARMUP_VALUES if warmup_values is None else warmup_values
+        self.warmup_values = {k: v for k, v in mapping.items() if k in self.out_keys and k not in q.out_keys}
 
     def set_active(self, on: bool) -> None:
         self.active.fill_(bool(on))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         on = self.ready() if self.ready is not None else bool(self.active)
-        return self.planner(tensordict) if on else self.q(tensordict)
+        if on:
+            return self.planner(tensordict)
+        tensordict = self.q(tensordict)
+        for key, source in self.warmup_values.items():
+            tensordict.set(key, tensordict.get(source).clone())
+        return tensordict

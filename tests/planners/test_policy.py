@@ -120,3 +120,35 @@ def test_the_tree_is_an_output_that_the_dyna_stage_consumes():
     assert len(stored) == 1 and stored[0].shape == (5,)
     s, a = stored[0]["state"].squeeze(-1), stored[0]["action"]
     assert torch.equal(stored[0]["next", "reward"].squeeze(-1), rew[s, a])  # true transitions of the model
+
+
+def test_planning_switch_keeps_the_planners_keys_in_a_collectors_batches():
+    """A TorchRL collector fixes its batch's keys from one policy call at construction,
+    while the switch is off: the planner's outputs must still reach the batches once it
+    is on. Before, ``plan_value`` holds Q (the depth-0 tree); after, the planner's Xi."""
+    from torchrl.collectors import Collector
+
+    from gats_rl.envs import GoldfishLayout, TrueModelEnv
+    from gats_rl.planners import PlanningSwitch
+
+    layout = GoldfishLayout()
+    env = GoldfishEnv(layout=layout, batch_size=[2])
+    q = QValueActor(torch.nn.Sequential(torch.nn.Linear(2, 16), torch.nn.Tanh(), torch.nn.Linear(16, 4)),
+                    in_keys=["observation"], spec=env.action_spec_unbatched)
+    planner = TreeSearchPolicy(TrueModelEnv.from_goldfish(layout), q, depth=2, gamma=0.9)
+    switch = PlanningSwitch(q, planner)
+    collector = Collector(env, switch, frames_per_batch=8, total_frames=32)
+    for i, batch in enumerate(collector):
+        flat = batch.reshape(-1)
+        assert {"plan_value", "chosen_plan_value"} <= set(flat.keys())
+        states = flat.select("observation", "position").clone()
+        if i == 0:
+            expected = q(states)["action_value"]
+        else:
+            expected = tree_search(states, planner.model_env, q, depth=2, gamma=0.9).values
+        torch.testing.assert_close(flat["plan_value"], expected)
+        torch.testing.assert_close(flat["chosen_plan_value"], expected.max(-1, keepdim=True).values)
+        assert torch.equal(flat["action"].reshape(-1), expected.argmax(-1))
+        switch.set_active(True)  # off for the first batch, on from the second
+    assert i == 3
+    collector.shutdown()

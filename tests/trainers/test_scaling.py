@@ -125,3 +125,41 @@ def test_bad_collector_settings_say_what_is_allowed(tmp_path, monkeypatch):
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
     with pytest.raises(ValueError, match=r"needs Ray, which is not installed: pip install -e '\.\[ray\]'"):
         DQNTrainer(load_config("dqn_goldfish", [*RUN, "collector.backend=ray"]), tmp_path / "d")
+
+
+def test_gats_with_wasserstein_optimism_on_two_process_workers(tmp_path):
+    """Optimism on workers (GATS on Pong's learned model): every worker acts by
+    argmax Xi + C with the bonus network C, the generator and Q of the last sync, while
+    C, Q and the GDM learn in the main process."""
+    from tests.trainers.test_gats import _tiny_pong
+
+    args = _tiny_pong("collector.total_frames=192", "optimism.enabled=true", "collector.backend=process",
+                      "collector.num_workers=2", "collector.log_checksum=true", "collector.frames_per_batch=16")
+    trainer = recording(GATSTrainer)(load_config("gats_pong_cpu_short", args), tmp_path / "run")
+    before = [p.detach().clone() for p in trainer.c_net.parameters()]
+    seen_optimistic = []
+    after_batch = trainer._after_batch
+
+    def spy(data):
+        seen_optimistic.append(bool(data["policy_checksum"].ne(0).all()))
+        if seen_optimistic[-1]:  # the workers acted by argmax of the Xi + C they wrote, C non-zero
+            action = data["action"].argmax(-1) if data["action"].shape[-1] == 6 else data["action"]
+            assert torch.equal(action.reshape(-1), data["optimistic_value"].argmax(-1).reshape(-1))
+            assert not torch.equal(data["optimistic_value"], data["plan_value"])
+        return after_batch(data)
+
+    trainer._after_batch = spy
+    summary = trainer.train()
+    assert summary["frames"] == 192 and len(trainer.buffer) == 192
+    worker = trainer.buffer[torch.arange(192)]["collector", "worker"]
+    assert worker.unique().tolist() == [0, 1]
+    planned = seen_optimistic[96 // 16:]
+    assert planned and all(planned)  # after the warm-up, every batch came from optimistic planners
+    assert any(not torch.equal(a, b) for a, b in zip(before, trainer.c_net.parameters()))  # C learned
+    sent = {0: trainer.seen[0][2], **dict(trainer.sync_log)}
+    changed = 0
+    for batch, worker_sums, _ in trainer.seen[96 // 16:]:
+        last_sync = max(b for b in sent if b < batch)
+        assert worker_sums == pytest.approx([sent[last_sync]] * len(worker_sums), rel=0, abs=1e-9), batch
+        changed += sent[last_sync] != trainer.seen[0][2]
+    assert changed > 0
