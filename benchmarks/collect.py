@@ -7,6 +7,8 @@ random actions, 84x84x4 uint8 output, frame skip 4):
       (1 env: a bare loop; 2 envs: gymnasium's SyncVectorEnv and AsyncVectorEnv, the faster kept)
   (b) ale-py's AtariVectorEnv (native C++ preprocessing, threaded)
   (c) gats_rl's AtariEnv in a TorchRL ``Collector`` (each backend, and "auto")
+  (d) the same on 2 workers: ``Collector(backend="process", num_collectors=2)``, each
+      worker running half the envs (``auto`` backend), for 2+ envs
 
 and reports (c) / max(a, b). Measurements are interleaved and repeated; the median
 is kept. Writes ``benchmarks/results/collect.json``.
@@ -99,6 +101,33 @@ def bench_project(n_envs: int, seconds: float, backend: str) -> float:
     return rate
 
 
+def _half_env(n_envs: int):
+    from gats_rl.envs import make_atari_env
+
+    return make_atari_env("Pong", num_envs=n_envs, backend="auto")
+
+
+def bench_two_workers(n_envs: int, seconds: float) -> float:
+    """2 worker processes (TorchRL's ``MultiSyncCollector``), ``n_envs / 2`` envs each."""
+    import functools
+
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import RandomPolicy
+
+    probe = _half_env(n_envs // 2)
+    policy = RandomPolicy(probe.action_spec)
+    probe.close()
+    fpb = 128 * n_envs
+    col = Collector([functools.partial(_half_env, n_envs // 2)] * 2, policy, backend="process", num_collectors=2,
+                    sync=True, frames_per_batch=fpb, total_frames=-1, device="cpu")
+    col.set_seed(0)
+    it = iter(col)
+    next(it)
+    rate = steps_per_second(lambda: next(it).numel(), seconds)
+    col.shutdown()
+    return rate
+
+
 COLUMNS = [
     Column("envs", "envs", "d", 4),
     Column("pipeline", "pipeline", align="<", width=18),
@@ -123,6 +152,8 @@ def main():
         cases[(n, "ale_vector")] = lambda n=n: bench_ale_vector(n, args.seconds)
         for backend in ("auto", "ale", "vector"):
             cases[(n, f"gats_rl_{backend}")] = lambda n=n, b=backend: bench_project(n, args.seconds, b)
+        if n > 1 and n % 2 == 0:
+            cases[(n, "gats_rl_2_workers")] = lambda n=n: bench_two_workers(n, args.seconds)
     samples, med = interleaved_medians(cases, args.repeats)
 
     rows = []
