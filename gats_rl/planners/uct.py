@@ -1,0 +1,461 @@
+"""Batched UCT (Kocsis & Szepesvári 2006) on a TorchRL model-based env.
+
+The full tree of :mod:`gats_rl.planners.search` costs ``A + A^2 + ... + A^H`` model
+calls per root, so depth is what the paper could not afford. UCT spends a fixed budget
+of simulations where the values say it matters, to any depth up to ``max_depth``.
+
+One simulation per root, all roots at once:
+
+1. **Select.** From the root, follow the edge of highest score (a TorchRL score module:
+   ``PUCTScore`` with a softmax-of-Q prior, ``UCBScore``, or the classic UCB1 below) while
+   the edge is already expanded, does not terminate, and its child is above the depth
+   limit. One batched gather per level for every root.
+2. **Expand.** The roots whose selected edge is new step it: ONE ``model_env.step`` over
+   those roots' nodes, and ONE value-module call on the new non-terminal children. An
+   edge is stepped once: the model is treated as deterministic (a learned, noisy GDM is
+   sampled once per edge, as the full tree does), so revisiting an edge costs no call.
+3. **Back up** along the path, for every root at once.
+
+Values. A node created at state ``x`` starts with the value module's ``Q(x, .)`` on each
+of its edges. An expanded edge's value is ``r + gamma * (1 - terminated) * V(child)``.
+With ``backup="max"`` (the default) ``V(node) = max_a`` of its edges' values, so the
+root values are exactly the GATS ``Xi`` of the expanded sub-tree, with unexpanded edges
+bootstrapped by ``Q``: once the whole depth-``H`` tree is expanded they equal the full
+tree's ``Xi`` (tested), and with fewer simulations they are ``Xi`` of a tree whose
+leaves sit at different depths. ``backup="mean"`` is classic UCT: an edge's value is the
+mean of the returns of the simulations through it, each bootstrapped with ``max_a Q`` at
+its last node. Scores see values min-max normalised over each root's tree (MuZero's
+``MinMaxStats``), so one exploration constant fits rewards of any scale.
+
+Roots, budgets and depths are batched: ``num_simulations`` and ``max_depth`` may be one
+per root (int64 ``[B]``), so agents of several budgets plan in one search.
+
+:func:`uct_search` is the functional core (``mctx``-style: roots, model, value function
+in, a result out); :class:`UCTSearchPolicy` is the ``TensorDictModule`` policy, with the
+contract of :class:`~gats_rl.planners.TreeSearchPolicy`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase
+from torchrl.modules.mcts import MCTSScore, PUCTScore, UCBScore
+
+from gats_rl.actions import encode_actions, num_actions_of
+from gats_rl.planners.policy import TreeSearchPolicy
+from gats_rl.planners.search import planning_state_keys
+
+__all__ = ["UCTSearchResult", "uct_search", "UCTSearchPolicy", "UCB1Score", "make_score_module", "EXPLORATIONS",
+           "BACKUPS", "ACTION_RULES"]
+
+EXPLORATIONS = ("puct", "ucb", "ucb1")
+BACKUPS = ("max", "mean")
+ACTION_RULES = ("max_value", "most_visited")
+DEFAULT_C = {"puct": 1.25, "ucb": math.sqrt(2), "ucb1": math.sqrt(2)}
+
+
+class UCB1Score(MCTSScore):
+    """Kocsis & Szepesvári's UCB1, the score of UCT: ``win_count / visits + c * sqrt(ln(total_visits) / visits)``,
+    ``+inf`` for an edge never visited.
+
+    Written here because TorchRL's ``UCBScore`` is a different rule
+    (``c * sqrt(total_visits) / (1 + visits)``, PUCT without a prior) and its
+    ``UCB1TunedScore`` adds a variance term. Reads ``win_count_key``, ``visits_key``,
+    ``total_visits_key``; writes ``score_key``, like TorchRL's score modules."""
+
+    def __init__(self, *, c: float = math.sqrt(2), win_count_key: NestedKey = "win_count",
+                 visits_key: NestedKey = "visits", total_visits_key: NestedKey = "total_visits",
+                 score_key: NestedKey = "score"):
+        super().__init__()
+        self.c = float(c)
+        self.win_count_key, self.visits_key = win_count_key, visits_key
+        self.total_visits_key, self.score_key = total_visits_key, score_key
+        self.in_keys = [win_count_key, total_visits_key, visits_key]
+        self.out_keys = [score_key]
+
+    def forward(self, node: TensorDictBase) -> TensorDictBase:
+        visits = node.get(self.visits_key)
+        total = node.get(self.total_visits_key)
+        if 0 < total.ndim < visits.ndim:
+            total = total.unsqueeze(-1)
+        seen = visits >= 1
+        safe = visits.clamp(min=1)
+        score = node.get(self.win_count_key) / safe + self.c * (total.clamp(min=1).log() / safe).sqrt()
+        node.set(self.score_key, torch.where(seen, score, torch.full_like(score, math.inf)))
+        return node
+
+
+def make_score_module(exploration: str, c: float | None = None) -> MCTSScore:
+    """The score module of ``exploration`` (one of :data:`EXPLORATIONS`), reading the
+    planner's keys ``win_count``, ``visits``, ``total_visits`` (and ``prior_prob``)."""
+    if exploration not in EXPLORATIONS:
+        raise ValueError(f"unknown UCT exploration {exploration!r}; choose one of {list(EXPLORATIONS)}")
+    c = DEFAULT_C[exploration] if c is None else float(c)
+    if c < 0:
+        raise ValueError(f"the exploration constant must be >= 0, got c={c}")
+    return {"puct": PUCTScore, "ucb": UCBScore, "ucb1": UCB1Score}[exploration](c=c)
+
+
+@dataclass
+class UCTSearchResult:
+    """``values``: the root edges' values ``[B, A]`` (``Xi`` of the expanded sub-tree with
+    ``backup="max"``); ``visits``: the root edges' visit counts ``[B, A]``; ``action``:
+    the chosen first action ``[B]``; ``model_calls``: edges stepped per root ``[B]``;
+    ``num_nodes``: nodes in each root's tree ``[B]`` (the root included); ``depth``: the
+    deepest node per root ``[B]``; ``tree``: when asked for, the tree's tensors
+    (``child``, ``reward``, ``terminated``, ``expanded``, ``edge_value``, ``visits``
+    ``[B, C, A]``; ``node_depth`` ``[B, C]``)."""
+
+    values: torch.Tensor
+    visits: torch.Tensor
+    action: torch.Tensor
+    model_calls: torch.Tensor
+    num_nodes: torch.Tensor
+    depth: torch.Tensor
+    tree: dict | None = None
+
+
+def _per_root(value, batch: int, device, name: str) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        out = value.to(device=device, dtype=torch.long).reshape(-1)
+        if out.numel() != batch:
+            raise ValueError(f"per-root {name} has {out.numel()} entries for {batch} roots")
+    else:
+        out = torch.full((batch,), int(value), dtype=torch.long, device=device)
+    if batch and int(out.min()) < 0:
+        raise ValueError(f"{name} must be >= 0, got {int(out.min())}")
+    return out
+
+
+def _pick(score: torch.Tensor, tie_break: torch.Tensor) -> torch.Tensor:
+    """Argmax of ``score``; ties (two unvisited UCB1 edges, equal visit counts) go to the
+    higher ``tie_break``, then to the lower action index."""
+    best = score.amax(-1, keepdim=True)
+    return torch.where(score >= best, tie_break, torch.full_like(tie_break, -math.inf)).argmax(-1)
+
+
+def uct_search(
+    root: TensorDictBase,
+    model_env: EnvBase,
+    value_module: TensorDictModuleBase,
+    *,
+    num_simulations: int | torch.Tensor,
+    max_depth: int | torch.Tensor,
+    gamma: float,
+    exploration: str = "puct",
+    c: float | None = None,
+    prior_temperature: float = 1.0,
+    backup: str = "max",
+    action_rule: str = "max_value",
+    score_module: MCTSScore | None = None,
+    state_keys: Sequence | None = None,
+    value_key="action_value",
+    model_dtype: torch.dtype | None = None,
+    max_tree_bytes: int = 4 * 2**30,
+    return_tree: bool = False,
+) -> UCTSearchResult:
+    """Runs ``num_simulations`` UCT simulations below each root and returns the root values.
+
+    Args:
+        root: tensordict of batch ``[B]`` holding the model env's state keys.
+        model_env: a batch-unlocked env (``TrueModelEnv``, ``GATSWorldModelEnv``, a user's
+            ``ModelBasedEnvBase``).
+        value_module: writes ``value_key`` (``[N, A]``) from the state keys; it bootstraps
+            the leaves and gives each new node's edges their first values.
+        num_simulations: simulations per root (int, or int64 ``[B]``). Each expands at
+            most one edge, so it is also the most model calls a root can use.
+        max_depth: the deepest node a simulation may create (int, or int64 ``[B]``); 0 is greedy Q.
+        exploration: ``"puct"`` (TorchRL's ``PUCTScore``, prior ``softmax(Q / prior_temperature)``
+            of the node's state), ``"ucb"`` (TorchRL's ``UCBScore``) or ``"ucb1"`` (:class:`UCB1Score`).
+        c: the exploration constant (default: 1.25 for PUCT, sqrt(2) otherwise).
+        backup: ``"max"`` (``Xi`` of the expanded sub-tree) or ``"mean"`` (classic UCT).
+        action_rule: ``"max_value"`` (argmax of the root values) or ``"most_visited"``.
+        score_module: any TorchRL ``MCTSScore`` reading ``win_count``, ``visits``,
+            ``total_visits`` and ``prior_prob`` and writing ``score``, instead of ``exploration``.
+        model_dtype: run the model env under ``torch.autocast`` with this dtype.
+        max_tree_bytes: raise before allocating trees whose node states exceed this.
+        return_tree: keep the tree's tensors in the result.
+    """
+    if root.batch_dims != 1:
+        raise ValueError(f"the planner takes roots of batch [B], got batch_size {tuple(root.batch_size)}")
+    if backup not in BACKUPS:
+        raise ValueError(f"unknown UCT backup {backup!r}; choose one of {list(BACKUPS)}")
+    if action_rule not in ACTION_RULES:
+        raise ValueError(f"unknown UCT action_rule {action_rule!r}; choose one of {list(ACTION_RULES)}")
+    if prior_temperature <= 0:
+        raise ValueError(f"prior_temperature must be > 0, got {prior_temperature}")
+    score_module = score_module if score_module is not None else make_score_module(exploration, c)
+    batch = root.shape[0]
+    device = root.device if root.device is not None else torch.device("cpu")
+    sims = _per_root(num_simulations, batch, device, "num_simulations")
+    limit = _per_root(max_depth, batch, device, "max_depth")
+    action_spec = model_env.full_action_spec[model_env.action_key]
+    num_actions = num_actions_of(action_spec)
+    if state_keys is None:
+        state_keys = planning_state_keys(model_env, value_module)
+    missing = [k for k in state_keys if k not in root.keys(True, True)]
+    if missing:
+        raise KeyError(
+            f"the root tensordict lacks the model env's state keys {missing}; it has {list(root.keys(True, True))}"
+        )
+    reward_key = model_env.reward_key
+    term_key = "terminated" if "terminated" in model_env.full_done_spec.keys() else model_env.done_key
+    searching = sims.clamp(max=1) * limit.clamp(max=1)  # roots with a budget and a depth
+    capacity = 1 + (int((sims * searching).max()) if batch else 0)  # each simulation adds at most one node
+    per_node = sum(root.get(k).element_size() * root.get(k)[0].numel() for k in state_keys) if batch else 0
+    if batch * capacity * per_node > max_tree_bytes:
+        raise MemoryError(
+            f"UCT trees of {capacity:,} nodes for {batch} roots hold {batch * capacity * per_node / 2**30:.2f} GiB of "
+            f"node state (> max_tree_bytes = {max_tree_bytes / 2**30:.2f} GiB). Use fewer simulations, plan "
+            f"fewer roots at once, or raise max_tree_bytes."
+        )
+
+    def leaf_q(td: TensorDictBase) -> torch.Tensor:
+        q = value_module(td.copy()).get(value_key)
+        if q.shape[-1] != num_actions:
+            raise ValueError(
+                f"the value module writes {value_key!r} with {q.shape[-1]} action values, but the model env "
+                f"has {num_actions} actions"
+            )
+        return q.to(torch.float32).reshape(td.shape[0], num_actions)
+
+    rows = torch.arange(batch, device=device)
+    nodes = {k: root.get(k).new_zeros((batch, capacity, *root.get(k).shape[1:])) for k in state_keys}
+    for k in state_keys:
+        nodes[k][:, 0] = root.get(k)
+    q_root = leaf_q(root.select(*state_keys))
+    edge_shape = (batch, capacity, num_actions)
+    prior_q = torch.zeros(edge_shape, device=device)
+    prior_q[:, 0] = q_root
+    edge_value = prior_q.clone()
+    node_value = torch.zeros(batch, capacity, device=device)
+    node_value[:, 0] = q_root.amax(-1)
+    value_sum = torch.zeros(edge_shape, device=device)
+    visits = torch.zeros(edge_shape, device=device)
+    reward = torch.zeros(edge_shape, device=device)
+    terminal = torch.zeros(edge_shape, dtype=torch.bool, device=device)
+    expanded = torch.zeros(edge_shape, dtype=torch.bool, device=device)
+    # Max backups only: an edge is solved when its value is final (it terminates, its
+    # child is at the depth limit, or its child's edges are all solved). Selection skips
+    # solved edges, since a simulation through one cannot change any value, and a root
+    # whose edges are all solved stops early: the whole tree is expanded.
+    solved = torch.zeros(edge_shape, dtype=torch.bool, device=device)
+    root_solved = torch.zeros(batch, dtype=torch.bool, device=device)
+    use_solver = backup == "max"
+    child = torch.zeros(edge_shape, dtype=torch.long, device=device)
+    node_depth = torch.zeros(batch, capacity, dtype=torch.long, device=device)
+    num_nodes = torch.ones(batch, dtype=torch.long, device=device)
+    model_calls = torch.zeros(batch, dtype=torch.long, device=device)
+    q_min, q_max = q_root.amin(-1), q_root.amax(-1)
+    all_actions = torch.arange(num_actions, device=device)
+
+    def scores(node: torch.Tensor) -> torch.Tensor:
+        value = edge_value[rows, node].double()
+        norm = (value - q_min.double().unsqueeze(-1)) / (q_max - q_min).double().clamp(min=1e-8).unsqueeze(-1)
+        n = visits[rows, node].double()
+        # The score modules divide win_count by visits: an unvisited edge would be 0/0.
+        # Counts clamped at 1e-200 keep win_count / visits = the value, and leave the
+        # (1 + visits) of the exploration terms exact in float64.
+        safe = n.clamp(min=1e-200)
+        td = TensorDict({"win_count": norm * safe, "visits": torch.where(n >= 1, n, safe), "total_visits": n.sum(-1),
+                         "prior_prob": torch.softmax(prior_q[rows, node].double() / prior_temperature, -1)},
+                        batch_size=[batch])
+        score = score_module(td).get("score")
+        if use_solver:
+            score = torch.where(solved[rows, node], -math.inf, score)
+        return _pick(score, norm)
+
+    max_limit = int(limit.max()) if batch else 0
+    for s in range(int((sims * searching).max()) if batch else 0):
+        active = (sims > s) & (searching > 0) & ~root_solved
+        if not bool(active.any()):
+            break
+        cur = torch.zeros(batch, dtype=torch.long, device=device)
+        stopped = ~active
+        leaf_node, leaf_action = cur.clone(), cur.clone()
+        leaf_level = torch.zeros(batch, dtype=torch.long, device=device)
+        path = []
+        for level in range(max_limit):
+            a = scores(cur)
+            live = ~stopped
+            path.append((cur, a, live))
+            leaf_node = torch.where(live, cur, leaf_node)
+            leaf_action = torch.where(live, a, leaf_action)
+            leaf_level = torch.where(live, level, leaf_level)
+            ch = child[rows, cur, a]
+            go = live & expanded[rows, cur, a] & ~terminal[rows, cur, a] & (node_depth[rows, ch] < limit)
+            stopped = ~go
+            cur = torch.where(go, ch, cur)
+            if not bool(go.any()):
+                break
+
+        # Expand: the new edges of this simulation, one model call for all roots.
+        need = active & ~expanded[rows, leaf_node, leaf_action]
+        idx = need.nonzero().squeeze(-1)
+        if idx.numel():
+            at, act = leaf_node[idx], leaf_action[idx]
+            td = TensorDict({k: nodes[k][idx, at] for k in state_keys}, batch_size=[idx.numel()], device=root.device)
+            td.set(model_env.action_key, encode_actions(all_actions[act], action_spec))
+            if model_dtype is not None:
+                with torch.autocast(device.type, dtype=model_dtype):
+                    nxt = model_env.step(td).get("next")
+            else:
+                nxt = model_env.step(td).get("next")
+            r = nxt.get(reward_key).reshape(-1).to(torch.float32)
+            t = nxt.get(term_key).reshape(-1).to(torch.bool)
+            reward[idx, at, act] = r
+            terminal[idx, at, act] = t
+            expanded[idx, at, act] = True
+            solved[idx, at, act] = t | (node_depth[idx, at] + 1 >= limit[idx])
+            model_calls[idx] += 1
+            alive = (~t).nonzero().squeeze(-1)
+            if alive.numel():
+                owner, slot = idx[alive], num_nodes[idx[alive]]
+                states = nxt.select(*state_keys)[alive]
+                for k in state_keys:
+                    nodes[k][owner, slot] = states.get(k).to(nodes[k].dtype)
+                q = leaf_q(states)
+                prior_q[owner, slot] = q
+                edge_value[owner, slot] = q
+                node_value[owner, slot] = q.amax(-1)
+                node_depth[owner, slot] = node_depth[owner, at[alive]] + 1
+                child[owner, at[alive], act[alive]] = slot
+                num_nodes[owner] += 1
+                q_min[owner] = torch.minimum(q_min[owner], q.amin(-1))
+                q_max[owner] = torch.maximum(q_max[owner], q.amax(-1))
+
+        # Back up along the path, deepest level first.
+        ret = torch.zeros(batch, device=device)
+        for level in reversed(range(len(path))):
+            node, a, live = path[level]
+            r, t, ch = reward[rows, node, a], terminal[rows, node, a], child[rows, node, a]
+            if backup == "max":
+                new = r + gamma * torch.where(t, 0.0, node_value[rows, ch])
+            else:
+                below = torch.where(level == leaf_level, node_value[rows, ch], ret)
+                ret = r + gamma * torch.where(t, 0.0, below)
+                value_sum[rows, node, a] += torch.where(live, ret, 0.0)
+                new = value_sum[rows, node, a] / (visits[rows, node, a] + 1)
+            visits[rows, node, a] += live.to(visits.dtype)
+            new = torch.where(live, new, edge_value[rows, node, a])
+            edge_value[rows, node, a] = new
+            if backup == "max":  # V(node) = max over its edges stays true on the path
+                node_value[rows, node] = edge_value[rows, node].amax(-1)
+                done = t | (node_depth[rows, ch] >= limit) | solved[rows, ch].all(-1)
+                solved[rows, node, a] = torch.where(live & expanded[rows, node, a], done, solved[rows, node, a])
+            q_min, q_max = torch.minimum(q_min, new), torch.maximum(q_max, new)
+
+        if use_solver:
+            root_solved = solved[:, 0].all(-1)
+
+    values = edge_value[:, 0].clone()
+    root_visits = visits[:, 0].clone()
+    if action_rule == "max_value":
+        action = _pick(values.double(), root_visits.double())
+    else:
+        action = _pick(root_visits.double(), values.double())
+    tree = None
+    if return_tree:
+        tree = {"child": child, "reward": reward, "terminated": terminal, "expanded": expanded,
+                "edge_value": edge_value, "visits": visits, "node_depth": node_depth}
+    depth = torch.where(torch.arange(capacity, device=device) < num_nodes.unsqueeze(-1), node_depth, 0).amax(-1)
+    return UCTSearchResult(values=values, visits=root_visits, action=action, model_calls=model_calls,
+                           num_nodes=num_nodes, depth=depth, tree=tree)
+
+
+class UCTSearchPolicy(TreeSearchPolicy):
+    """Batched UCT on ``model_env`` as a TorchRL policy, leaves bootstrapped by ``value_module``.
+
+    The contract of :class:`~gats_rl.planners.TreeSearchPolicy` (model env in, value
+    module by keys, :meth:`set_keys`, spec checks at construction). Reads the planning
+    state keys from a root tensordict of batch ``[B]`` (or ``[]``). Writes:
+
+    * ``action`` (``"action"``): the chosen first action (``action_rule``);
+    * ``plan_value`` (``"plan_value"``): the root edges' values ``[B, A]`` (``Xi`` of the
+      expanded sub-tree with ``backup="max"``);
+    * ``chosen_plan_value`` (``"chosen_plan_value"``): ``max_a`` of them, ``[B, 1]``;
+    * ``visit_count`` (``"visit_count"``): the root edges' visit counts ``[B, A]``;
+    * ``model_calls`` (``"model_calls"``): edges stepped per root, ``[B, 1]``.
+
+    Args:
+        model_env, value_module, gamma, state_keys, max_tree_bytes, model_dtype: as
+            for :class:`~gats_rl.planners.TreeSearchPolicy`.
+        num_simulations, max_depth, exploration, c, prior_temperature, backup,
+            action_rule, score_module: see :func:`uct_search`.
+    """
+
+    @dataclass
+    class _AcceptedKeys(TreeSearchPolicy._AcceptedKeys):
+        """The keys of :class:`TreeSearchPolicy`, plus ``visit_count`` (default
+        ``"visit_count"``) and ``model_calls`` (default ``"model_calls"``)."""
+
+        visit_count: NestedKey = "visit_count"
+        model_calls: NestedKey = "model_calls"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        model_env: EnvBase,
+        value_module: TensorDictModuleBase,
+        *,
+        num_simulations: int | torch.Tensor,
+        max_depth: int | torch.Tensor,
+        gamma: float = 0.99,
+        exploration: str = "puct",
+        c: float | None = None,
+        prior_temperature: float = 1.0,
+        backup: str = "max",
+        action_rule: str = "max_value",
+        score_module: MCTSScore | None = None,
+        state_keys: Sequence | None = None,
+        max_tree_bytes: int = 4 * 2**30,
+        model_dtype: torch.dtype | None = None,
+    ):
+        if backup not in BACKUPS:
+            raise ValueError(f"unknown UCT backup {backup!r}; choose one of {list(BACKUPS)}")
+        if action_rule not in ACTION_RULES:
+            raise ValueError(f"unknown UCT action_rule {action_rule!r}; choose one of {list(ACTION_RULES)}")
+        score = score_module if score_module is not None else make_score_module(exploration, c)
+        super().__init__(model_env, value_module, depth=max_depth, gamma=gamma, state_keys=state_keys,
+                         max_tree_bytes=max_tree_bytes, model_dtype=model_dtype)
+        self.score_module = score
+        self.num_simulations = num_simulations if isinstance(num_simulations, torch.Tensor) else int(num_simulations)
+        self.max_depth = self.depth
+        self.exploration, self.prior_temperature = exploration, float(prior_temperature)
+        self.backup, self.action_rule = backup, action_rule
+
+    def _sync_keys(self) -> None:
+        k = self.tensor_keys
+        self.in_keys = list(self.state_keys)
+        self.out_keys = [k.action, k.plan_value, k.chosen_plan_value, k.visit_count, k.model_calls]
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        k = self.tensor_keys
+        unbatched = tensordict.batch_dims == 0
+        root = tensordict.unsqueeze(0) if unbatched else tensordict
+        if root.batch_dims != 1:
+            root = root.reshape(-1)
+        result = uct_search(
+            root, self.model_env, self.value_module, num_simulations=self.num_simulations, max_depth=self.max_depth,
+            gamma=self.gamma, score_module=self.score_module, prior_temperature=self.prior_temperature,
+            backup=self.backup, action_rule=self.action_rule, state_keys=self.state_keys,
+            value_key=k.action_value, model_dtype=self.model_dtype, max_tree_bytes=self.max_tree_bytes,
+        )
+        shape = tensordict.batch_size
+        values = result.values.reshape(*shape, self.num_actions)
+        action = encode_actions(result.action, self.action_spec).reshape(*shape, *self.action_spec.shape)
+        tensordict.set(k.action, action)
+        tensordict.set(k.plan_value, values)
+        tensordict.set(k.chosen_plan_value, values.max(-1, keepdim=True).values)
+        tensordict.set(k.visit_count, result.visits.reshape(*shape, self.num_actions))
+        tensordict.set(k.model_calls, result.model_calls.reshape(*shape, 1))
+        return tensordict
