@@ -168,17 +168,20 @@ class PlanningSwitch(TensorDictModuleBase):
     Reads what ``planner`` reads; writes ``planner.out_keys`` on both branches, so that a
     collector, which fixes its batch's keys from one policy call at construction, keeps
     the planner's outputs once planning starts. Before it does, each planner key of
-    ``warmup_values`` holds the value of a key ``q`` writes: by default
-    ``plan_value`` and ``optimistic_value`` hold Q (the depth-0 tree, no bonus) and
-    ``chosen_plan_value`` holds max Q. Planner keys that neither branch maps (the
-    ``search_tree`` of Dyna-Q, which its stage removes) are left out.
+    ``warmup_values`` is filled from a key ``q`` writes, ``(source, how)`` with ``how``
+    ``"copy"``, ``"zeros"`` or ``"zeros_long"``: by default ``plan_value`` and
+    ``optimistic_value`` hold Q (the depth-0 tree, no bonus), ``chosen_plan_value`` max Q,
+    and UCT's ``visit_count`` and ``model_calls`` zeros. Planner keys that no entry maps
+    (the ``search_tree`` of Dyna-Q, which its stage removes) are left out.
 
     The switch is the bool buffer ``active`` (set it with :meth:`set_active`), so that it
     travels with the weights to collector workers in other processes; or, when given,
     the callable ``ready()`` (in this process only)."""
 
-    DEFAULT_WARMUP_VALUES = {"plan_value": "action_value", "chosen_plan_value": "chosen_action_value",
-                             "optimistic_value": "action_value"}
+    DEFAULT_WARMUP_VALUES = {"plan_value": ("action_value", "copy"),
+                             "chosen_plan_value": ("chosen_action_value", "copy"),
+                             "optimistic_value": ("action_value", "copy"), "visit_count": ("action_value", "zeros"),
+                             "model_calls": ("chosen_action_value", "zeros_long")}
 
     def __init__(self, q: TensorDictModuleBase, planner: TensorDictModuleBase, ready=None,
                  warmup_values: dict | None = None):
@@ -187,7 +190,10 @@ class PlanningSwitch(TensorDictModuleBase):
         self.register_buffer("active", torch.zeros((), dtype=torch.bool))
         self.in_keys, self.out_keys = planner.in_keys, planner.out_keys
         mapping = self.DEFAULT_WARMUP_VALUES if warmup_values is None else warmup_values
-        self.warmup_values = {k: v for k, v in mapping.items() if k in self.out_keys and k not in q.out_keys}
+        self.warmup_values = {k: tuple(v) for k, v in mapping.items() if k in self.out_keys and k not in q.out_keys}
+        bad = {k: v for k, v in self.warmup_values.items() if len(v) != 2 or v[1] not in ("copy", "zeros", "zeros_long")}
+        if bad:
+            raise ValueError(f"warmup_values entries must be (source key, 'copy' | 'zeros' | 'zeros_long'), got {bad}")
 
     def set_active(self, on: bool) -> None:
         self.active.fill_(bool(on))
@@ -197,6 +203,11 @@ class PlanningSwitch(TensorDictModuleBase):
         if on:
             return self.planner(tensordict)
         tensordict = self.q(tensordict)
-        for key, source in self.warmup_values.items():
-            tensordict.set(key, tensordict.get(source).clone())
+        for key, (source, how) in self.warmup_values.items():
+            value = tensordict.get(source)
+            if how == "copy":
+                value = value.clone()
+            else:
+                value = torch.zeros_like(value, dtype=torch.long if how == "zeros_long" else None)
+            tensordict.set(key, value)
         return tensordict

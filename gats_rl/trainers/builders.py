@@ -21,7 +21,7 @@ from torchrl.modules import EGreedyModule
 from gats_rl.data.replay import make_replay_buffer
 from gats_rl.envs import GoldfishEnv, TrueModelEnv
 from gats_rl.envs.factory import make_env
-from gats_rl.planners import TreeSearchPolicy
+from gats_rl.planners import TreeSearchPolicy, UCTSearchPolicy
 from gats_rl.planners.dyna import DynaQStage, make_dyna_strategy, transition_keys
 from gats_rl.planners.optimism import OptimisticAction, WassersteinBonus, bonus_transitions
 from gats_rl.planners.search import num_actions_of
@@ -303,15 +303,31 @@ def make_q_prime(cfg: dict, env, q, world_model):
 
 
 def make_planner(cfg: dict, model_env, leaf_value) -> TreeSearchPolicy:
-    """The depth-``planner.depth`` full-tree search on ``model_env``, leaves bootstrapped by
-    ``leaf_value``; it returns its tree when Dyna-Q is on (``dyna.enabled`` and depth > 0)."""
+    """The planner of ``planner.type`` on ``model_env``, leaves bootstrapped by ``leaf_value``:
+    ``full``, the depth-``planner.depth`` full tree (it returns its tree when Dyna-Q is on),
+    or ``uct``, batched UCT with the ``planner.uct`` settings."""
     p = cfg["planner"]
+    gamma = float(cfg["loss"]["gamma"])
+    model_dtype = getattr(torch, p["model_dtype"]) if p.get("model_dtype") else None
+    max_tree_bytes = int(p.get("max_tree_bytes", 2**30))
+    dyna = bool((cfg.get("dyna") or {}).get("enabled", False))
+    kind = p.get("type", "full")
+    if kind == "uct":
+        if dyna:
+            raise ValueError("dyna.enabled needs planner.type=full: Dyna-Q draws its transitions from the full "
+                             "tree's levels, which UCT does not build")
+        u = p.get("uct") or {}
+        return UCTSearchPolicy(
+            model_env, leaf_value, num_simulations=int(u.get("num_simulations", 20)),
+            max_depth=int(u.get("max_depth", 10)), gamma=gamma, exploration=u.get("exploration", "puct"),
+            c=u.get("c"), prior_temperature=float(u.get("prior_temperature", 1.0)), backup=u.get("backup", "max"),
+            action_rule=u.get("action_rule", "max_value"), max_tree_bytes=max_tree_bytes, model_dtype=model_dtype)
+    if kind != "full":
+        raise ValueError(f"unknown planner.type {kind!r}; choose one of ['full', 'uct']")
     return TreeSearchPolicy(
-        model_env, leaf_value, depth=int(p["depth"]), gamma=float(cfg["loss"]["gamma"]),
+        model_env, leaf_value, depth=int(p["depth"]), gamma=gamma,
         transposition_key=p.get("transposition_key"), chunk_size=p.get("chunk_size"),
-        max_tree_bytes=int(p.get("max_tree_bytes", 2**30)),
-        return_tree=bool((cfg.get("dyna") or {}).get("enabled", False)) and int(p["depth"]) > 0,
-        model_dtype=getattr(torch, p["model_dtype"]) if p.get("model_dtype") else None)
+        max_tree_bytes=max_tree_bytes, return_tree=dyna and int(p["depth"]) > 0, model_dtype=model_dtype)
 
 
 def make_dyna(cfg: dict, planner: TreeSearchPolicy):

@@ -27,7 +27,10 @@ SMALL = [
 ]
 
 
-@pytest.mark.parametrize("extra", [[], ["dyna.enabled=true", "dyna.strategy=leaves"]])
+UCT = ["planner.type=uct", "planner.uct.num_simulations=20", "planner.uct.max_depth=6"]
+
+
+@pytest.mark.parametrize("extra", [[], ["dyna.enabled=true", "dyna.strategy=leaves"], UCT])
 def test_gats_with_the_true_model_improves_its_return(tmp_path, extra):
     cfg = load_config("gats_goldfish", [*SMALL, "collector.total_frames=12288", *extra])
     trainer = GATSTrainer(cfg, tmp_path / "run")
@@ -35,8 +38,10 @@ def test_gats_with_the_true_model_improves_its_return(tmp_path, extra):
     rets = np.array([e[2] for e in trainer.episode_log])
     k = max(1, len(rets) // 10)
     assert rets[-k:].mean() > rets[:k].mean() + 0.3, (rets[:k].mean(), rets[-k:].mean())
-    assert summary["planner_depth"] == 2
-    if extra:
+    assert summary["planner_depth"] == (6 if extra == UCT else 2)
+    if extra == UCT:
+        assert type(trainer.planner).__name__ == "UCTSearchPolicy" and trainer.planner.num_simulations == 20
+    elif extra:
         assert summary["generated_buffer_size"] > 1000
         batch = trainer._sample_batch()
         assert batch.shape == (64,) and set(batch.keys(True, True)) == set(transition_keys(["observation", "position"]))
@@ -239,3 +244,25 @@ def test_gats_on_the_gdm_with_q_prime_optimism_and_dyna_resumes_every_part(tmp_p
     i = torch.arange(len(trainer.generated))
     assert torch.equal(resumed.generated[i]["next", "pixels"], trainer.generated[i]["next", "pixels"])
     assert resumed.train()["frames"] == 256
+
+
+def test_uct_plans_on_the_learned_model_in_the_loop(tmp_path):
+    """planner.type=uct on GDM + RP: after the warm-up, every decision spends at most
+    num_simulations model calls, its visit counts sum to the budget, and the batches keep
+    the planner's keys from before the switch on."""
+    args = _tiny_pong("collector.total_frames=128", "planner.type=uct", "planner.uct.num_simulations=5",
+                      "planner.uct.max_depth=4")
+    trainer = GATSTrainer(load_config("gats_pong_cpu_short", args), tmp_path / "run")
+    batches = []
+    after = trainer._after_batch
+    trainer._after_batch = lambda data: (batches.append(data.clone()), after(data))[1]
+    trainer.train()
+    planned = [b for b in batches if bool(b["model_calls"].gt(0).any())]
+    assert len(planned) == (128 - 96) // 16
+    for b in planned:
+        assert int(b["model_calls"].max()) <= 5 and b["visit_count"].sum(-1).eq(5).all()
+        assert torch.equal(b["chosen_plan_value"], b["plan_value"].amax(-1, keepdim=True))  # (actions: eps-greedy)
+    with pytest.raises(ValueError, match="dyna.enabled needs planner.type=full"):
+        GATSTrainer(load_config("gats_goldfish", ["planner.type=uct", "dyna.enabled=true"]), tmp_path / "d")
+    with pytest.raises(Exception, match="planner.type"):
+        load_config("gats_goldfish", ["planner.type=mcts"])
