@@ -207,6 +207,9 @@ SCHEMA: dict[str, Any] = {
     "study.agents": Items(Text()), "study.seeds": POS_INT, "study.steps": POS_INT, "study.eval_every": NONNEG_INT,
     "study.smooth": POS_INT, "study.workers": POS_INT, "study.engine": Choice(("table", "tree")),
     "study.early_steps": Number(1, integer=True, nullable=True),
+    "study.uct.exploration": Choice(("puct", "ucb", "ucb1")), "study.uct.c": Number(0, nullable=True),
+    "study.uct.prior_temperature": Number(0, open_low=True), "study.uct.backup": Choice(("max", "mean")),
+    "study.uct.action_rule": Choice(("max_value", "most_visited")),
     **{f"world_model.{k}": v for k, v in _WORLD_MODEL.items()},
 }
 

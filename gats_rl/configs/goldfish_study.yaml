@@ -14,6 +14,12 @@ study:
   smooth: 50                 # (unused by the binned figures; kept for old configs)
   workers: 2                 # processes (1 thread each); agents are split so each step costs about the same
   engine: table              # table (fast) | tree (the reference on TrueModelEnv; same results, ~20x slower)
+  uct:                       # agents 'uct-<simulations>-d<max depth>' (beyond the paper; docs/goldfish.md)
+    exploration: puct        # puct (TorchRL PUCTScore, prior softmax(Q / prior_temperature)) | ucb | ucb1
+    c: null                  # null: 1.25 for puct, sqrt(2) otherwise
+    prior_temperature: 1.0
+    backup: max              # max: Xi of the expanded sub-tree | mean: classic UCT
+    action_rule: max_value
 env:
   name: goldfish
   goldfish:

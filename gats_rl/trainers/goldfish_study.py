@@ -49,9 +49,10 @@ from gats_rl.data.ensemble_replay import EnsembleReplay, IndexedEnsembleReplay
 from gats_rl.envs import GoldfishEnv, TrueModelEnv
 from gats_rl.envs.factory import goldfish_env
 from gats_rl.models.ensemble import EnsembleQValues, StackedEnsemble
-from gats_rl.planners import TreeSearchPolicy, tree_search
+from gats_rl.planners import TreeSearchPolicy, UCTSearchPolicy, tree_search, uct_search
 from gats_rl.planners.dyna import DynaQStage, make_dyna_strategy
 from gats_rl.planners.tabular import EnumeratedModel, draw_leaf_edges, table_search
+from gats_rl.planners.tabular_uct import table_uct
 from gats_rl.schema import validate_config
 from gats_rl.trainers.goldfish_report import (
     binned,
@@ -69,19 +70,37 @@ __all__ = ["StudyAgent", "run_agent", "run_agents", "run_study", "report_study",
 
 @dataclass(frozen=True)
 class StudyAgent:
+    """A study agent: the full tree of ``depth`` (0: DQN), with Dyna-Q or not; or, with
+    ``simulations > 0``, UCT with that budget of model calls per decision and max depth ``depth``."""
+
     name: str
     depth: int
     dyna: bool = False
+    simulations: int = 0
+
+    @property
+    def full_depth(self) -> int:
+        """The depth of the full tree this agent plans with (0 for UCT: its search is
+        separate, and only its root is sure to be a full tree, of depth 0)."""
+        return 0 if self.simulations else self.depth
 
 
 def parse_agents(specs) -> list[StudyAgent]:
-    """``["dqn", "gats-1", "gats-2+dyna", ...]`` or dicts ``{name, depth, dyna}``."""
+    """``["dqn", "gats-1", "gats-2+dyna", "uct-20-d10", ...]`` or dicts ``{name, depth, dyna, simulations}``."""
     out = []
     for spec in specs:
         if isinstance(spec, dict):
-            out.append(StudyAgent(spec["name"], int(spec["depth"]), bool(spec.get("dyna", False))))
+            out.append(StudyAgent(spec["name"], int(spec["depth"]), bool(spec.get("dyna", False)),
+                                  int(spec.get("simulations", 0))))
             continue
         text = str(spec).lower()
+        parts = text.split("-")
+        if len(parts) == 3 and parts[0] == "uct" and parts[1].isdigit() and parts[2][:1] == "d" and parts[2][1:].isdigit():
+            sims, depth = int(parts[1]), int(parts[2][1:])
+            if sims < 1 or depth < 1:
+                raise ValueError(f"agent {spec!r}: UCT needs at least 1 simulation and a max depth >= 1")
+            out.append(StudyAgent(f"UCT-{sims}-d{depth}", depth, False, sims))
+            continue
         dyna = text.endswith("+dyna")
         core = text.removesuffix("+dyna")
         if core == "dqn":
@@ -89,7 +108,8 @@ def parse_agents(specs) -> list[StudyAgent]:
         elif core.startswith("gats-") and core[5:].isdigit():
             depth = int(core[5:])
         else:
-            raise ValueError(f"unknown agent {spec!r}: use 'dqn', 'gats-<depth>' or 'gats-<depth>+dyna'")
+            raise ValueError(f"unknown agent {spec!r}: use 'dqn', 'gats-<depth>', 'gats-<depth>+dyna' or "
+                             f"'uct-<simulations>-d<max depth>'")
         if dyna and depth == 0:
             raise ValueError(f"agent {spec!r}: Dyna-Q needs a tree (depth >= 1)")
         name = "DQN" if depth == 0 else f"GATS-{depth}" + ("+Dyna" if dyna else "")
@@ -137,7 +157,14 @@ class _Setup:
                                    momentum=float(cfg["optim"]["momentum"]), optim=cfg["optim"].get("name", "sgd"))
         self.env = _make_env(cfg, M)
         self.layout = self.env.layout
-        self.depth = torch.tensor([agents[m // K].depth for m in range(M)])
+        self.depth = torch.tensor([agents[m // K].full_depth for m in range(M)])
+        # UCT members: their budget and max depth; their full-tree depth above is 0.
+        self.uct_sims = torch.tensor([agents[m // K].simulations for m in range(M)])
+        self.uct_depth = torch.tensor([agents[m // K].depth if agents[m // K].simulations else 0 for m in range(M)])
+        self.uct_ids = (self.uct_sims > 0).nonzero().squeeze(-1)
+        self.uct_cfg = dict(cfg["study"].get("uct") or {})
+        self.model_calls = torch.zeros(M, dtype=torch.float64)  # summed over decisions, UCT members
+        self.decisions = 0
         self.dyna_member = torch.tensor([agents[m // K].dyna for m in range(M)])
         self.dcfg = cfg.get("dyna") or {}
         ucfg = cfg["updates"]
@@ -153,6 +180,13 @@ class _Setup:
         self.errors = []  # (step, e_Q per member, planner error per member)
         # Episodes, appended as tensors when any ends: member, end step, return, outcome.
         self.ends = []
+
+    def uct_settings(self) -> dict:
+        """``study.uct``: the UCT agents' exploration, c, prior temperature, backup and action rule."""
+        u = self.uct_cfg
+        return {"exploration": u.get("exploration", "puct"), "c": u.get("c"),
+                "prior_temperature": float(u.get("prior_temperature", 1.0)), "backup": u.get("backup", "max"),
+                "action_rule": u.get("action_rule", "max_value")}
 
     def capacities(self, per_step_generated: int) -> list[int]:
         """Each member's replay capacity: ``buffer.size``, or with ``"all"`` every
@@ -187,8 +221,12 @@ class _Setup:
         out = []
         for i, agent in enumerate(self.agents):
             sl = slice(i * self.K, (i + 1) * self.K)
+            calls = (self.model_calls[sl] / max(self.decisions, 1)).tolist() if agent.simulations else None
             out.append({
-                "agent": agent.name, "depth": agent.depth, "dyna": agent.dyna,
+                # "depth" is the full tree's (Proposition 1's bound is gamma^depth e_Q: 0 for UCT)
+                "agent": agent.name, "depth": agent.full_depth, "dyna": agent.dyna,
+                "simulations": agent.simulations, "max_depth": agent.depth,
+                "model_calls_per_decision": calls,
                 "seeds": self.member_seeds[sl],
                 "episodes": episodes[sl], "errors": [(st, eq[sl], ep[sl]) for st, eq, ep in self.errors],
                 # Agents trained together share the wall time; it is reported per batch.
@@ -269,15 +307,34 @@ def _run_table(setup: _Setup, progress, progress_queue):
             xi = table_search(model, q_table, setup.depth, gamma)
             greedy = xi.argmax(-1)  # [M, S]
 
+    uct_ids = setup.uct_ids
+    uct = setup.uct_settings()
+
+    def uct_plan(members, rows):
+        values, _, act, calls = table_uct(model, q_table, members, rows, setup.uct_sims[members],
+                                          setup.uct_depth[members], gamma, **uct)
+        return values, act, calls
+
     def measure(step):
         e_q = (q_table[:, live_rows] - setup.q_star_cells).abs().amax((-1, -2))
-        e_plan = (xi[:, live_rows] - setup.q_star_cells).abs().amax((-1, -2))
+        plan_values = xi[:, live_rows]
+        if uct_ids.numel():  # UCT's root values from every live cell
+            n = live_rows.numel()
+            values, _, _ = uct_plan(uct_ids.repeat_interleave(n), live_rows.repeat(uct_ids.numel()))
+            plan_values = plan_values.clone()
+            plan_values[uct_ids] = values.reshape(uct_ids.numel(), n, A)
+        e_plan = (plan_values - setup.q_star_cells).abs().amax((-1, -2))
         setup.errors.append((step, e_q.tolist(), e_plan.tolist()))
 
     bar = setup.bar(progress)
     plan()
     for step in range(1, setup.steps + 1):
         action = greedy[member, idx]
+        if uct_ids.numel():  # UCT plans at the fish's cell, with the Q of the last update
+            _, act, calls = uct_plan(uct_ids, idx[uct_ids])
+            action[uct_ids] = act
+            setup.model_calls[uct_ids] += calls.to(torch.float64)
+            setup.decisions += 1
         if any_dyna:
             owner, s, a = draw_leaf_edges(model, idx[dyna_ids], setup.depth[dyna_ids], num, gen)
             f = s * A + a
@@ -319,6 +376,12 @@ def _run_tree(setup: _Setup, progress, progress_queue):
     any_dyna = bool(setup.dyna_member.any())
     planner = TreeSearchPolicy(model_env, EnsembleQValues(setup.ensemble), depth=setup.depth, gamma=gamma,
                                transposition_key=["member", "position"], return_tree=any_dyna, max_tree_bytes=2**30)
+    uct_ids = setup.uct_ids
+    uct = None
+    if uct_ids.numel():
+        uct = UCTSearchPolicy(model_env, EnsembleQValues(setup.ensemble), num_simulations=setup.uct_sims[uct_ids],
+                              max_depth=setup.uct_depth[uct_ids], gamma=gamma, max_tree_bytes=2**30,
+                              **setup.uct_settings())
     example = TensorDict({
         "observation": torch.zeros(1, 2), "action": torch.zeros(1, dtype=torch.long),
         ("next", "observation"): torch.zeros(1, 2), ("next", "reward"): torch.zeros(1, 1),
@@ -367,7 +430,15 @@ def _run_tree(setup: _Setup, progress, progress_queue):
             xi = tree_search(roots, model_env, EnsembleQValues(setup.ensemble),
                              depth=setup.depth.repeat_interleave(n), gamma=gamma,
                              transposition_key=["member", "position"], max_tree_bytes=2**30).values
-            e_plan = (xi.reshape(M, n, 4) - setup.q_star_cells).abs().amax((-1, -2))
+            xi = xi.reshape(M, n, 4)
+            if uct is not None:  # UCT's root values from every live cell
+                sub = roots.reshape(M, n)[uct_ids].reshape(-1)
+                res = uct_search(sub, model_env, EnsembleQValues(setup.ensemble),
+                                 num_simulations=setup.uct_sims[uct_ids].repeat_interleave(n),
+                                 max_depth=setup.uct_depth[uct_ids].repeat_interleave(n), gamma=gamma,
+                                 state_keys=uct.state_keys, max_tree_bytes=2**30, **setup.uct_settings())
+                xi[uct_ids] = res.values.reshape(uct_ids.numel(), n, 4)
+            e_plan = (xi - setup.q_star_cells).abs().amax((-1, -2))
         setup.errors.append((step, e_q.tolist(), e_plan.tolist()))
 
     bar = setup.bar(progress)
@@ -375,6 +446,11 @@ def _run_tree(setup: _Setup, progress, progress_queue):
     for step in range(1, setup.steps + 1):
         with torch.no_grad():
             policy(td)
+            if uct is not None:
+                sub = uct(td[uct_ids].select(*uct.state_keys))
+                td["action"][uct_ids] = sub["action"]
+                setup.model_calls[uct_ids] += sub["model_calls"].reshape(-1).to(torch.float64)
+                setup.decisions += 1
         explore = torch.rand(M, generator=gen) < setup.eps
         td["action"] = torch.where(explore, torch.randint(4, (M,), generator=gen), td["action"])
         position = td["position"]
@@ -416,16 +492,16 @@ def _split_agents(agents: list[StudyAgent], workers: int, engine: str = "table")
     groups = [[] for _ in range(workers)]
     cost = [0.0] * workers
     if engine == "table":
-        order = sorted(agents, key=lambda a: (not a.dyna, -a.depth))
+        order = sorted(agents, key=lambda a: (-a.simulations, not a.dyna, -a.depth))
     else:
-        order = sorted(agents, key=lambda a: -a.depth)
+        order = sorted(agents, key=lambda a: (-a.simulations, -a.full_depth))
     for agent in order:
         i = min(range(workers), key=lambda j: cost[j])
         groups[i].append(agent)
-        if engine == "table":
-            cost[i] += 2.0 if agent.dyna else 1.0
-        else:  # levels dominate a step; every member adds a little
-            cost[i] = max(cost[i], agent.depth + 1) + 0.5
+        if engine == "table":  # a UCT decision costs about 1/120 of a table step per simulation
+            cost[i] += (2.0 if agent.dyna else 1.0) + agent.simulations / 120
+        else:  # levels dominate a step; every member adds a little; UCT pays per simulation
+            cost[i] = max(cost[i], agent.full_depth + 1) + 0.5 + agent.simulations
     return [g for g in groups if g]
 
 

@@ -193,3 +193,45 @@ def test_a_custom_layout_runs_end_to_end_through_overrides(tmp_path, capsys):
     assert {r["outcome"] for r in rows} >= {"shark"}
     assert max(float(r["return"]) for r in rows) <= summary["best_return"] + 1e-6
     assert "GATS-6" in capsys.readouterr().out
+
+
+def test_parse_uct_agents():
+    agents = parse_agents(["uct-20-d10", "UCT-340-d50"])
+    assert [(a.name, a.depth, a.simulations, a.full_depth) for a in agents] == [
+        ("UCT-20-d10", 10, 20, 0), ("UCT-340-d50", 50, 340, 0)]
+    with pytest.raises(ValueError, match="UCT needs at least 1 simulation"):
+        parse_agents(["uct-0-d10"])
+    with pytest.raises(ValueError, match="'uct-<simulations>-d<max depth>'"):
+        parse_agents(["uct-20-10"])
+
+
+def test_uct_agents_run_the_same_study_on_both_engines():
+    """UCT by table (compiled, or plain Python without numba) and UCTSearchPolicy on
+    TrueModelEnv: the same episodes, e_Q, planner errors, model calls and final weights,
+    next to a full-tree agent in the same batch."""
+    import torch
+
+    import gats_rl.trainers.goldfish_study as study
+
+    cfg = load_config("goldfish_study_quick", ["study.steps=600", "updates.learning_starts=200", "study.eval_every=300",
+                                               "updates.target_update_steps=300", "env.goldfish.width=5",
+                                               "env.goldfish.height=5", "env.goldfish.bucket=[4,0]"])
+    agents = parse_agents(["gats-2", "uct-6-d5", "uct-20-d3"])
+    fast = study.run_agents(agents, cfg, seeds=[0, 1], progress=False, engine="table")
+    ref = study.run_agents(agents, cfg, seeds=[0, 1], progress=False, engine="tree")
+    for f, r in zip(fast, ref):
+        assert f["episodes"] == r["episodes"] and len(f["episodes"][0]) > 3, f["agent"]
+        for (sf, qf, pf), (sr, qr, pr) in zip(f["errors"], r["errors"]):
+            assert sf == sr
+            torch.testing.assert_close(torch.tensor(qf), torch.tensor(qr))
+            torch.testing.assert_close(torch.tensor(pf), torch.tensor(pr), atol=1e-5, rtol=0)
+        assert f["model_calls_per_decision"] == r["model_calls_per_decision"]
+        for key, value in f["params"].items(True, True):
+            assert torch.equal(value, r["params"][key]), key
+    calls = {res["agent"]: res["model_calls_per_decision"] for res in fast}
+    assert calls["GATS-2"] is None and all(0 < c <= 6 for c in calls["UCT-6-d5"])
+    assert all(0 < c <= 20 for c in calls["UCT-20-d3"])
+    # UCT's planner error is within e_Q (Proposition 1 with leaves as shallow as the root)
+    for res in fast[1:]:
+        for _, e_q, e_plan in res["errors"]:
+            assert all(ep <= eq + 1e-4 for eq, ep in zip(e_q, e_plan))
