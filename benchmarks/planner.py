@@ -10,11 +10,17 @@ For depth H in 1..4 and A in {3, 6} actions, one root (a decision), it times:
 The three are timed interleaved: one warm-up call of each, then ``--repeats`` rounds of
 one call of each (noise hits all alike). Reports decisions/s, latency (median, min-max),
 planner/floor (the planner's overhead; goal <= 1.15 at depth >= 2) and node-by-node/planner,
-each ratio as the median of the per-round ratios with their min-max. Options: chunk size
+each ratio as the median of the per-round ratios with their min-max. ``--uct`` times the
+batched UCT planner instead (rows per roots x simulations x max depth, on the same GDM
+networks and on the Goldfish true model): simulations/s, the share of time spent outside
+the model env's step and the value module (goal <= 15% at 64 roots on the GDM), and the
+model calls per root next to the full tree's at the same depth; written to
+``benchmarks/results/planner_uct.json``. Options: chunk size
 (large levels in chunks; ``--compare-whole-levels`` also times the planner without chunks in
 the same rounds) and bf16 autocast for the model. Writes ``benchmarks/results/planner.json``.
 
     OMP_NUM_THREADS=1 python benchmarks/planner.py [--repeats 5] [--depths 1 2 3 4] [--actions 3 6] [--chunk 27] [--bf16] [--device cpu]
+    OMP_NUM_THREADS=1 python benchmarks/planner.py --uct [--uct-roots 1 64] [--uct-sims 16] [--uct-depths 4 10] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import torch
 from _common import (
     Column,
     Table,
+    _cuda_sync,
     default_out,
     interleaved_times,
     make_parser,
@@ -46,7 +53,7 @@ from gats_rl.models import (
     make_nature_q_network,
     make_reward_predictor_module,
 )
-from gats_rl.planners import TreeSearchPolicy, tree_size
+from gats_rl.planners import TreeSearchPolicy, tree_size, uct_search
 
 
 def build(num_actions: int, device, compile_model: bool = False):
@@ -131,6 +138,96 @@ COLUMNS = [
 ]
 
 
+class _Timed:
+    """Wall time spent inside ``fn`` (CUDA-synchronised on a GPU)."""
+
+    def __init__(self, fn, device):
+        self.fn, self.device, self.seconds, self.calls = fn, device, 0.0, 0
+
+    def __call__(self, *args, **kwargs):
+        import time
+
+        _cuda_sync(self.device)
+        t = time.perf_counter()
+        out = self.fn(*args, **kwargs)
+        _cuda_sync(self.device)
+        self.seconds += time.perf_counter() - t
+        self.calls += 1
+        return out
+
+    def __getattr__(self, name):  # in_keys, out_keys, ... of the wrapped module
+        return getattr(self.__dict__["fn"], name)
+
+
+UCT_COLUMNS = [
+    Column("model", "model", align="<", width=9),
+    Column("roots", "roots", "d"),
+    Column("sims", "simulations", "d"),
+    Column("max H", "max_depth", "d"),
+    Column("decision ms", "decision_ms", ",.1f", 11),
+    Column("sims/s", "simulations_per_s", ",.1f", 8),
+    Column("outside model", "outside_share", ".1%", 13),
+    Column("calls/root", "model_calls_per_root", ".1f", 10),
+    Column("full tree calls/root", "full_tree_calls_per_root", ",d", 20),
+]
+
+
+def uct_main(args, device) -> None:
+    """UCT rows: one search per round (after a warm-up), the model env's step and the
+    value module timed inside it; medians over ``--repeats`` rounds."""
+    import time
+
+    from gats_rl.envs import GoldfishLayout, TrueModelEnv
+    from gats_rl.models import make_mlp_q_network
+
+    rows = []
+    table = Table(UCT_COLUMNS, title=f"UCT, median of {args.repeats} rounds (after one warm-up search):")
+    table.header()
+    models = {}
+    if "gdm" in args.uct_models:
+        _, _, q, env = build(6, device, args.compile)
+        models["gdm"] = (env, q, lambda n: env.reset(TensorDict(
+            {"pixels": torch.randint(0, 256, (n, 4, 84, 84), dtype=torch.uint8, device=device)}, [n], device=device)))
+    if "goldfish" in args.uct_models:
+        genv = TrueModelEnv.from_goldfish(GoldfishLayout())
+        gq = make_mlp_q_network(genv.action_spec, in_features=2, num_cells=[50], in_keys=("observation",)).eval()
+        models["goldfish"] = (genv, gq, lambda n: genv.reset(TensorDict({}, [n])).select("observation", "position"))
+    for name, (env, q, make_root) in models.items():
+        A = int(env.full_action_spec[env.action_key].space.n)
+        for roots in args.uct_roots:
+            root = make_root(roots)
+            for sims in args.uct_sims:
+                for depth in args.uct_depths:
+                    totals, insides, calls = [], [], None
+                    for r in range(args.repeats + 1):
+                        step, value = _Timed(env.step, device), _Timed(q, device)
+                        env.step = step
+                        try:
+                            _cuda_sync(device)
+                            t = time.perf_counter()
+                            with torch.no_grad():
+                                res = uct_search(root.clone(), env, value, num_simulations=sims, max_depth=depth,
+                                                 gamma=0.99, model_dtype=torch.bfloat16 if args.bf16 else None)
+                            _cuda_sync(device)
+                            total = time.perf_counter() - t
+                        finally:
+                            del env.step  # back to the class's method
+                        if r:  # round 0 is the warm-up
+                            totals.append(total)
+                            insides.append(step.seconds + value.seconds)
+                            calls = float(res.model_calls.float().mean())
+                    t_med = statistics.median(totals)
+                    outside = statistics.median([1 - i / t for i, t in zip(insides, totals)])
+                    row = dict(model=name, roots=roots, simulations=sims, max_depth=depth, repeats=args.repeats,
+                               decision_ms=1e3 * t_med, simulations_per_s=sims / t_med, outside_share=outside,
+                               model_calls_per_root=calls, full_tree_calls_per_root=tree_size(1, A, depth),
+                               seconds=totals)
+                    rows.append(row)
+                    table.row(row)
+    write_results(args.out if args.out != default_out("planner") else default_out("planner_uct"),
+                  dict(kind="uct", bf16=args.bf16, rows=rows), device=device)
+
+
 def main():
     ap = make_parser(__doc__)
     ap.add_argument("--depths", type=int, nargs="+", default=[1, 2, 3, 4])
@@ -144,10 +241,17 @@ def main():
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--compile", action="store_true", help="torch.compile the generator (dynamic shapes)")
     ap.add_argument("--out", default=default_out("planner"))
+    ap.add_argument("--uct", action="store_true", help="time the batched UCT planner instead (see above)")
+    ap.add_argument("--uct-roots", type=int, nargs="+", default=[1, 64])
+    ap.add_argument("--uct-sims", type=int, nargs="+", default=[16])
+    ap.add_argument("--uct-depths", type=int, nargs="+", default=[4, 10])
+    ap.add_argument("--uct-models", nargs="+", default=["gdm", "goldfish"], choices=["gdm", "goldfish"])
     args = ap.parse_args()
     device = torch.device(args.device)
     torch.manual_seed(0)
     dtype = torch.bfloat16 if args.bf16 else None
+    if args.uct:
+        return uct_main(args, device)
 
     def autocast():
         return torch.autocast(device.type, dtype=dtype) if dtype is not None else contextlib.nullcontext()
