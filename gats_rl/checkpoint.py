@@ -40,7 +40,21 @@ __all__ = [
     "clean_run_dir",
     "truncate_scalar_logs",
     "crash_point",
+    "portable_paths",
 ]
+
+
+def portable_paths(record: dict, base, keys) -> dict:
+    """A copy of ``record`` whose ``keys`` (paths) are relative to the folder ``base`` the
+    record is written to: committed result files must not carry the absolute paths of the
+    machine that made them. Keys absent or ``None`` are left alone."""
+    import os
+
+    out = dict(record)
+    for key in keys:
+        if out.get(key) is not None:
+            out[key] = os.path.relpath(os.path.abspath(str(out[key])), os.path.abspath(str(base)))
+    return out
 
 #: Folder of a run's state versions (see :func:`save_run_state`).
 STATE_DIR = "state"

@@ -137,6 +137,8 @@ _WORLD_MODEL = {
     "model.critic_power_iterations": POS_INT, "model.rp_num_cells": Items(POS_INT), "model.rp_hidden": Items(POS_INT),
     "loss.rollout_steps": POS_INT, "loss.lambda_l1": Number(0), "loss.lambda_l2": Number(0),
     "loss.lambda_adv": Number(0), "loss.detach_rollout": Flag(),
+    "model.generator_output": Choice(("frame", "residual")), "loss.change_weight": Number(0),
+    "loss.change_threshold": Number(0, 2), "loss.pixel_clip": Number(0, nullable=True),
     "loss.rp_class_weights": Items(Number(0), nullable=True, min_len=3),
     "optim.generator.lr": LR, "optim.generator.weight_decay": Number(0),
     "optim.generator.betas": Items(Number(0, 1), min_len=2), "optim.reward_predictor.betas": Items(Number(0, 1), min_len=2),

@@ -33,6 +33,7 @@ from torch.nn.utils.parametrizations import spectral_norm
 
 __all__ = [
     "GDMGenerator",
+    "GENERATOR_OUTPUTS",
     "GDMCritic",
     "frames_to_gdm",
     "frames_from_gdm",
@@ -103,6 +104,10 @@ def _conv_out(size: int, k: int, s: int, p: int) -> int:
 
 
 # ----------------------------------------------------------------------- generator
+#: ``GDMGenerator(output=...)``: the paper's next frame, or the change to the last frame.
+GENERATOR_OUTPUTS = ("frame", "residual")
+
+
 class GDMGenerator(nn.Module):
     """The GDM generator: a pix2pix-style U-Net that predicts the next frame.
 
@@ -143,6 +148,13 @@ class GDMGenerator(nn.Module):
             ("the last layer of decoder is not concatenated") read literally, so the
             finest skip is the 21x21 one. The two readings of the paper differ only
             here; which one learns Pong's 1-2 pixel ball faster is not measured yet.
+        output: ``"frame"`` (the paper's: the last deconv draws the next frame through
+            tanh) or ``"residual"`` (beyond the paper: it draws the change to the last
+            conditioning frame, ``clamp(last + 2 tanh(.), -1, 1)``, with the last deconv
+            zero-initialised so that an untrained generator is exactly copy-last, as the
+            change-predicting models of DIAMOND and Delta-IRIS start; a residual head
+            with the default init starts as noise and was measured 10-100x worse than
+            copy-last over 8 steps, docs/gdm.md).
 
     ``forward(frames, action, noise=None)``: ``frames`` ``[*B, frames, H, W]`` (uint8
     or float in [-1, 1]); ``action`` categorical ``[*B]``/``[*B, L]`` or one-hot
@@ -171,8 +183,12 @@ class GDMGenerator(nn.Module):
         negative_slope: float = 0.2,
         action_encoding: str = "auto",
         final_skip: bool = False,
+        output: str = "frame",
     ):
         super().__init__()
+        if output not in GENERATOR_OUTPUTS:
+            raise ValueError(f"unknown generator output {output!r}; choose one of {list(GENERATOR_OUTPUTS)}")
+        self.output = output
         channels = tuple(int(c) for c in channels)
         if not len(channels) == len(strides) == len(paddings) == len(self.kernel_sizes):
             raise ValueError("channels, strides and paddings need one entry per encoder layer (7)")
@@ -224,6 +240,9 @@ class GDMGenerator(nn.Module):
             if i > 0:
                 self.decoder.append(nn.Sequential(deconv, nn.BatchNorm2d(c_out), nn.ReLU()))
             else:
+                if output == "residual":  # starts as "no change": exactly copy-last
+                    nn.init.zeros_(deconv.weight)
+                    nn.init.zeros_(deconv.bias)
                 self.decoder.append(nn.Sequential(deconv, nn.Tanh()))
 
     def sample_noise(self, batch_shape, device=None) -> torch.Tensor:
@@ -233,6 +252,7 @@ class GDMGenerator(nn.Module):
         x = frames_to_gdm(frames)
         batch_shape = x.shape[:-3]
         x = x.reshape(-1, *x.shape[-3:])
+        stack = x
         b = x.shape[0]
         acts = _action_seq(action, self.num_actions, self.action_seq_len, batch_shape,
                            self.action_encoding).reshape(b, -1)
@@ -258,6 +278,8 @@ class GDMGenerator(nn.Module):
             elif self.final_skip:
                 x = torch.cat([x, skips[0]], 1)
             x = layer(x)
+        if self.output == "residual":
+            x = (stack[:, -1:] + 2 * x).clamp(-1, 1)
         return x.reshape(*batch_shape, *x.shape[-2:])
 
     def rollout(self, frames: torch.Tensor, actions: torch.Tensor, noise: torch.Tensor | None = None,

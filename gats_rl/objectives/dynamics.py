@@ -64,7 +64,17 @@ class GDMLoss(LossModule):
     * ``loss_critic = -(mean D(real) - mean D(fake))``: the critic maximises the
       Wasserstein estimate.
     * ``loss_generator = -lambda_adv * mean D(fake) + lambda_l1 * L1 + lambda_l2 * L2``
-      with L1/L2 the mean absolute/squared pixel errors in [-1, 1] over all ``k`` steps.
+      with L1/L2 the mean absolute/squared pixel errors in [-1, 1] over all ``k`` steps
+      (the paper's form). Two options beyond the paper shape these pixel terms, each
+      off by default:
+
+      - ``change_weight = w``: pixels that change between the last real frame and the
+        target (``|target - last| > change_threshold``) weigh ``w``, the others 1
+        (``mean(weight * e)``). Whole-frame L1/L2 hardly see Pong's 2x4-pixel ball
+        among 7,056 pixels; this is the change-weighted loss of docs/gdm.md.
+      - ``pixel_clip = c``: SimPLe's clipped loss, ``relu(|e| - c)`` per pixel (and its
+        square for L2), as in tensor2tensor's video models: pixels already within ``c``
+        give no gradient, so the rare wrong ones dominate.
 
     Backpropagate the **sum** ``loss_generator + loss_critic``: it fills both networks'
     gradients correctly and each optimiser then steps its own network. By default
@@ -80,9 +90,11 @@ class GDMLoss(LossModule):
     normalises both with the same statistics (separate batches would let it tell them
     apart by their batch statistics alone).
 
-    Output entries: ``loss_generator``, ``loss_critic``, ``l1``, ``l2``,
-    ``l2_per_step`` (``[k]``), ``wasserstein`` (``mean D(real) - mean D(fake)``) and
-    ``l2_copy_last`` (the L2 of predicting "every frame equals f4", a baseline).
+    Output entries: ``loss_generator``, ``loss_critic``, ``l1``, ``l2`` (plain
+    whole-frame errors, whatever the shaping), ``l2_per_step`` (``[k]``), ``wasserstein``
+    (``mean D(real) - mean D(fake)``), ``l2_copy_last`` (the L2 of predicting "every
+    frame equals f4", a baseline), and on the pixels that truly change (the
+    changed-pixel error) ``l2_changed`` and ``l2_changed_copy_last``.
 
     Args:
         generator: a :class:`GDMGenerator` (or a ``TensorDictModule`` around one).
@@ -93,6 +105,10 @@ class GDMLoss(LossModule):
         lambda_adv: weight of the adversarial term. Defaults to 1.
         detach_rollout: cut the gradient between rollout steps.
         single_critic_pass: one critic pass for both losses (see above). Defaults to True.
+        change_weight: weight of the changed pixels in L1/L2 (1: the paper's unweighted form).
+        change_threshold: what counts as changed, in [-1, 1] units. Defaults to 0.05
+            (about 6 grey levels of 255).
+        pixel_clip: SimPLe's per-pixel clip ``c`` (None: the paper's unclipped form).
     """
 
     @dataclass
@@ -109,7 +125,8 @@ class GDMLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = ["loss_generator", "loss_critic", "l1", "l2", "l2_per_step", "wasserstein", "l2_copy_last"]
+    out_keys = ["loss_generator", "loss_critic", "l1", "l2", "l2_per_step", "wasserstein", "l2_copy_last",
+                "l2_changed", "l2_changed_copy_last"]
 
     def __init__(
         self,
@@ -122,8 +139,16 @@ class GDMLoss(LossModule):
         lambda_adv: float = 1.0,
         detach_rollout: bool = False,
         single_critic_pass: bool = True,
+        change_weight: float = 1.0,
+        change_threshold: float = 0.05,
+        pixel_clip: float | None = None,
     ):
         super().__init__()
+        if change_weight < 0 or change_threshold < 0 or (pixel_clip is not None and pixel_clip < 0):
+            raise ValueError(f"change_weight, change_threshold and pixel_clip must be >= 0, got {change_weight}, "
+                             f"{change_threshold}, {pixel_clip}")
+        self.change_weight, self.change_threshold = float(change_weight), float(change_threshold)
+        self.pixel_clip = None if pixel_clip is None else float(pixel_clip)
         # Not converted to functional parameters (``convert_to_functional``): there is
         # no target network, and both nets carry BatchNorm/spectral-norm buffers that
         # must be updated in place on the modules themselves.
@@ -173,6 +198,19 @@ class GDMLoss(LossModule):
         l1 = err.abs().mean()
         l2_per_step = err.pow(2).mean((0, 2, 3))
         l2 = l2_per_step.mean()
+        # Pixels that truly change from the last real frame to the target, per step.
+        previous = frames[:, nf - 1:nf - 1 + k]
+        changed = (target - previous).abs() > self.change_threshold
+        shaped = err.abs()
+        if self.pixel_clip is not None:  # SimPLe: already-correct pixels give no gradient
+            shaped = (shaped - self.pixel_clip).relu()
+        if self.change_weight != 1.0:
+            weight = 1.0 + (self.change_weight - 1.0) * changed.to(shaped.dtype)
+            loss_l1, loss_l2 = (weight * shaped).mean(), (weight * shaped.pow(2)).mean()
+        elif self.pixel_clip is not None:
+            loss_l1, loss_l2 = shaped.mean(), shaped.pow(2).mean()
+        else:  # the paper's form
+            loss_l1, loss_l2 = l1, l2
 
         # Critic inputs for all k steps at once, step-major: [k * B, ...].
         real_cond = torch.cat([frames[:, t:t + nf] for t in range(k)], 0)
@@ -182,7 +220,7 @@ class GDMLoss(LossModule):
         act = torch.cat([actions[:, t:t + seq_len] for t in range(k)], 0)
         act2 = torch.cat([act, act], 0)
 
-        pixel_loss = self.lambda_l1 * l1 + self.lambda_l2 * l2
+        pixel_loss = self.lambda_l1 * loss_l1 + self.lambda_l2 * loss_l2
         if self.single_critic_pass:
             # One critic pass serves both players. The fakes enter through a gradient
             # reversal scaled by lambda_adv, so the critic's loss sends the generator
@@ -218,6 +256,10 @@ class GDMLoss(LossModule):
 
         with torch.no_grad():
             l2_copy = (frames[:, nf - 1:nf] - target).pow(2).mean()
+            n_changed = changed.sum().clamp(min=1)
+            l2_changed = (err.detach().pow(2) * changed).sum() / n_changed
+            # copy-last from the real f4 at every step, as l2_copy_last
+            l2_changed_copy = ((frames[:, nf - 1:nf] - target).pow(2) * changed).sum() / n_changed
         return TensorDict(
             {
                 "loss_generator": loss_generator,
@@ -227,6 +269,8 @@ class GDMLoss(LossModule):
                 "l2_per_step": l2_per_step.detach(),
                 "wasserstein": wasserstein.detach(),
                 "l2_copy_last": l2_copy,
+                "l2_changed": l2_changed,
+                "l2_changed_copy_last": l2_changed_copy,
             },
             batch_size=[],
         )

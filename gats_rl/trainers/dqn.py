@@ -34,6 +34,7 @@ from gats_rl.checkpoint import (
     check_config_compatible,
     clean_run_dir,
     load_checkpoint,
+    portable_paths,
     recover_dir,
     rng_state,
     save_run_state,
@@ -365,8 +366,8 @@ class DQNTrainer:
             f.write("frames,return\n")
             for fr, r in self.eval_log:
                 f.write(f"{fr},{r:.6g}\n")
-        with open(self.run_dir / "summary.json", "w") as f:
-            json.dump(self.summary(), f, indent=2)
+        with open(self.run_dir / "summary.json", "w") as f:  # paths relative to the run folder
+            json.dump(portable_paths(self.summary(), self.run_dir, ("run_dir",)), f, indent=2)
         plot_returns(self.episode_log, self.eval_log, self.run_dir / "returns.png",
                      title=f"{self.cfg['logger'].get('exp_name', 'dqn')}: {self.cfg['env']['name']}")
 

@@ -30,6 +30,7 @@ from gats_rl.checkpoint import (
     check_config_compatible,
     clean_run_dir,
     load_checkpoint,
+    portable_paths,
     rng_state,
     set_rng_state,
     truncate_scalar_logs,
@@ -51,7 +52,9 @@ __all__ = ["GDMTrainer", "GDMDivergenceError", "train_gdm", "RESUMABLE_CHANGES",
 #: Settings that may change between a GDM checkpoint and its resumed run.
 RESUMABLE_CHANGES = ("train.iterations", "logger", "checkpoint", "guard", "device")
 #: Settings added after the first checkpoints were written, and what their absence means.
-ADDED_SETTINGS = {"world_model.model.generator_final_skip": False, "world_model.autocast": None}
+ADDED_SETTINGS = {"world_model.model.generator_final_skip": False, "world_model.autocast": None,
+                  "world_model.model.generator_output": "frame", "world_model.loss.change_weight": 1.0,
+                  "world_model.loss.change_threshold": 0.05, "world_model.loss.pixel_clip": None}
 
 
 class GDMDivergenceError(RuntimeError):
@@ -334,8 +337,8 @@ class GDMTrainer:
         finally:
             bar.close()
         summary = self.summary()
-        with open(self.run_dir / "summary.json", "w") as f:
-            json.dump(summary, f, indent=2)
+        with open(self.run_dir / "summary.json", "w") as f:  # paths relative to the run folder
+            json.dump(portable_paths(summary, self.run_dir, ("run_dir", "data", "test_data")), f, indent=2)
         return summary
 
     def summary(self) -> dict:

@@ -11,6 +11,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
+from gats_rl.checkpoint import portable_paths
 from gats_rl.data.frames import load_frame_buffer
 from gats_rl.data.samplers import gdm_batch_from_sequences, sample_sequences
 from gats_rl.models import (
@@ -36,7 +37,7 @@ def _q_values(q, frames_uint8: torch.Tensor) -> torch.Tensor:
 @torch.no_grad()
 def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path | None = None, steps: int = 8,
                  sequences: int = 256, batch_size: int = 64, rp_transitions: int | None = None, seed: int = 0,
-                 out_dir: str | Path | None = None) -> dict:
+                 out_dir: str | Path | None = None, change_threshold: float = 0.05) -> dict:
     """Evaluates a trained GDM + RP on held-out frames; writes ``eval.json`` and plots.
 
     * ``l1``/``l2`` per step ``t = 1..steps``: mean absolute/squared pixel error (in
@@ -44,6 +45,13 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
       4 frames of ``sequences`` held-out windows (uniform, seeded, no episode end
       inside), and the same for the copy-last-frame baseline (every future frame =
       the last real frame).
+    * on what moves (``changed``): per step, a pixel *truly changes* when the true frame
+      differs from the real frame before it by more than ``change_threshold`` (in
+      [-1, 1]); a prediction *changes* it when it differs from that same real frame by
+      more. L1/L2 over the truly changed pixels (the changed-pixel error: copy-last scores
+      the full size of the change there, so it is no longer a free win), change recall
+      (truly changed pixels the prediction also changes) and precision (changed
+      predictions that are true changes), for the GDM and for copy-last.
     * RP: confusion matrix (rows = true class of {-1, 0, 1}, columns = predicted),
       per-class recall and mistakes per 1000 transitions on real next frames, over the
       first ``rp_transitions`` transitions of ``data_dir`` (all by default).
@@ -75,6 +83,9 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
     seqs = sample_sequences(buffer, int(sequences), steps + hist, generator=g)
     l1 = torch.zeros(steps, dtype=torch.float64)
     l2, b_l1, b_l2 = l1.clone(), l1.clone(), l1.clone()
+    # changed pixels: counts and sums per step (true changes; GDM / copy-last changes, hits, errors)
+    ch = {k: torch.zeros(steps, dtype=torch.float64) for k in
+          ("true", "gdm", "gdm_hit", "copy", "copy_hit", "gdm_l1", "gdm_l2", "copy_l1", "copy_l2")}
     qd: dict[str, list] = {"gdm": [], "copy_last": [], "gdm_abs": [], "copy_abs": [], "q_abs": []}
     n = seqs.shape[0]
     for s in range(0, n, batch_size):
@@ -90,6 +101,15 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
         l2 += (fake - target).pow(2).mean((2, 3)).sum(0).double()
         b_l1 += (last - target).abs().mean((2, 3)).sum(0).double()
         b_l2 += (last - target).pow(2).mean((2, 3)).sum(0).double()
+        prev = frames[:, nf - 1:nf - 1 + steps]  # the real frame before each target
+        truly = (target - prev).abs() > change_threshold
+        for name, pred in (("gdm", fake), ("copy", last)):
+            moved = (pred - prev).abs() > change_threshold
+            ch[name] += moved.sum((0, 2, 3)).double()
+            ch[f"{name}_hit"] += (moved & truly).sum((0, 2, 3)).double()
+            ch[f"{name}_l1"] += ((pred - target).abs() * truly).sum((0, 2, 3)).double()
+            ch[f"{name}_l2"] += ((pred - target).pow(2) * truly).sum((0, 2, 3)).double()
+        ch["true"] += truly.sum((0, 2, 3)).double()
         if q is not None:
             real_u8 = part["pixels_seq"]
             fake_u8, last_u8 = frames_from_gdm(fake), frames_from_gdm(last)
@@ -112,6 +132,15 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
         "steps": steps, "sequences": n, "seed": seed,
         "l1": (l1 / n).tolist(), "l2": (l2 / n).tolist(),
         "copy_last_l1": (b_l1 / n).tolist(), "copy_last_l2": (b_l2 / n).tolist(),
+    }
+    true = ch["true"].clamp(min=1)
+    result["changed"] = {
+        "threshold": change_threshold, "pixels_per_frame": (ch["true"] / n).tolist(),
+        "l1": (ch["gdm_l1"] / true).tolist(), "l2": (ch["gdm_l2"] / true).tolist(),
+        "copy_last_l1": (ch["copy_l1"] / true).tolist(), "copy_last_l2": (ch["copy_l2"] / true).tolist(),
+        "recall": (ch["gdm_hit"] / true).tolist(), "precision": (ch["gdm_hit"] / ch["gdm"].clamp(min=1)).tolist(),
+        "copy_last_recall": (ch["copy_hit"] / true).tolist(),
+        "copy_last_precision": (ch["copy_hit"] / ch["copy"].clamp(min=1)).tolist(),
     }
     if q is not None:
         cat = {k: torch.cat(v, 1) for k, v in qd.items()}  # [steps, N * A]
@@ -136,8 +165,12 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
         "recall": [None if math.isnan(r) else r for r in m["recall"].tolist()],
         "mistakes_per_1000": float(m["mistakes_per_1000"]), "accuracy": float(m["accuracy"]),
     }
+    # Paths relative to eval.json's folder: no absolute path of this machine in a result file.
+    written = portable_paths(result, out_dir, ("run_dir", "data"))
+    if "q_relative_deviation" in written:
+        written["q_relative_deviation"] = portable_paths(written["q_relative_deviation"], out_dir, ("dqn",))
     with open(out_dir / "eval.json", "w") as f:
-        json.dump(result, f, indent=2)
+        json.dump(written, f, indent=2)
     _plot_eval(result, out_dir)
     return result
 

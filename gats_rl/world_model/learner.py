@@ -39,7 +39,8 @@ def build_world_model(cfg: dict, num_actions: int) -> tuple[GDMGenerator, GDMCri
     """The generator, critic and RP described by ``cfg["model"]`` of a ``world_model`` section."""
     m = cfg["model"]
     gen = GDMGenerator(num_actions, noise_dim=int(m["noise_dim"]), action_seq_len=int(m["action_seq_len"]),
-                       channels=tuple(m["generator_channels"]), final_skip=bool(m.get("generator_final_skip", False)))
+                       channels=tuple(m["generator_channels"]), final_skip=bool(m.get("generator_final_skip", False)),
+                       output=m.get("generator_output", "frame"))
     critic = GDMCritic(num_actions, action_seq_len=int(m["action_seq_len"]), channels=tuple(m["critic_channels"]),
                        hidden=tuple(m["critic_hidden"]), n_power_iterations=int(m["critic_power_iterations"]))
     rp = RewardPredictor(num_actions, num_cells=tuple(m["rp_num_cells"]), hidden=tuple(m["rp_hidden"]))
@@ -130,7 +131,10 @@ class WorldModelLearner:
         self.gdm_loss = GDMLoss(self.generator, self.critic, rollout_steps=int(lcfg["rollout_steps"]),
                                 lambda_l1=float(lcfg["lambda_l1"]), lambda_l2=float(lcfg["lambda_l2"]),
                                 lambda_adv=float(lcfg.get("lambda_adv", 1.0)),
-                                detach_rollout=bool(lcfg.get("detach_rollout", False)))
+                                detach_rollout=bool(lcfg.get("detach_rollout", False)),
+                                change_weight=float(lcfg.get("change_weight", 1.0)),
+                                change_threshold=float(lcfg.get("change_threshold", 0.05)),
+                                pixel_clip=lcfg.get("pixel_clip"))
         self.rp_loss = RewardPredictorLoss(self.reward_predictor, class_weights=lcfg.get("rp_class_weights")).to(device)
         self.opt_generator, self.opt_critic = make_gdm_optimizers(
             self.generator, self.critic,

@@ -105,14 +105,20 @@ def _real_fake_grid(real: torch.Tensor, fake: torch.Tensor, path: Path, title: s
 def _plot_eval(result: dict, out_dir: Path) -> None:
     plt = _plt()
     steps = np.arange(1, result["steps"] + 1)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-    for ax, key in zip(axes, ("l1", "l2")):
-        ax.plot(steps, result[key], "o-", label="GDM")
-        ax.plot(steps, result[f"copy_last_{key}"], "s--", label="copy last frame")
+    changed = result.get("changed")
+    panels = [("l1", result, "whole frame"), ("l2", result, "whole frame")]
+    if changed is not None:
+        panels += [("l2", changed, "changed pixels"), ("recall", changed, "changed pixels")]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.5))
+    for ax, (key, src, where) in zip(axes, panels):
+        ax.plot(steps, src[key], "o-", label="GDM")
+        ax.plot(steps, src[f"copy_last_{key}"], "s--", label="copy last frame")
+        if key == "recall":
+            ax.plot(steps, src["precision"], "^-", label="GDM precision")
         ax.set_xlabel("rollout step")
-        ax.set_ylabel(f"{key.upper()} (pixels in [-1, 1])")
+        ax.set_ylabel(f"{key.upper() if key != 'recall' else 'change recall'} ({where})")
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize=7)
     fig.suptitle(f"k-step rollout error on {result['sequences']} held-out sequences", fontsize=9)
     fig.tight_layout()
     fig.savefig(out_dir / "l1_l2.png", dpi=110)

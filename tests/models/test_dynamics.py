@@ -201,3 +201,29 @@ def test_critic_spectral_norm_stays_below_one(optim):
     sig = _sn_sigmas(c)
     assert len(sig) == 4 + 2 + 1
     assert max(sig.values()) <= 1 + 1e-2, sig
+
+
+def test_residual_generator_starts_as_copy_last_and_then_learns_a_change():
+    """output='residual': the zero-initialised last deconv makes an untrained generator
+    exactly copy-last (train and eval mode, uint8 or float input); one Adam step on a
+    target that differs moves it off, and after it every layer gets a gradient."""
+    torch.manual_seed(0)
+    g = GDMGenerator(NA, output="residual", **SMALL_G)
+    frames = torch.randint(0, 256, (3, 4, 84, 84), dtype=torch.uint8)
+    last = frames_to_gdm(frames)[:, -1]
+    for mode in (g.train, g.eval):
+        mode()
+        torch.testing.assert_close(g(frames, torch.tensor([0, 1, 2])), last, rtol=0, atol=0)
+    g.train()
+    opt = torch.optim.Adam(g.parameters(), lr=1e-3)
+    target = last.flip(-1)
+    for _ in range(2):
+        opt.zero_grad()
+        (g(frames, torch.tensor([0, 1, 2])) - target).pow(2).mean().backward()
+        opt.step()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in g.parameters())
+    assert not torch.equal(g(frames, torch.tensor([0, 1, 2])), last)
+    out = g(frames, torch.tensor([0, 1, 2]))
+    assert out.min() >= -1 and out.max() <= 1  # last + change, clamped to the frame range
+    with pytest.raises(ValueError, match=r"unknown generator output 'delta'; choose one of \['frame', 'residual'\]"):
+        GDMGenerator(NA, output="delta", **SMALL_G)

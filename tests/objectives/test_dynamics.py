@@ -37,7 +37,7 @@ def test_gdm_loss_outputs_and_gradient_routing(one_hot):
     loss = GDMLoss(g, c, single_critic_pass=False)
     out = loss(_seq_batch(one_hot=one_hot))
     assert set(out.keys()) == {"loss_generator", "loss_critic", "l1", "l2", "l2_per_step", "wasserstein",
-                               "l2_copy_last"}
+                               "l2_copy_last", "l2_changed", "l2_changed_copy_last"}
     assert out["l2_per_step"].shape == (3,)
     assert torch.allclose(out["l2"], out["l2_per_step"].mean())
     assert torch.allclose(out["loss_critic"], -out["wasserstein"])
@@ -188,3 +188,102 @@ def test_gdm_learns_synthetic_game(game_buffers):
           f"changed px {l2_changed.tolist()} vs {copy_changed.tolist()}")
     assert (l2 < 0.4 * copy).all(), (l2, copy)
     assert (l2_changed < 0.25 * copy_changed).all(), (l2_changed, copy_changed)
+
+
+def _pixel_terms(loss, batch):
+    """The generator's pixel loss (its adversarial term off) and the fake frames it was computed on."""
+    torch.manual_seed(1)
+    out = loss(batch)
+    torch.manual_seed(1)
+    g = loss.generator
+    frames = frames_to_gdm(batch["pixels_seq"])
+    stack, fakes = frames[:, :4], []
+    for t in range(loss.rollout_steps):
+        f = g(stack, batch["action_seq"][:, t:t + 1])
+        fakes.append(f)
+        stack = torch.cat([stack[:, 1:], f.unsqueeze(1)], 1)
+    return out, torch.stack(fakes, 1), frames
+
+
+@pytest.mark.parametrize("weight, clip", [(1.0, None), (4.0, None), (1.0, 0.1), (3.0, 0.05)])
+def test_change_weighted_and_clipped_pixel_losses_equal_their_formulas(weight, clip):
+    """loss_generator with lambda_adv 0 is 10 L1 + 90 L2 of the shaped errors:
+    relu(|e| - c) with a clip, and weight w on the pixels that change from the last real
+    frame; l1/l2 stay the plain whole-frame errors; l2_changed is the error on what moves."""
+    torch.manual_seed(0)
+    g, c = GDMGenerator(NA, **SMALL_G).eval(), GDMCritic(NA, **SMALL_C)
+    loss = GDMLoss(g, c, rollout_steps=2, lambda_adv=0.0, change_weight=weight, pixel_clip=clip)
+    batch = _seq_batch(b=3, k=2)
+    out, fake, frames = _pixel_terms(loss, batch)
+    target, prev = frames[:, 4:6], frames[:, 3:5]
+    err = fake - target
+    changed = ((target - prev).abs() > 0.05).float()
+    e = err.abs() if clip is None else (err.abs() - clip).relu()
+    w = 1 + (weight - 1) * changed
+    expected = 10 * (w * e).mean() + 90 * (w * e.pow(2)).mean()
+    torch.testing.assert_close(out["loss_generator"], expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["l1"], err.abs().mean().detach(), rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(out["l2_changed"], (err.pow(2) * changed).sum().detach() / changed.sum(), rtol=1e-5,
+                               atol=1e-7)
+
+
+def test_clipped_loss_sends_no_gradient_through_pixels_already_within_the_clip():
+    torch.manual_seed(0)
+    g, c = GDMGenerator(NA, output="residual", **SMALL_G), GDMCritic(NA, **SMALL_C)
+    # An untrained residual generator is copy-last: pixels that do not change are exact.
+    batch = _seq_batch(b=2, k=1)
+    batch["pixels_seq"][:, 4] = batch["pixels_seq"][:, 3]
+    batch["pixels_seq"][:, 4, :10] = 0  # a band that changes
+    clipped = GDMLoss(g, c, rollout_steps=1, lambda_adv=0.0, pixel_clip=0.03)(batch)
+    plain = GDMLoss(g, c, rollout_steps=1, lambda_adv=0.0)(batch)
+    band = (frames_to_gdm(batch["pixels_seq"][:, 4, :10]) - frames_to_gdm(batch["pixels_seq"][:, 3, :10])).abs()
+    e = (band - 0.03).relu()
+    torch.testing.assert_close(clipped["loss_generator"], (10 * e.sum() + 90 * e.pow(2).sum()) / (2 * 84 * 84))
+    assert float(plain["loss_generator"]) > float(clipped["loss_generator"]) > 0
+    with pytest.raises(ValueError, match="must be >= 0"):
+        GDMLoss(g, c, change_weight=-1.0)
+
+
+def _ball_positions(frames):
+    """Centre of the synthetic game's ball (pixels brighter than 0.5 in [-1, 1], left of
+    the paddle column, inside the walls) per frame, and whether one is drawn."""
+    m = (frames[..., 2:-2, :76] > 0.5).float()
+    ys = torch.arange(2, 82, dtype=torch.float32).view(-1, 1)
+    xs = torch.arange(76, dtype=torch.float32).view(1, -1)
+    n = m.sum((-1, -2))
+    pos = torch.stack([(m * xs).sum((-1, -2)), (m * ys).sum((-1, -2))], -1) / n.clamp(min=1).unsqueeze(-1)
+    return pos, n > 0
+
+
+def test_residual_change_weighted_gdm_puts_the_ball_in_place_where_copy_last_does_not(game_buffers):
+    """The synthetic ball game (a 6x6 ball moving 3 px a step diagonally): after 150
+    iterations of batch 8, the residual generator with the change-weighted loss (w = 3)
+    draws the ball within 1 pixel of its true centre on held-out frames (median), in
+    nearly every frame; copy-last is off by the ball's whole move (3 sqrt 2 px)."""
+    train, test = game_buffers
+    torch.manual_seed(0)
+    g, c = GDMGenerator(NA, output="residual", **SMALL_G), GDMCritic(NA, **SMALL_C)
+    loss = GDMLoss(g, c, rollout_steps=1, change_weight=3.0)
+    opt_g, opt_c = make_gdm_optimizers(loss, generator_lr=5e-3)
+    rng = torch.Generator().manual_seed(0)
+    for _ in range(150):
+        out = loss(gdm_batch_from_sequences(sample_sequences(train, 8, 1, generator=rng)))
+        opt_g.zero_grad()
+        opt_c.zero_grad()
+        (out["loss_generator"] + out["loss_critic"]).backward()
+        opt_g.step()
+        opt_c.step()
+    held = gdm_batch_from_sequences(sample_sequences(test, 64, 1, generator=torch.Generator().manual_seed(3)))
+    g.eval()
+    with torch.no_grad():
+        pred = g(held["pixels_seq"][:, :4], held["action_seq"][:, 0])
+    real = frames_to_gdm(held["pixels_seq"])
+    true_pos, true_seen = _ball_positions(real[:, 4])
+    last_pos, _ = _ball_positions(real[:, 3])
+    pred_pos, pred_seen = _ball_positions(pred)
+    both = true_seen & pred_seen
+    assert int(both.sum()) >= 0.9 * int(true_seen.sum())
+    err = (pred_pos - true_pos).norm(dim=-1)[both].median()
+    copy_err = (last_pos - true_pos).norm(dim=-1)[true_seen].median()
+    print(f"ball centre error: GDM {float(err):.2f} px, copy-last {float(copy_err):.2f} px")
+    assert err < 1.0 < copy_err

@@ -84,3 +84,49 @@ def test_eval_errors_equal_a_hand_computation_on_the_same_windows(trained, data,
         qh = q(TensorDict({"pixels": xh}, [n]))["action_value"]
     ratio = float((qh - qx).abs().mean() / qx.abs().mean())
     assert res["q_relative_deviation"]["gdm_ratio_of_means"][0] == pytest.approx(ratio, rel=1e-4)
+
+
+def test_changed_pixel_metrics_equal_a_hand_computation_and_paths_are_relative(trained, data, tmp_path):
+    """eval.json's errors on what moves (changed-pixel L1/L2, change recall and
+    precision, GDM and copy-last), recomputed from the same windows; copy-last changes
+    nothing at step 1, so its recall there is 0 and its changed-pixel error is the whole
+    change. The file names its run and data relative to itself."""
+    import os
+
+    from gats_rl.data.frames import load_frame_buffer
+    from gats_rl.data.samplers import gdm_batch_from_sequences, sample_sequences
+    from gats_rl.models import frames_to_gdm, gdm_rollout
+    from gats_rl.world_model import load_world_model
+
+    run, out, steps, n, thr = trained[0], tmp_path / "eval", 3, 10, 0.05
+    assert main(["gdm", "eval", "--run-dir", str(run), "--data", str(data["test"]), "--steps", str(steps),
+                 "--sequences", str(n), "--out", str(out), "--seed", "4"]) == 0
+    res = json.loads((out / "eval.json").read_text())
+    gen, _, _, _ = load_world_model(run)
+    buffer, _ = load_frame_buffer(data["test"])
+    g = torch.Generator().manual_seed(4)
+    batch = gdm_batch_from_sequences(sample_sequences(buffer, n, steps, generator=g), history=0)
+    frames = frames_to_gdm(batch["pixels_seq"])
+    noise = torch.randn(n, steps, gen.noise_dim, generator=g)
+    with torch.no_grad():
+        fake = gdm_rollout(gen, frames[:, :4], batch["action_seq"], noise=noise)
+    target, prev = frames[:, 4:], frames[:, 3:3 + steps]
+    last = frames[:, 3:4].expand_as(target)
+    truly = (target - prev).abs() > thr
+    ch = res["changed"]
+    assert ch["threshold"] == thr and min(ch["pixels_per_frame"]) > 0  # the ball moves
+    for name, pred in (("", fake), ("copy_last_", last)):
+        moved = (pred - prev).abs() > thr
+        for t in range(steps):
+            m = truly[:, t]
+            assert ch[f"{name}l1"][t] == pytest.approx(float((pred - target)[:, t].abs()[m].mean()), rel=1e-4)
+            assert ch[f"{name}l2"][t] == pytest.approx(float((pred - target)[:, t].pow(2)[m].mean()), rel=1e-4)
+            assert ch[f"{name}recall"][t] == pytest.approx(float((moved[:, t] & m).sum() / m.sum()), rel=1e-6)
+            hits, made = float((moved[:, t] & m).sum()), float(moved[:, t].sum())
+            assert ch[f"{name}precision"][t] == pytest.approx(hits / max(made, 1.0), rel=1e-6)
+    assert ch["copy_last_recall"][0] == 0.0
+    assert ch["copy_last_l1"][0] == pytest.approx(float((target - prev)[:, 0].abs()[truly[:, 0]].mean()), rel=1e-4)
+    # paths relative to eval.json's folder
+    assert not os.path.isabs(res["run_dir"]) and not os.path.isabs(res["data"])
+    assert (out / res["run_dir"]).resolve() == run.resolve()
+    assert (out / res["data"]).resolve() == data["test"].resolve()

@@ -6,6 +6,7 @@
 model:
   generator_channels: [32, 32, 64, 128, 256, 512, 512]  # A: encoder widths (decoder mirrors them); tests use [8, 8, 16, 16, 32, 32, 32]
   generator_final_skip: false  # A: "the last layer of decoder is not concatenated"; true = pix2pix's outermost skip (42x42) too
+  generator_output: frame        # A: the next frame; residual = the change to the last frame, zero-initialised (starts as copy-last; DIAMOND, Delta-IRIS)
   noise_dim: 100                 # A: Gaussian noise of dimension 100
   action_seq_len: 1              # choice: A conditions on "the action sequence" without its length; 1 = the action at the last frame
   critic_channels: [64, 128, 256, 16]  # A: SN-conv widths, kernels 8, 4, 4, 3
@@ -19,6 +20,9 @@ loss:
   lambda_l2: 90
   lambda_adv: 1.0                # A: plain W-GAN generator term
   detach_rollout: false          # choice: gradient flows through generated frames (the multi-step loss)
+  change_weight: 1.0             # A: unweighted L1/L2; w > 1 weighs the pixels that change from the last frame w times (beyond the paper)
+  change_threshold: 0.05         # what counts as changed (in [-1, 1]; about 6 grey levels): for change_weight and the changed-pixel metrics
+  pixel_clip: null               # A: unclipped; c = SimPLe's relu(|e| - c) per pixel (tensor2tensor; 0.03 in the PyTorch port)
   rp_class_weights: null         # choice: plain cross-entropy; e.g. [10, 1, 10] to up-weight the rare reward events
 optim:
   generator: {lr: 1.0e-4, betas: [0.5, 0.999], weight_decay: 1.0e-3}   # A: Adam
