@@ -265,8 +265,15 @@ class GDMTrainer:
         batch = gdm_batch_from_sequences(self.test_batch, history=self.learner.history)
         fake, target, last = self._rollout_test(batch)
         rp = self.learner.rp_loss(self.learner.rp_batch(self.test_batch))
+        # On what moves: pixels whose true value changes from the real frame before it.
+        frames = frames_to_gdm(batch["pixels_seq"])
+        nf, k = self.generator.frames, target.shape[1]
+        truly = (target - frames[:, nf - 1:nf - 1 + k]).abs() > self.learner.gdm_loss.change_threshold
+        n = truly.sum().clamp(min=1)
         return {"test/l1": (fake - target).abs().mean(), "test/l2": (fake - target).pow(2).mean(),
                 "test/l1_copy_last": (last - target).abs().mean(), "test/l2_copy_last": (last - target).pow(2).mean(),
+                "test/l2_changed": ((fake - target).pow(2) * truly).sum() / n,
+                "test/l2_changed_copy_last": ((last - target).pow(2) * truly).sum() / n,
                 "test/rp_mistakes_per_1000": rp["mistakes_per_1000"]}
 
     def _rollout_test(self, batch):
@@ -312,7 +319,8 @@ class GDMTrainer:
                     continue
                 self.counters["iteration"] += 1
                 it = self.counters["iteration"]
-                for key in ("loss_generator", "loss_critic", "l1", "l2", "wasserstein", "l2_copy_last"):
+                for key in ("loss_generator", "loss_critic", "l1", "l2", "wasserstein", "l2_copy_last", "l2_changed",
+                            "l2_changed_copy_last"):
                     acc.setdefault(f"train/{key}", []).append(float(out[key]))
                 acc.setdefault("train/loss_reward", []).append(float(rp_out["loss_reward"]))
                 acc.setdefault("train/rp_mistakes_per_1000", []).append(float(rp_out["mistakes_per_1000"]))

@@ -42,25 +42,27 @@ def read_scalar_csv(run_dir: str | Path, name: str) -> tuple[list[int], list[flo
 
 def plot_training_curves(run_dir: str | Path, out: str | Path | None = None) -> Path | None:
     """``RUN/curves.png`` from a :class:`GDMTrainer` run's CSV logs: train and test L1/L2
-    of the rollout against the copy-last-frame baseline (log scale), the Wasserstein
+    of the rollout, whole-frame and on the changed pixels, against the copy-last-frame
+    baseline (log scale), the Wasserstein
     estimate, and the RP's mistakes per 1,000 transitions, against the iteration.
     Returns the path, or None when the run has no CSV logs yet."""
     run = Path(run_dir)
     if not read_scalar_csv(run, "train/l2")[0]:
         return None
     plt = _plt()
-    fig, axes = plt.subplots(1, 4, figsize=(17, 3.6))
-    for ax, metric in zip(axes[:2], ("l1", "l2")):
+    fig, axes = plt.subplots(1, 5, figsize=(21, 3.6))
+    for ax, metric, what in zip(axes[:3], ("l1", "l2", "l2_changed"), ("", "", " on the changed pixels")):
         for name, style, label in ((f"train/{metric}", "--", "train"), (f"test/{metric}", "-", "test"),
-                                   (f"test/{metric}_copy_last", ":", "test, copy last frame")):
+                                   (f"test/{metric}_copy_last" if metric != "l2_changed" else
+                                    "test/l2_changed_copy_last", ":", "test, copy last frame")):
             steps, values = read_scalar_csv(run, name)
             if steps:
                 ax.plot(steps, values, style, label=label)
         ax.set_yscale("log")
-        ax.set_title(f"{metric.upper()} of the rollout (pixels in [-1, 1])", fontsize=9)
+        ax.set_title(f"{metric.split('_')[0].upper()} of the rollout{what} (pixels in [-1, 1])", fontsize=9)
     # RP: train batches only (the fixed test windows hold too few reward events to count).
-    for ax, name, title in ((axes[2], "wasserstein", "Wasserstein estimate D(real) - D(fake)"),
-                            (axes[3], "rp_mistakes_per_1000", "RP mistakes per 1,000 transitions")):
+    for ax, name, title in ((axes[3], "wasserstein", "Wasserstein estimate D(real) - D(fake)"),
+                            (axes[4], "rp_mistakes_per_1000", "RP mistakes per 1,000 transitions")):
         for split in ("train",):
             steps, values = read_scalar_csv(run, f"{split}/{name}")
             if steps:

@@ -29,12 +29,15 @@ def test_train_writes_logs_images_and_loadable_checkpoint(trained):
     rows = (run / "logs" / "scalars" / "train" / "l2.csv").read_text().split()
     assert [int(r.split(",")[0]) for r in rows] == [2, 4]
     for name in ("train/loss_generator", "train/loss_critic", "train/wasserstein", "train/loss_reward",
-                 "test/l2", "test/l2_copy_last", "time/iteration_s"):
+                 "test/l2", "test/l2_copy_last", "time/iteration_s", "train/l2_changed", "test/l2_changed",
+                 "test/l2_changed_copy_last"):
         assert (run / "logs" / "scalars" / f"{name}.csv").exists(), name
     steps, values = read_scalar_csv(run, "test/l2")
     assert steps == [2, 4] and all(v > 0 for v in values)
     h, w = matplotlib.image.imread(run / "curves.png").shape[:2]
-    assert (w, h) == (1700, 360)  # the four training-curve panels
+    assert (w, h) == (2100, 360)  # the five training-curve panels
+    # on what moves, copy-last is no free win: its changed-pixel error is the size of the change
+    assert all(v > 0.01 for v in read_scalar_csv(run, "test/l2_changed_copy_last")[1])
     for it in (2, 4):
         png = matplotlib.image.imread(run / "images" / f"iter_{it:07d}.png")
         assert png.shape[0] > png.shape[1] > 100  # 2 sequences x (real, generated) rows, 3 columns
