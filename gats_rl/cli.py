@@ -84,9 +84,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, required=True, help="transitions (agent steps) to store")
     p.add_argument("--out", required=True, help="output folder (must be new or empty)")
     p.add_argument("--policy", default="random",
-                   help="'random', or a `gats-rl dqn` run dir whose checkpoint.pt acts greedily (default: random)")
+                   help="'random'; 'tracker' (Pong: follows the ball read from the frame, with --eps random "
+                   "actions, default 0.1; it scores and concedes, for the reward predictor); or a `gats-rl dqn` run "
+                   "dir whose checkpoint.pt acts greedily (default: random)")
     p.add_argument("--eps", type=float, default=None,
-                   help="random-action probability with a DQN policy (default: the DQN's eval.eps)")
+                   help="random-action probability with a DQN or tracker policy (default: the DQN's eval.eps; 0.1)")
     p.add_argument("--action-set", default=None,
                    help="minimal | reduced | full, for the random policy (default: minimal; a DQN's own)")
     p.add_argument("--seed", type=int, default=0)
@@ -328,6 +330,10 @@ def _cmd_gdm(args) -> int:
                            rp_transitions=args.rp_transitions, seed=args.seed, out_dir=args.out)
         out = Path(args.out) if args.out else Path(args.run_dir) / "eval"
         print(json.dumps({k: res[k] for k in ("l1", "l2", "copy_last_l1", "copy_last_l2")}, indent=2))
+        print(json.dumps({"changed_pixels": {k: res["changed"][k] for k in ("l2", "copy_last_l2", "recall")}}))
+        if "pong_objects" in res:
+            print(json.dumps({"pong_objects": {k: res["pong_objects"][k] for k in
+                                               ("ball_error_px", "copy_last_ball_error_px", "ball_drawn")}}))
         print(json.dumps(res["reward_predictor"]))
         print(f"written: {out / 'eval.json'}, {out / 'l1_l2.png'}, {out / 'confusion.png'}")
         return 0

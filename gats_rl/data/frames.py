@@ -54,7 +54,10 @@ def collect_frames(
 ) -> dict:
     """Plays ``frames`` env steps of one Atari env and stores them under ``out_dir``.
 
-    ``policy`` is ``"random"`` (uniform actions) or a DQN run directory (its greedy Q
+    ``policy`` is ``"random"`` (uniform actions), ``"tracker"`` (Pong only: the scripted
+    :class:`~gats_rl.envs.pong_objects.PongTracker`, which moves toward the ball read
+    from the frame, with probability ``eps`` of a random action, default 0.1), or a DQN
+    run directory (its greedy Q
     network, with probability ``eps`` of a random action; default: the run's
     ``eval.eps``). With a DQN, the env settings (action set, frame skip, ...) come
     from the DQN's config so that its actions mean the same; ``mode``/``difficulty``
@@ -78,7 +81,9 @@ def collect_frames(
         raise FileExistsError(f"{out} exists and is not empty; choose a new folder for the collected frames")
     atari = dict(atari or {})
     q = None
-    if policy != "random":
+    if policy == "tracker" and str(game).lower() != "pong":
+        raise ValueError(f"the tracker policy reads Pong's ball and paddle from the frames; it cannot play {game!r}")
+    if policy not in ("random", "tracker"):
         q, dqn_cfg = load_dqn_policy(policy)
         if dqn_cfg["env"]["name"].lower() != str(game).lower():
             raise ValueError(f"the DQN in {policy!r} was trained on {dqn_cfg['env']['name']!r}, not {game!r}")
@@ -90,7 +95,17 @@ def collect_frames(
     env = make_atari_env(game, mode=mode, difficulty=difficulty, num_envs=1, **atari)
     env.set_seed(seed)
     torch.manual_seed(seed)
-    if q is None:
+    if policy == "tracker":
+        from gats_rl.envs.pong_objects import PongTracker
+
+        names = list(env.action_names)
+        missing = [n for n in ("NOOP", "RIGHT", "LEFT") if n not in names]
+        if missing:
+            raise ValueError(f"the tracker policy needs Pong's actions NOOP, RIGHT (up) and LEFT (down); the action "
+                             f"set has {names}")
+        actor = PongTracker(len(names), eps=0.1 if eps is None else float(eps), up=names.index("RIGHT"),
+                            down=names.index("LEFT"), stay=names.index("NOOP"), seed=seed)
+    elif q is None:
         actor = RandomPolicy(env.action_spec)
     else:
         from tensordict.nn import TensorDictSequential

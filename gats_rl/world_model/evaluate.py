@@ -14,6 +14,7 @@ from tensordict import TensorDict
 from gats_rl.checkpoint import portable_paths
 from gats_rl.data.frames import load_frame_buffer
 from gats_rl.data.samplers import gdm_batch_from_sequences, sample_sequences
+from gats_rl.envs.pong_objects import read_pong
 from gats_rl.models import (
     REWARD_CLASSES,
     frames_from_gdm,
@@ -52,6 +53,10 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
       the full size of the change there, so it is no longer a free win), change recall
       (truly changed pixels the prediction also changes) and precision (changed
       predictions that are true changes), for the GDM and for copy-last.
+    * on Pong data (``pong_objects``): per step, the ball's centre error in pixels (median
+      over the frames where both the true and the predicted frame show a ball), the share
+      of true balls the prediction draws, and the agent paddle's row error (median), read
+      by :func:`~gats_rl.envs.pong_objects.read_pong`, for the GDM and for copy-last.
     * RP: confusion matrix (rows = true class of {-1, 0, 1}, columns = predicted),
       per-class recall and mistakes per 1000 transitions on real next frames, over the
       first ``rp_transitions`` transitions of ``data_dir`` (all by default).
@@ -84,6 +89,8 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
     l1 = torch.zeros(steps, dtype=torch.float64)
     l2, b_l1, b_l2 = l1.clone(), l1.clone(), l1.clone()
     # changed pixels: counts and sums per step (true changes; GDM / copy-last changes, hits, errors)
+    is_pong = str(meta.get("game", "")).lower() == "pong"
+    objects: dict[str, list] = {"true": [], "gdm": [], "copy": []}
     ch = {k: torch.zeros(steps, dtype=torch.float64) for k in
           ("true", "gdm", "gdm_hit", "copy", "copy_hit", "gdm_l1", "gdm_l2", "copy_l1", "copy_l2")}
     qd: dict[str, list] = {"gdm": [], "copy_last": [], "gdm_abs": [], "copy_abs": [], "q_abs": []}
@@ -110,6 +117,9 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
             ch[f"{name}_l1"] += ((pred - target).abs() * truly).sum((0, 2, 3)).double()
             ch[f"{name}_l2"] += ((pred - target).pow(2) * truly).sum((0, 2, 3)).double()
         ch["true"] += truly.sum((0, 2, 3)).double()
+        if is_pong:
+            for name, frames_ in (("true", target), ("gdm", fake), ("copy", last)):
+                objects[name].append(read_pong(frames_))
         if q is not None:
             real_u8 = part["pixels_seq"]
             fake_u8, last_u8 = frames_from_gdm(fake), frames_from_gdm(last)
@@ -142,6 +152,8 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
         "copy_last_recall": (ch["copy_hit"] / true).tolist(),
         "copy_last_precision": (ch["copy_hit"] / ch["copy"].clamp(min=1)).tolist(),
     }
+    if is_pong:
+        result["pong_objects"] = _object_errors(objects)
     if q is not None:
         cat = {k: torch.cat(v, 1) for k, v in qd.items()}  # [steps, N * A]
         result["q_relative_deviation"] = {
@@ -173,6 +185,30 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
         json.dump(written, f, indent=2)
     _plot_eval(result, out_dir)
     return result
+
+
+def _object_errors(objects: dict) -> dict:
+    """Per step: ball centre error (median px, frames where both show a ball), share of
+    true balls drawn, agent paddle row error (median px), for the GDM and copy-last."""
+    cat = {name: {k: torch.cat([o[k] for o in parts], 0) for k in parts[0]} for name, parts in objects.items()}
+    true = cat["true"]
+    out = {"frames_with_ball": true["ball_seen"].sum(0).tolist()}
+    for name, label in (("gdm", ""), ("copy", "copy_last_")):
+        pred = cat[name]
+        ball_err, drawn, paddle_err = [], [], []
+        for t in range(true["ball_seen"].shape[1]):
+            both = true["ball_seen"][:, t] & pred["ball_seen"][:, t]
+            err = (pred["ball"][:, t] - true["ball"][:, t]).norm(dim=-1)[both]
+            ball_err.append(float(err.median()) if err.numel() else None)
+            n_true = int(true["ball_seen"][:, t].sum())
+            drawn.append(int(both.sum()) / n_true if n_true else None)
+            ok = true["paddle_seen"][:, t] & pred["paddle_seen"][:, t]
+            perr = (pred["paddle"][:, t] - true["paddle"][:, t]).abs()[ok]
+            paddle_err.append(float(perr.median()) if perr.numel() else None)
+        out[f"{label}ball_error_px"] = ball_err
+        out[f"{label}ball_drawn"] = drawn
+        out[f"{label}paddle_error_px"] = paddle_err
+    return out
 
 
 # ====================================================================== rollouts

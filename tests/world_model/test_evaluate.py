@@ -126,6 +126,17 @@ def test_changed_pixel_metrics_equal_a_hand_computation_and_paths_are_relative(t
             assert ch[f"{name}precision"][t] == pytest.approx(hits / max(made, 1.0), rel=1e-6)
     assert ch["copy_last_recall"][0] == 0.0
     assert ch["copy_last_l1"][0] == pytest.approx(float((target - prev)[:, 0].abs()[truly[:, 0]].mean()), rel=1e-4)
+    # Pong's ball and paddle, read from the frames: copy-last's errors by hand
+    from gats_rl.envs.pong_objects import read_pong
+
+    obj, truth, copy_ = res["pong_objects"], read_pong(target), read_pong(last)
+    for t in range(steps):
+        both = truth["ball_seen"][:, t] & copy_["ball_seen"][:, t]
+        if int(both.sum()):
+            err = (copy_["ball"][:, t] - truth["ball"][:, t]).norm(dim=-1)[both].median()
+            assert obj["copy_last_ball_error_px"][t] == pytest.approx(float(err), rel=1e-5)
+        assert obj["frames_with_ball"][t] == int(truth["ball_seen"][:, t].sum())
+    assert len(obj["ball_drawn"]) == len(obj["paddle_error_px"]) == steps
     # paths relative to eval.json's folder
     assert not os.path.isabs(res["run_dir"]) and not os.path.isabs(res["data"])
     assert (out / res["run_dir"]).resolve() == run.resolve()
