@@ -150,7 +150,8 @@ class GDMGenerator(nn.Module):
             here; which one learns Pong's 1-2 pixel ball faster is not measured yet.
         output: ``"frame"`` (the paper's: the last deconv draws the next frame through
             tanh) or ``"residual"`` (beyond the paper: it draws the change to the last
-            conditioning frame, ``clamp(last + 2 tanh(.), -1, 1)``, with the last deconv
+            conditioning frame, ``clamp(last + 2 tanh(.), -1, 1)`` (a straight-through clamp:
+            the gradient passes it), with the last deconv
             zero-initialised so that an untrained generator is exactly copy-last, as the
             change-predicting models of DIAMOND and Delta-IRIS start; a residual head
             with the default init starts as noise and was measured 10-100x worse than
@@ -279,7 +280,10 @@ class GDMGenerator(nn.Module):
                 x = torch.cat([x, skips[0]], 1)
             x = layer(x)
         if self.output == "residual":
-            x = (stack[:, -1:] + 2 * x).clamp(-1, 1)
+            x = stack[:, -1:] + 2 * x
+            # Clamped to the frame range forward, straight through backward: a wrong pixel
+            # pushed past +-1 still gets the gradient of its error.
+            x = x + (x.clamp(-1, 1) - x).detach()
         return x.reshape(*batch_shape, *x.shape[-2:])
 
     def rollout(self, frames: torch.Tensor, actions: torch.Tensor, noise: torch.Tensor | None = None,

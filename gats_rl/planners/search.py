@@ -155,7 +155,9 @@ def tree_search(
     if root.batch_dims != 1:
         raise ValueError(f"the planner takes roots of batch [B], got batch_size {tuple(root.batch_size)}")
     batch = root.shape[0]
-    device = root.device if root.device is not None else torch.device("cpu")
+    # A tensordict built without a device holds its tensors wherever they are: follow them.
+    first = next(iter(root.values(True, True)), None)
+    device = root.device if root.device is not None else (first.device if first is not None else torch.device("cpu"))
     if isinstance(depth, torch.Tensor):
         limit = depth.to(device=device, dtype=torch.long).reshape(-1)
         if limit.numel() != batch:

@@ -9,7 +9,10 @@ Here the same algorithm runs node by node over the transition table and a tabula
 Q, compiled by numba when it is installed (``pip install -e '.[study]'``; without it the
 same code runs as plain Python, correct but slow). The arithmetic is the batched
 search's, in the same order and dtypes (float32 values, float64 scores, the same tie
-rules), so the two choose the same actions (``tests/planners/test_tabular_uct.py``).
+rules), except that ``exp`` and ``log`` are libm's here and torch's vectorised ones there,
+which can differ in the last bit: choices can then differ only at ties to that precision.
+The tests find the same values, visit counts, actions and model calls on random models,
+on tie-heavy ones and on Goldfish (``tests/planners/test_tabular_uct.py``).
 
 Written by hand: TorchRL has no planner over an enumerated model, and its MCTS score
 modules are tensordict modules, too slow to call once per node here.
@@ -80,8 +83,8 @@ def _search_root(next_index, reward, terminated, q, s0, sims, limit, gamma, expl
     nval[0] = hi
     n_nodes = 1
     calls = 0
-    path_n = np.zeros(max(limit, 1), np.int64)
-    path_a = np.zeros(max(limit, 1), np.int64)
+    path_n = np.zeros(max(min(limit, sims), 1), np.int64)  # a path adds at most one node per simulation
+    path_a = np.zeros(max(min(limit, sims), 1), np.int64)
     score = np.zeros(A, np.float64)
     norm = np.zeros(A, np.float64)
     prior = np.zeros(A, np.float64)
@@ -204,19 +207,34 @@ def table_uct(model: EnumeratedModel, q_table: torch.Tensor, member: torch.Tenso
         raise ValueError(f"unknown UCT backup {backup!r}; choose one of {list(BACKUPS)}")
     if action_rule not in ACTION_RULES:
         raise ValueError(f"unknown UCT action_rule {action_rule!r}; choose one of {list(ACTION_RULES)}")
-    if bool((model.terminated == False).logical_and(model.next_index < 0).any()):  # noqa: E712
+    if bool((~model.terminated).logical_and(model.next_index < 0).any()):
         raise ValueError("the enumerated model has live transitions to states outside its table")
-    R = member.numel()
-    sims = torch.as_tensor(num_simulations, dtype=torch.long).expand(R).contiguous()
-    limit = torch.as_tensor(max_depth, dtype=torch.long).expand(R).contiguous()
+    # The compiled loops do no bounds checks: everything they index is checked here.
+    member, state = member.reshape(-1).cpu(), state.reshape(-1).cpu()
+    R, S, A = member.numel(), model.num_states, model.num_actions
+    if state.numel() != R:
+        raise ValueError(f"table_uct got {R} members but {state.numel()} states: one of each per root")
+    if q_table.dim() != 3 or tuple(q_table.shape[1:]) != (S, A):
+        raise ValueError(f"q_table must be [members, {S}, {A}] for this model, got {tuple(q_table.shape)}")
+    if R and (int(member.min()) < 0 or int(member.max()) >= q_table.shape[0]):
+        raise ValueError(f"members must be in [0, {q_table.shape[0]}), got {member.min().item()}..{member.max().item()}")
+    if R and (int(state.min()) < 0 or int(state.max()) >= S):
+        raise ValueError(f"states must be rows of the model, in [0, {S}), got {state.min().item()}..{state.max().item()}")
+    sims = torch.as_tensor(num_simulations, dtype=torch.long).cpu().reshape(-1).expand(R).contiguous()
+    limit = torch.as_tensor(max_depth, dtype=torch.long).cpu().reshape(-1).expand(R).contiguous()
+    if R and (int(sims.min()) < 0 or int(limit.min()) < 0):
+        raise ValueError(f"num_simulations and max_depth must be >= 0, got {int(sims.min())} and {int(limit.min())}")
+    c = float(DEFAULT_C[exploration] if c is None else c)
+    if c < 0 or prior_temperature <= 0:
+        raise ValueError(f"c must be >= 0 and prior_temperature > 0, got {c} and {prior_temperature}")
     values = np.zeros((R, model.num_actions), np.float32)
     visits = np.zeros((R, model.num_actions), np.float32)
     calls = np.zeros(R, np.int64)
-    _search_roots(model.next_index.clamp(min=0).numpy(), model.reward.to(torch.float32).numpy(),
-                  model.terminated.numpy(), q_table.detach().to(torch.float32).contiguous().numpy(),
-                  member.to(torch.long).reshape(-1).numpy(), state.to(torch.long).reshape(-1).numpy(),
-                  sims.numpy(), limit.numpy(), float(gamma), EXPLORATIONS.index(exploration),
-                  float(DEFAULT_C[exploration] if c is None else c), float(prior_temperature), BACKUPS.index(backup),
+    _search_roots(model.next_index.clamp(min=0).cpu().contiguous().numpy(),
+                  model.reward.to(torch.float32).cpu().contiguous().numpy(), model.terminated.cpu().contiguous().numpy(),
+                  q_table.detach().to(torch.float32).cpu().contiguous().numpy(), member.to(torch.long).numpy(),
+                  state.to(torch.long).numpy(), sims.numpy(), limit.numpy(), float(gamma),
+                  EXPLORATIONS.index(exploration), c, float(prior_temperature), BACKUPS.index(backup),
                   values, visits, calls)
     values, visits = torch.from_numpy(values), torch.from_numpy(visits)
     from gats_rl.planners.uct import _pick as pick

@@ -25,7 +25,8 @@ tree's ``Xi`` (tested), and with fewer simulations they are ``Xi`` of a tree who
 leaves sit at different depths. ``backup="mean"`` is classic UCT: an edge's value is the
 mean of the returns of the simulations through it, each bootstrapped with ``max_a Q`` at
 its last node. Scores see values min-max normalised over each root's tree (MuZero's
-``MinMaxStats``), so one exploration constant fits rewards of any scale.
+``MinMaxStats``), so the exploration constant does not depend on the reward scale (the
+PUCT prior ``softmax(Q / prior_temperature)`` still does, through its temperature).
 
 Roots, budgets and depths are batched: ``num_simulations`` and ``max_depth`` may be one
 per root (int64 ``[B]``), so agents of several budgets plan in one search.
@@ -123,6 +124,8 @@ class UCTSearchResult:
 
 
 def _per_root(value, batch: int, device, name: str) -> torch.Tensor:
+    if isinstance(value, torch.Tensor) and value.numel() == 1 and batch != 1:
+        value = int(value)  # one budget for every root
     if isinstance(value, torch.Tensor):
         out = value.to(device=device, dtype=torch.long).reshape(-1)
         if out.numel() != batch:
@@ -193,9 +196,6 @@ def uct_search(
         raise ValueError(f"prior_temperature must be > 0, got {prior_temperature}")
     score_module = score_module if score_module is not None else make_score_module(exploration, c)
     batch = root.shape[0]
-    device = root.device if root.device is not None else torch.device("cpu")
-    sims = _per_root(num_simulations, batch, device, "num_simulations")
-    limit = _per_root(max_depth, batch, device, "max_depth")
     action_spec = model_env.full_action_spec[model_env.action_key]
     num_actions = num_actions_of(action_spec)
     if state_keys is None:
@@ -205,11 +205,16 @@ def uct_search(
         raise KeyError(
             f"the root tensordict lacks the model env's state keys {missing}; it has {list(root.keys(True, True))}"
         )
+    # A tensordict built without a device holds its tensors wherever they are: follow them.
+    device = root.device if root.device is not None else root.get(state_keys[0]).device
+    sims = _per_root(num_simulations, batch, device, "num_simulations")
+    limit = _per_root(max_depth, batch, device, "max_depth")
     reward_key = model_env.reward_key
     term_key = "terminated" if "terminated" in model_env.full_done_spec.keys() else model_env.done_key
     searching = sims.clamp(max=1) * limit.clamp(max=1)  # roots with a budget and a depth
     capacity = 1 + (int((sims * searching).max()) if batch else 0)  # each simulation adds at most one node
     per_node = sum(root.get(k).element_size() * root.get(k)[0].numel() for k in state_keys) if batch else 0
+    per_node += 31 * num_actions + 12  # edge values, counts, flags, children; node value and depth
     if batch * capacity * per_node > max_tree_bytes:
         raise MemoryError(
             f"UCT trees of {capacity:,} nodes for {batch} roots hold {batch * capacity * per_node / 2**30:.2f} GiB of "
@@ -310,6 +315,10 @@ def uct_search(
                 nxt = model_env.step(td).get("next")
             r = nxt.get(reward_key).reshape(-1).to(torch.float32)
             t = nxt.get(term_key).reshape(-1).to(torch.bool)
+            if r.numel() != idx.numel() or t.numel() != idx.numel():
+                raise ValueError(
+                    f"the model env stepped {idx.numel()} edges but wrote {r.numel()} rewards ({reward_key!r}) and "
+                    f"{t.numel()} {term_key!r} flags: it must write one of each per row, shape [N, 1]")
             reward[idx, at, act] = r
             terminal[idx, at, act] = t
             expanded[idx, at, act] = True
@@ -380,7 +389,8 @@ class UCTSearchPolicy(TreeSearchPolicy):
     * ``action`` (``"action"``): the chosen first action (``action_rule``);
     * ``plan_value`` (``"plan_value"``): the root edges' values ``[B, A]`` (``Xi`` of the
       expanded sub-tree with ``backup="max"``);
-    * ``chosen_plan_value`` (``"chosen_plan_value"``): ``max_a`` of them, ``[B, 1]``;
+    * ``chosen_plan_value`` (``"chosen_plan_value"``): the chosen action's value, ``[B, 1]``
+      (``max_a`` of them with ``action_rule="max_value"``);
     * ``visit_count`` (``"visit_count"``): the root edges' visit counts ``[B, A]``;
     * ``model_calls`` (``"model_calls"``): edges stepped per root, ``[B, 1]``.
 
@@ -455,7 +465,8 @@ class UCTSearchPolicy(TreeSearchPolicy):
         action = encode_actions(result.action, self.action_spec).reshape(*shape, *self.action_spec.shape)
         tensordict.set(k.action, action)
         tensordict.set(k.plan_value, values)
-        tensordict.set(k.chosen_plan_value, values.max(-1, keepdim=True).values)
+        chosen = result.values.gather(-1, result.action.unsqueeze(-1))
+        tensordict.set(k.chosen_plan_value, chosen.reshape(*shape, 1))
         tensordict.set(k.visit_count, result.visits.reshape(*shape, self.num_actions))
         tensordict.set(k.model_calls, result.model_calls.reshape(*shape, 1))
         return tensordict

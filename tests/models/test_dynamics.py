@@ -227,3 +227,17 @@ def test_residual_generator_starts_as_copy_last_and_then_learns_a_change():
     assert out.min() >= -1 and out.max() <= 1  # last + change, clamped to the frame range
     with pytest.raises(ValueError, match=r"unknown generator output 'delta'; choose one of \['frame', 'residual'\]"):
         GDMGenerator(NA, output="delta", **SMALL_G)
+
+
+def test_residual_clamp_passes_the_gradient_of_a_pixel_pushed_past_the_range():
+    """Forward: the frame range; backward: straight through, so a wrong pixel pushed past
+    +1 (clamped to 1, target 0.7) is still pulled back."""
+    g = GDMGenerator(NA, output="residual", **SMALL_G).eval()
+    frames = torch.full((1, 4, 84, 84), 0.85)
+    last = g.decoder[-1][0]
+    with torch.no_grad():
+        last.bias.fill_(0.3)  # every pixel +2 tanh(0.3) = +0.58: past 1
+    out = g(frames, torch.tensor([0]))
+    assert float(out.max()) == 1.0
+    ((out - 0.7) ** 2).mean().backward()
+    assert float(last.bias.grad) > 0  # descending it lowers the pushed pixels

@@ -85,3 +85,44 @@ def test_bad_settings_name_what_is_allowed():
         tabular_uct.table_uct(*args, exploration="x")
     with pytest.raises(ValueError, match="unknown UCT backup 'x'"):
         tabular_uct.table_uct(*args, backup="x")
+
+
+@pytest.mark.parametrize("exploration, backup", [("puct", "max"), ("ucb1", "max"), ("ucb", "mean"), ("ucb1", "mean")])
+def test_table_uct_breaks_ties_as_uct_search_does(kernel, exploration, backup):
+    """A zero Q table and rewards in {-1, 0, 1}: scores tie everywhere, so both tie rules
+    (the higher value, then the lower action) decide the search."""
+    g = torch.Generator().manual_seed(5)
+    nxt = torch.randint(6, (6, 3), generator=g)
+    rew = torch.randint(-1, 2, (6, 3), generator=g).float()
+    term = torch.rand(6, 3, generator=g) < 0.2
+    env = TableModelEnv(nxt, rew, term)
+    model = EnumeratedModel.from_env(env, TensorDict({"state": torch.arange(6).unsqueeze(-1)}, [6]), key="state")
+    q_table = torch.zeros(1, 6, 3)
+    state, sims, depth = torch.arange(6), torch.tensor([5, 9, 14, 3, 30, 7]), torch.tensor([3, 2, 4, 6, 5, 3])
+    values, visits, action, calls = kernel(model, q_table, torch.zeros(6, dtype=torch.long), state, sims, depth, 0.9,
+                                           exploration=exploration, backup=backup)
+    q = TensorDictModule(lambda s: q_table[0, s.squeeze(-1)], in_keys=["state"], out_keys=["action_value"])
+    ref = uct_search(TensorDict({"state": state.unsqueeze(-1)}, [6]), env, q, num_simulations=sims, max_depth=depth,
+                     gamma=0.9, exploration=exploration, backup=backup)
+    assert torch.equal(values, ref.values) and torch.equal(visits, ref.visits)
+    assert torch.equal(action, ref.action) and torch.equal(calls, ref.model_calls)
+
+
+def test_table_uct_checks_what_the_compiled_loops_would_index():
+    nxt, rew, term, q = random_mdp(4, 2, seed=0)
+    model = EnumeratedModel.from_env(TableModelEnv(nxt, rew, term),
+                                     TensorDict({"state": torch.arange(4).unsqueeze(-1)}, [4]), key="state")
+    one = torch.zeros(1, dtype=torch.long)
+    run = tabular_uct.table_uct
+    with pytest.raises(ValueError, match=r"members must be in \[0, 1\), got 7..7"):
+        run(model, q.unsqueeze(0), torch.tensor([7]), one, 4, 2, 0.9)
+    with pytest.raises(ValueError, match="got 2 members but 1 states"):
+        run(model, q.unsqueeze(0), torch.zeros(2, dtype=torch.long), one, 4, 2, 0.9)
+    with pytest.raises(ValueError, match=r"states must be rows of the model, in \[0, 4\)"):
+        run(model, q.unsqueeze(0), one, torch.tensor([4]), 4, 2, 0.9)
+    with pytest.raises(ValueError, match=r"q_table must be \[members, 4, 2\]"):
+        run(model, q, one, one, 4, 2, 0.9)
+    with pytest.raises(ValueError, match="must be >= 0"):
+        run(model, q.unsqueeze(0), one, one, -1, 2, 0.9)
+    with pytest.raises(ValueError, match="prior_temperature > 0"):
+        run(model, q.unsqueeze(0), one, one, 4, 2, 0.9, prior_temperature=0.0)

@@ -302,3 +302,28 @@ def test_ucb1_score_module_reads_and_writes_torchrls_keys():
     score = UCB1Score(c=2.0)(td)["score"]
     expected = torch.tensor([0.75 + 2 * math.sqrt(math.log(5) / 4), math.inf, 1 + 2 * math.sqrt(math.log(5))])
     torch.testing.assert_close(score, expected)
+
+
+def test_a_model_env_writing_the_wrong_number_of_rewards_is_named():
+    """A model env with two rewards per transition (a reward spec of shape [2]) is refused
+    by name, not broadcast."""
+    nxt, rew, term, q = random_mdp(4, 2, seed=0)
+    env = TableModelEnv(nxt, rew, term)
+    env.reward_spec = Unbounded(shape=(2,))
+    step = env._step
+    env._step = lambda td: step(td).set("reward", torch.zeros(td.shape[0], 2))
+    with pytest.raises(ValueError, match="stepped 2 edges but wrote 4 rewards"):
+        uct_search(TensorDict({"state": torch.zeros(2, 1, dtype=torch.long)}, [2]), env, q_module(q),
+                   num_simulations=3, max_depth=2, gamma=0.9)
+
+
+def test_most_visited_writes_the_chosen_actions_value():
+    nxt, rew, term, q = random_mdp(6, 3, seed=2)
+    env = TableModelEnv(nxt, rew, term)
+    policy = UCTSearchPolicy(env, q_module(q), num_simulations=25, max_depth=3, gamma=0.9, backup="mean",
+                             action_rule="most_visited")
+    out = policy(TensorDict({"state": torch.arange(6).unsqueeze(-1)}, [6]))
+    chosen = out["plan_value"].gather(-1, out["action"].long().unsqueeze(-1))
+    torch.testing.assert_close(out["chosen_plan_value"], chosen)
+    assert (out["visit_count"].gather(-1, out["action"].long().unsqueeze(-1)) == out["visit_count"].amax(-1,
+                                                                                                     keepdim=True)).all()
