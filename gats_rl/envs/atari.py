@@ -347,8 +347,12 @@ class AtariEnv(EnvBase):
         n, dev, na = self.batch_size[0], self.device, self.num_actions
         if self.action_encoding == "one_hot":
             self.action_spec = OneHot(na, shape=(n, na), device=dev)
+            # The per-env spec, kept: TorchRL rebuilds ``action_spec_unbatched`` on every
+            # access (about 70 us, a sixth of a frame-skipped step at one env).
+            self._decode_spec = OneHot(na, device=dev)
         else:
             self.action_spec = Categorical(na, shape=(n,), device=dev)
+            self._decode_spec = Categorical(na, device=dev)
         self.observation_spec = Composite(
             pixels=Bounded(0, 255, shape=(n, _STACK, _FRAME, _FRAME), dtype=torch.uint8, device=dev),
             episode_reward=Unbounded(shape=(n, 1), dtype=torch.float32, device=dev),
@@ -396,7 +400,7 @@ class AtariEnv(EnvBase):
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = decode_actions(tensordict.get("action"), self.action_spec_unbatched)
+        action = decode_actions(tensordict.get("action"), self._decode_spec)
         obs, reward, term, trunc = self._backend.step(action.cpu().numpy())
         raw = torch.from_numpy(np.asarray(reward, dtype=np.float32)).unsqueeze(-1)
         clipped = raw.sign() if self.clip_rewards else raw
