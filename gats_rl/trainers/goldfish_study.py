@@ -578,6 +578,11 @@ def report_study(results: list[dict], cfg: dict, out_dir: str | Path, wall: floa
     best, worst = goldfish_env(cfg["env"]["goldfish"], gamma).layout.best_and_worst_return()
     early = cfg["study"].get("early_steps")
     rows = summarize(results, best=best, worst=worst, gamma=gamma, early_steps=int(early) if early else None)
+    for row, res in zip(rows, results):  # UCT agents: their budget, depth and the model calls they used
+        if res.get("simulations"):
+            calls = res.get("model_calls_per_decision")
+            row.update(simulations=res["simulations"], max_depth=res["max_depth"],
+                       model_calls_per_decision=None if calls is None else float(np.mean(calls)))
     plot_curves(results, out / "returns.png", steps=steps, best=best, worst=worst)
     plot_outcomes(results, out / "outcomes.png", steps=steps)
     plot_errors(results, gamma, out / "errors.png")

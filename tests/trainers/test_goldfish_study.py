@@ -205,7 +205,7 @@ def test_parse_uct_agents():
         parse_agents(["uct-20-10"])
 
 
-def test_uct_agents_run_the_same_study_on_both_engines():
+def test_uct_agents_run_the_same_study_on_both_engines(tmp_path):
     """UCT by table (compiled, or plain Python without numba) and UCTSearchPolicy on
     TrueModelEnv: the same episodes, e_Q, planner errors, model calls and final weights,
     next to a full-tree agent in the same batch."""
@@ -231,6 +231,10 @@ def test_uct_agents_run_the_same_study_on_both_engines():
     calls = {res["agent"]: res["model_calls_per_decision"] for res in fast}
     assert calls["GATS-2"] is None and all(0 < c <= 6 for c in calls["UCT-6-d5"])
     assert all(0 < c <= 20 for c in calls["UCT-20-d3"])
+    rows = study.report_study(fast, cfg, tmp_path)["summary"]["agents"]  # the summary keeps the budgets used
+    assert [r.get("model_calls_per_decision") for r in rows] == [None] + [pytest.approx(sum(c) / len(c)) for c in
+                                                                          (calls["UCT-6-d5"], calls["UCT-20-d3"])]
+    assert [r.get("simulations") for r in rows] == [None, 6, 20]
     # UCT's planner error is within e_Q (Proposition 1 with leaves as shallow as the root)
     for res in fast[1:]:
         for _, e_q, e_plan in res["errors"]:
