@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the synthetic ga
 from gats_rl.data import gdm_batch_from_sequences, make_replay_buffer, sample_sequences  # noqa: E402
 from gats_rl.models import GDMCritic, GDMGenerator, frames_to_gdm  # noqa: E402
 from gats_rl.objectives import GDMLoss, make_gdm_optimizers  # noqa: E402
-from tests.helpers import NA, SMALL_C, SMALL_G, collect  # noqa: E402
+from tests.helpers import NA, SMALL_C, SMALL_G, ball_centres, collect  # noqa: E402
 
 FORMS = {
     "paper (frame)": dict(output="frame"),
@@ -40,16 +40,6 @@ FORMS = {
     "residual + clip 0.03": dict(output="residual", pixel_clip=0.03),
     "frame + final skip": dict(output="frame", final_skip=True),
 }
-
-
-def ball_centres(frames: torch.Tensor):
-    """The synthetic ball (brighter than 0.5 in [-1, 1], left of the paddle column)."""
-    m = (frames[..., 2:-2, :76] > 0.5).float()
-    ys = torch.arange(2, 82, dtype=torch.float32).view(-1, 1)
-    xs = torch.arange(76, dtype=torch.float32).view(1, -1)
-    n = m.sum((-1, -2))
-    pos = torch.stack([(m * xs).sum((-1, -2)), (m * ys).sum((-1, -2))], -1) / n.clamp(min=1).unsqueeze(-1)
-    return pos, n > 0
 
 
 def run_form(name, spec, train, test, iterations, seed, steps=8):

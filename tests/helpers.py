@@ -151,6 +151,17 @@ class BallPaddle:
         return torch.stack(s.stack), r, done
 
 
+def ball_centres(frames):
+    """Centre (x, y) of the synthetic game's ball per frame (pixels brighter than 0.5 in
+    [-1, 1], left of the paddle column, inside the walls), and whether one is drawn."""
+    m = (frames[..., 2:-2, :76] > 0.5).float()
+    ys = torch.arange(2, 82, dtype=torch.float32).view(-1, 1)
+    xs = torch.arange(76, dtype=torch.float32).view(1, -1)
+    n = m.sum((-1, -2))
+    pos = torch.stack([(m * xs).sum((-1, -2)), (m * ys).sum((-1, -2))], -1) / n.clamp(min=1).unsqueeze(-1)
+    return pos, n > 0
+
+
 def collect(n, seed=0, policy_seed=1, keep_zero=1.0):
     """``n`` steps of one env in time order as a TorchRL-layout tensordict. A noisy
     ball-tracking policy makes hits and misses both common. ``keep_zero < 1`` keeps

@@ -137,13 +137,17 @@ class TreeSearchPolicy(TensorDictModuleBase):
         self.in_keys = list(self.state_keys)
         self.out_keys = [k.action, k.plan_value, k.chosen_plan_value] + ([k.tree] if self.return_tree else [])
 
+    @staticmethod
+    def _roots(tensordict: TensorDictBase) -> TensorDictBase:
+        """The input as roots of batch ``[B]``: an unbatched state is one root, a batch of
+        any shape is flattened (the outputs are reshaped back)."""
+        root = tensordict.unsqueeze(0) if tensordict.batch_dims == 0 else tensordict
+        return root.reshape(-1) if root.batch_dims != 1 else root
+
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys
-        unbatched = tensordict.batch_dims == 0
-        root = tensordict.unsqueeze(0) if unbatched else tensordict
-        if root.batch_dims != 1:
-            root = root.reshape(-1)
+        root = self._roots(tensordict)
         result = tree_search(
             root, self.model_env, self.value_module, depth=self.depth, gamma=self.gamma,
             state_keys=self.state_keys, value_key=k.action_value, transposition_key=self.transposition_key,

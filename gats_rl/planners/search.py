@@ -70,6 +70,15 @@ def planning_state_keys(model_env: EnvBase, value_module: TensorDictModuleBase |
     return keys
 
 
+def check_root_keys(root: TensorDictBase, state_keys: Sequence) -> None:
+    """Raises a ``KeyError`` naming the planning state keys ``root`` lacks, and those it has."""
+    missing = [k for k in state_keys if k not in root.keys(True, True)]
+    if missing:
+        raise KeyError(
+            f"the root tensordict lacks the model env's state keys {missing}; it has {list(root.keys(True, True))}"
+        )
+
+
 def tree_size(batch: int, num_actions: int, depth: int) -> int:
     """Number of model steps of a full tree: ``B * (A + A^2 + ... + A^H)``."""
     return batch * sum(num_actions**d for d in range(1, depth + 1))
@@ -172,11 +181,7 @@ def tree_search(
     num_actions = num_actions_of(action_spec)
     if state_keys is None:
         state_keys = planning_state_keys(model_env, value_module)
-    missing = [k for k in state_keys if k not in root.keys(True, True)]
-    if missing:
-        raise KeyError(
-            f"the root tensordict lacks the model env's state keys {missing}; it has {list(root.keys(True, True))}"
-        )
+    check_root_keys(root, state_keys)
     nodes = root.select(*state_keys)
 
     if transposition_key is None and max_depth > 0:

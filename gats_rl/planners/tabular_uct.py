@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from gats_rl.planners.tabular import EnumeratedModel
-from gats_rl.planners.uct import ACTION_RULES, BACKUPS, DEFAULT_C, EXPLORATIONS
+from gats_rl.planners.uct import BACKUPS, DEFAULT_C, EXPLORATIONS, check_settings
 
 __all__ = ["table_uct", "HAS_NUMBA"]
 
@@ -201,12 +201,7 @@ def table_uct(model: EnumeratedModel, q_table: torch.Tensor, member: torch.Tenso
     """UCT from ``state[i]`` (rows of ``model``) with Q ``q_table[member[i]]`` (``[M, S, A]``),
     for every root ``i``. Returns ``(values [R, A], visits [R, A], action [R], model_calls [R])``,
     what :func:`~gats_rl.planners.uct.uct_search` returns on the same model and Q."""
-    if exploration not in EXPLORATIONS:
-        raise ValueError(f"unknown UCT exploration {exploration!r}; choose one of {list(EXPLORATIONS)}")
-    if backup not in BACKUPS:
-        raise ValueError(f"unknown UCT backup {backup!r}; choose one of {list(BACKUPS)}")
-    if action_rule not in ACTION_RULES:
-        raise ValueError(f"unknown UCT action_rule {action_rule!r}; choose one of {list(ACTION_RULES)}")
+    check_settings(backup, action_rule, prior_temperature, exploration)
     if bool((~model.terminated).logical_and(model.next_index < 0).any()):
         raise ValueError("the enumerated model has live transitions to states outside its table")
     # The compiled loops do no bounds checks: everything they index is checked here.
@@ -225,8 +220,8 @@ def table_uct(model: EnumeratedModel, q_table: torch.Tensor, member: torch.Tenso
     if R and (int(sims.min()) < 0 or int(limit.min()) < 0):
         raise ValueError(f"num_simulations and max_depth must be >= 0, got {int(sims.min())} and {int(limit.min())}")
     c = float(DEFAULT_C[exploration] if c is None else c)
-    if c < 0 or prior_temperature <= 0:
-        raise ValueError(f"c must be >= 0 and prior_temperature > 0, got {c} and {prior_temperature}")
+    if c < 0:
+        raise ValueError(f"the exploration constant must be >= 0, got c={c}")
     values = np.zeros((R, model.num_actions), np.float32)
     visits = np.zeros((R, model.num_actions), np.float32)
     calls = np.zeros(R, np.int64)

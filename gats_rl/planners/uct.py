@@ -51,7 +51,7 @@ from torchrl.modules.mcts import MCTSScore, PUCTScore, UCBScore
 
 from gats_rl.actions import encode_actions, num_actions_of
 from gats_rl.planners.policy import TreeSearchPolicy
-from gats_rl.planners.search import planning_state_keys
+from gats_rl.planners.search import check_root_keys, planning_state_keys
 
 __all__ = ["UCTSearchResult", "uct_search", "UCTSearchPolicy", "UCB1Score", "make_score_module", "EXPLORATIONS",
            "BACKUPS", "ACTION_RULES"]
@@ -123,6 +123,19 @@ class UCTSearchResult:
     tree: dict | None = None
 
 
+def check_settings(backup: str, action_rule: str, prior_temperature: float = 1.0,
+                   exploration: str | None = None) -> None:
+    """Raises a ``ValueError`` naming a bad UCT setting and what is allowed."""
+    if exploration is not None and exploration not in EXPLORATIONS:
+        raise ValueError(f"unknown UCT exploration {exploration!r}; choose one of {list(EXPLORATIONS)}")
+    if backup not in BACKUPS:
+        raise ValueError(f"unknown UCT backup {backup!r}; choose one of {list(BACKUPS)}")
+    if action_rule not in ACTION_RULES:
+        raise ValueError(f"unknown UCT action_rule {action_rule!r}; choose one of {list(ACTION_RULES)}")
+    if prior_temperature <= 0:
+        raise ValueError(f"prior_temperature must be > 0, got {prior_temperature}")
+
+
 def _per_root(value, batch: int, device, name: str) -> torch.Tensor:
     if isinstance(value, torch.Tensor) and value.numel() == 1 and batch != 1:
         value = int(value)  # one budget for every root
@@ -188,23 +201,14 @@ def uct_search(
     """
     if root.batch_dims != 1:
         raise ValueError(f"the planner takes roots of batch [B], got batch_size {tuple(root.batch_size)}")
-    if backup not in BACKUPS:
-        raise ValueError(f"unknown UCT backup {backup!r}; choose one of {list(BACKUPS)}")
-    if action_rule not in ACTION_RULES:
-        raise ValueError(f"unknown UCT action_rule {action_rule!r}; choose one of {list(ACTION_RULES)}")
-    if prior_temperature <= 0:
-        raise ValueError(f"prior_temperature must be > 0, got {prior_temperature}")
+    check_settings(backup, action_rule, prior_temperature)
     score_module = score_module if score_module is not None else make_score_module(exploration, c)
     batch = root.shape[0]
     action_spec = model_env.full_action_spec[model_env.action_key]
     num_actions = num_actions_of(action_spec)
     if state_keys is None:
         state_keys = planning_state_keys(model_env, value_module)
-    missing = [k for k in state_keys if k not in root.keys(True, True)]
-    if missing:
-        raise KeyError(
-            f"the root tensordict lacks the model env's state keys {missing}; it has {list(root.keys(True, True))}"
-        )
+    check_root_keys(root, state_keys)
     # A tensordict built without a device holds its tensors wherever they are: follow them.
     device = root.device if root.device is not None else root.get(state_keys[0]).device
     sims = _per_root(num_simulations, batch, device, "num_simulations")
@@ -429,10 +433,7 @@ class UCTSearchPolicy(TreeSearchPolicy):
         max_tree_bytes: int = 4 * 2**30,
         model_dtype: torch.dtype | None = None,
     ):
-        if backup not in BACKUPS:
-            raise ValueError(f"unknown UCT backup {backup!r}; choose one of {list(BACKUPS)}")
-        if action_rule not in ACTION_RULES:
-            raise ValueError(f"unknown UCT action_rule {action_rule!r}; choose one of {list(ACTION_RULES)}")
+        check_settings(backup, action_rule, prior_temperature)
         score = score_module if score_module is not None else make_score_module(exploration, c)
         super().__init__(model_env, value_module, depth=max_depth, gamma=gamma, state_keys=state_keys,
                          max_tree_bytes=max_tree_bytes, model_dtype=model_dtype)
@@ -450,10 +451,7 @@ class UCTSearchPolicy(TreeSearchPolicy):
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys
-        unbatched = tensordict.batch_dims == 0
-        root = tensordict.unsqueeze(0) if unbatched else tensordict
-        if root.batch_dims != 1:
-            root = root.reshape(-1)
+        root = self._roots(tensordict)
         result = uct_search(
             root, self.model_env, self.value_module, num_simulations=self.num_simulations, max_depth=self.max_depth,
             gamma=self.gamma, score_module=self.score_module, prior_temperature=self.prior_temperature,

@@ -25,6 +25,7 @@ from tests.helpers import (
     SMALL_C,
     SMALL_G,
     _seq_batch,
+    ball_centres,
 )
 
 # One intra-op thread: these train networks (see tests/conftest.py).
@@ -244,17 +245,6 @@ def test_clipped_loss_sends_no_gradient_through_pixels_already_within_the_clip()
         GDMLoss(g, c, change_weight=-1.0)
 
 
-def _ball_positions(frames):
-    """Centre of the synthetic game's ball (pixels brighter than 0.5 in [-1, 1], left of
-    the paddle column, inside the walls) per frame, and whether one is drawn."""
-    m = (frames[..., 2:-2, :76] > 0.5).float()
-    ys = torch.arange(2, 82, dtype=torch.float32).view(-1, 1)
-    xs = torch.arange(76, dtype=torch.float32).view(1, -1)
-    n = m.sum((-1, -2))
-    pos = torch.stack([(m * xs).sum((-1, -2)), (m * ys).sum((-1, -2))], -1) / n.clamp(min=1).unsqueeze(-1)
-    return pos, n > 0
-
-
 def test_residual_change_weighted_gdm_puts_the_ball_in_place_where_copy_last_does_not(game_buffers):
     """The synthetic ball game (a 6x6 ball moving 3 px a step diagonally): after 150
     iterations of batch 8, the residual generator with the change-weighted loss (w = 3)
@@ -278,9 +268,9 @@ def test_residual_change_weighted_gdm_puts_the_ball_in_place_where_copy_last_doe
     with torch.no_grad():
         pred = g(held["pixels_seq"][:, :4], held["action_seq"][:, 0])
     real = frames_to_gdm(held["pixels_seq"])
-    true_pos, true_seen = _ball_positions(real[:, 4])
-    last_pos, _ = _ball_positions(real[:, 3])
-    pred_pos, pred_seen = _ball_positions(pred)
+    true_pos, true_seen = ball_centres(real[:, 4])
+    last_pos, _ = ball_centres(real[:, 3])
+    pred_pos, pred_seen = ball_centres(pred)
     both = true_seen & pred_seen
     assert int(both.sum()) >= 0.9 * int(true_seen.sum())
     err = (pred_pos - true_pos).norm(dim=-1)[both].median()

@@ -124,5 +124,5 @@ def test_table_uct_checks_what_the_compiled_loops_would_index():
         run(model, q, one, one, 4, 2, 0.9)
     with pytest.raises(ValueError, match="must be >= 0"):
         run(model, q.unsqueeze(0), one, one, -1, 2, 0.9)
-    with pytest.raises(ValueError, match="prior_temperature > 0"):
+    with pytest.raises(ValueError, match="prior_temperature must be > 0"):
         run(model, q.unsqueeze(0), one, one, 4, 2, 0.9, prior_temperature=0.0)
