@@ -30,8 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the synthetic ga
 
 from gats_rl.data import gdm_batch_from_sequences, make_replay_buffer, sample_sequences  # noqa: E402
 from gats_rl.models import GDMCritic, GDMGenerator, frames_to_gdm  # noqa: E402
-from gats_rl.objectives import GDMLoss, make_gdm_optimizers  # noqa: E402
-from tests.helpers import NA, SMALL_C, SMALL_G, ball_centres, collect  # noqa: E402
+from gats_rl.objectives import GDMLoss  # noqa: E402
+from tests.helpers import NA, SMALL_C, SMALL_G, ball_centres, collect, train_gdm_on  # noqa: E402
 
 FORMS = {
     "paper (frame)": dict(output="frame"),
@@ -48,16 +48,8 @@ def run_form(name, spec, train, test, iterations, seed, steps=8):
     c = GDMCritic(NA, **SMALL_C)
     loss = GDMLoss(g, c, rollout_steps=3, change_weight=spec.get("change_weight", 1.0),
                    pixel_clip=spec.get("pixel_clip"))
-    opt_g, opt_c = make_gdm_optimizers(loss, generator_lr=5e-3)
-    rng = torch.Generator().manual_seed(seed)
     t0 = time.perf_counter()
-    for _ in range(iterations):
-        out = loss(gdm_batch_from_sequences(sample_sequences(train, 8, 3, generator=rng)))
-        opt_g.zero_grad()
-        opt_c.zero_grad()
-        (out["loss_generator"] + out["loss_critic"]).backward()
-        opt_g.step()
-        opt_c.step()
+    train_gdm_on(loss, train, iterations, seed=seed)
     wall = time.perf_counter() - t0
     held = gdm_batch_from_sequences(sample_sequences(test, 128, steps, generator=torch.Generator().manual_seed(99)))
     g.eval()

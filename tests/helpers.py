@@ -151,6 +151,27 @@ class BallPaddle:
         return torch.stack(s.stack), r, done
 
 
+def train_gdm_on(loss, buffer, iterations, *, seed=0, batch=8, lr=5e-3, check_finite=False):
+    """``iterations`` steps of ``loss`` (a ``GDMLoss``) with the paper's optimisers but
+    generator lr ``lr``, on windows of ``buffer`` drawn with a generator seeded ``seed``;
+    returns that generator (it goes on to draw held-out windows in some tests)."""
+    from gats_rl.data import gdm_batch_from_sequences, sample_sequences
+    from gats_rl.objectives import make_gdm_optimizers
+
+    opt_g, opt_c = make_gdm_optimizers(loss, generator_lr=lr)
+    rng = torch.Generator().manual_seed(seed)
+    for _ in range(iterations):
+        out = loss(gdm_batch_from_sequences(sample_sequences(buffer, batch, loss.rollout_steps, generator=rng)))
+        opt_g.zero_grad()
+        opt_c.zero_grad()
+        (out["loss_generator"] + out["loss_critic"]).backward()
+        opt_g.step()
+        opt_c.step()
+        if check_finite:
+            assert torch.isfinite(out["loss_generator"]) and torch.isfinite(out["loss_critic"])
+    return rng
+
+
 def ball_centres(frames):
     """Centre (x, y) of the synthetic game's ball per frame (pixels brighter than 0.5 in
     [-1, 1], left of the paddle column, inside the walls), and whether one is drawn."""

@@ -26,6 +26,7 @@ from tests.helpers import (
     SMALL_G,
     _seq_batch,
     ball_centres,
+    train_gdm_on,
 )
 
 # One intra-op thread: these train networks (see tests/conftest.py).
@@ -163,16 +164,7 @@ def test_gdm_learns_synthetic_game(game_buffers):
     torch.manual_seed(0)
     g, c = GDMGenerator(NA, **SMALL_G), GDMCritic(NA, **SMALL_C)
     loss = GDMLoss(g, c, rollout_steps=3)
-    opt_g, opt_c = make_gdm_optimizers(loss, generator_lr=5e-3)
-    rng = torch.Generator().manual_seed(0)
-    for _ in range(300):
-        out = loss(gdm_batch_from_sequences(sample_sequences(train, 8, 3, generator=rng)))
-        opt_g.zero_grad()
-        opt_c.zero_grad()
-        (out["loss_generator"] + out["loss_critic"]).backward()
-        opt_g.step()
-        opt_c.step()
-        assert torch.isfinite(out["loss_generator"]) and torch.isfinite(out["loss_critic"])
+    rng = train_gdm_on(loss, train, 300, check_finite=True)
     held_out = gdm_batch_from_sequences(sample_sequences(test, 64, 3, generator=rng))
     g.eval()  # BatchNorm on running statistics, as a planner would run it
     with torch.no_grad():
@@ -254,15 +246,7 @@ def test_residual_change_weighted_gdm_puts_the_ball_in_place_where_copy_last_doe
     torch.manual_seed(0)
     g, c = GDMGenerator(NA, output="residual", **SMALL_G), GDMCritic(NA, **SMALL_C)
     loss = GDMLoss(g, c, rollout_steps=1, change_weight=3.0)
-    opt_g, opt_c = make_gdm_optimizers(loss, generator_lr=5e-3)
-    rng = torch.Generator().manual_seed(0)
-    for _ in range(150):
-        out = loss(gdm_batch_from_sequences(sample_sequences(train, 8, 1, generator=rng)))
-        opt_g.zero_grad()
-        opt_c.zero_grad()
-        (out["loss_generator"] + out["loss_critic"]).backward()
-        opt_g.step()
-        opt_c.step()
+    train_gdm_on(loss, train, 150)
     held = gdm_batch_from_sequences(sample_sequences(test, 64, 1, generator=torch.Generator().manual_seed(3)))
     g.eval()
     with torch.no_grad():
