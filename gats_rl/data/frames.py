@@ -103,7 +103,8 @@ def collect_frames(
         if missing:
             raise ValueError(f"the tracker policy needs Pong's actions NOOP, RIGHT (up) and LEFT (down); the action "
                              f"set has {names}")
-        actor = PongTracker(len(names), eps=0.1 if eps is None else float(eps), up=names.index("RIGHT"),
+        eps = 0.1 if eps is None else float(eps)  # recorded in metadata.json as used
+        actor = PongTracker(len(names), eps=eps, up=names.index("RIGHT"),
                             down=names.index("LEFT"), stay=names.index("NOOP"), seed=seed)
     elif q is None:
         actor = RandomPolicy(env.action_spec)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -32,7 +33,8 @@ from gats_rl.objectives import (
     make_reward_predictor_optimizer,
 )
 
-__all__ = ["WorldModelLearner", "build_world_model", "load_world_model", "autocast_context", "AUTOCAST_DTYPES"]
+__all__ = ["WorldModelLearner", "build_world_model", "load_world_model", "autocast_context", "AUTOCAST_DTYPES",
+           "cpu_has_native_bf16"]
 
 
 def build_world_model(cfg: dict, num_actions: int) -> tuple[GDMGenerator, GDMCritic, RewardPredictor]:
@@ -66,6 +68,16 @@ def load_world_model(run_dir: str | Path):
 
 # float16 is left out: without a GradScaler its gradients underflow.
 AUTOCAST_DTYPES = ("bfloat16",)
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU does bf16 matrix work in hardware (AMX tiles or AVX-512 BF16).
+
+    Without either (e.g. an AVX2-only AMD EPYC), oneDNN emulates bf16 and a GDM training step
+    under bf16 autocast was measured 18x slower than float32 (``docs/benchmarks.md``).
+    torch exposes the check only as private helpers, hence the guarded lookups."""
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    return any(bool(check()) for check in checks if check is not None)
 
 
 def autocast_context(dtype: str | None, device: torch.device | str = "cpu"):
@@ -119,6 +131,12 @@ class WorldModelLearner:
         self.device = torch.device(device)
         self.autocast = self.cfg.get("autocast")
         autocast_context(self.autocast, self.device)  # validates the name
+        if self.autocast == "bfloat16" and self.device.type == "cpu" and not cpu_has_native_bf16():
+            warnings.warn(
+                f"world_model.autocast=bfloat16 on a CPU without AMX or AVX-512 BF16 "
+                f"(torch reports {torch.backends.cpu.get_cpu_capability()}): bf16 is emulated there and a GDM "
+                "step was measured 18x slower than float32; set world_model.autocast=null",
+                RuntimeWarning, stacklevel=2)
         kind = self.cfg["sampler"].get("type", "recency")
         if kind not in ("recency", "uniform"):
             raise ValueError(f"sampler.type must be 'recency' or 'uniform', got {kind!r}")

@@ -77,6 +77,7 @@ def test_collect_with_the_tracker_scores_and_concedes(tmp_path, capsys):
     buf, meta = load_frame_buffer(tmp_path / "t")
     r = buf[torch.arange(len(buf))]["next", "reward"].reshape(-1)
     assert int((r > 0).sum()) >= 4 and int((r < 0).sum()) >= 4  # a random agent scores ~1 in 4000 frames
+    assert meta["policy"] == "tracker" and meta["eps"] == 0.1  # the default eps, as used
     assert main(["collect", "--game", "Breakout", "--frames", "10", "--out", str(tmp_path / "b"), "--policy",
                  "tracker"]) == 2
     assert "the tracker policy reads Pong's ball and paddle from the frames; it cannot play 'Breakout'" in \

@@ -169,6 +169,28 @@ def test_bf16_autocast_training_runs_and_learns_like_fp32(data, tmp_path):
             assert all(v.dtype == torch.float32 for k, v in slot.items() if k != "step" and v.is_floating_point())
 
 
+@pytest.mark.parametrize("native", [False, True])
+def test_bf16_autocast_warns_on_a_cpu_that_emulates_bf16(native, monkeypatch):
+    """bf16 autocast on a CPU without AMX / AVX-512 BF16 is emulated (measured 18x slower than
+    float32 on an AVX2 AMD EPYC): the learner says so and names the fix; with native bf16, or
+    in float32, it is silent."""
+    import warnings
+
+    from gats_rl.world_model import learner
+
+    monkeypatch.setattr(learner, "cpu_has_native_bf16", lambda: native)
+    wm = gdm_train_cfg()["world_model"]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        learner.WorldModelLearner({**wm, "autocast": "bfloat16"}, 6)
+        learner.WorldModelLearner({**wm, "autocast": None}, 6)
+    messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    if native:
+        assert not any("bfloat16" in m for m in messages), messages
+    else:
+        assert sum("world_model.autocast=null" in m for m in messages) == 1, messages
+
+
 def test_guard_lr_factor_scales_the_rates_at_each_rollback_and_on_resume(data, tmp_path, capsys):
     run = tmp_path / "run"
     args = ["gdm", "train", "--data", str(data["train"]), "--run-dir", str(run), *GDM_TRAIN_SMALL, "train.iterations=6",
