@@ -32,7 +32,8 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue the run in RUN_DIR from its last checkpoint (same settings)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="config overrides: dotted.key=value, or group=option to swap a config group (world_model=pong_paper)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -73,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None, help="env steps per seed")
     p.add_argument("--out", default=None, help="output folder (default: runs/<preset>-<time>)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="config overrides: dotted.key=value, or group=option to swap a config group (world_model=pong_paper)")
 
     p = sub.add_parser("collect", help="fill an on-disk replay buffer with Atari frames (for the GDM)",
                        description="Play one Atari env under a random policy or a trained DQN and store the "
@@ -106,7 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--preset", default="gdm_pong", help="preset name or YAML path (default: gdm_pong)")
     g.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
     g.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
-    g.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    g.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="config overrides: dotted.key=value, or group=option to swap a config group (world_model=pong_paper)")
     g = gsub.add_parser("eval", help="k-step rollout errors, RP confusion matrix, Q deviation")
     g.add_argument("--run-dir", required=True, help="a `gats-rl gdm train` run dir")
     g.add_argument("--data", required=True, help="held-out frames (a `gats-rl collect` folder)")

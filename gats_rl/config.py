@@ -15,6 +15,11 @@ before the preset's own values:
   the ``world_model`` key (Hydra's config groups), so that ``gdm_pong`` and
   ``gats_pong`` share one world-model definition.
 
+A group fragment may itself start from another option of its group (``defaults: [pong]``
+in ``configs/world_model/pong_paper.yaml``). The command line picks another option of a
+group the preset's ``defaults:`` name with ``group=option`` (Hydra's syntax), as in
+``gats-rl gdm train ... world_model=pong_paper``.
+
 (``base: NAME``, the older form, still reads as ``defaults: [NAME]``.) Overrides are
 ``dotted.key=value``; values are parsed as YAML (``1e-4``, ``[1, 2]``, ``null``,
 ``true``). An override of a key the config does not have is an error (a typo would
@@ -31,7 +36,7 @@ from typing import Any
 
 import yaml
 
-__all__ = ["CONFIG_DIR", "available_presets", "load_config", "apply_overrides", "migrate_config"]
+__all__ = ["CONFIG_DIR", "available_presets", "load_config", "apply_overrides", "migrate_config", "is_group_choice"]
 
 
 class _Loader(yaml.SafeLoader):
@@ -109,7 +114,32 @@ def _group_path(group: str, option: str) -> Path:
     return path
 
 
-def _load_preset(preset: str | Path, seen: tuple = ()) -> dict:
+def _group_options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
+
+
+def is_group_choice(item: str) -> bool:
+    """``group=option`` with ``group`` a folder of :data:`CONFIG_DIR` (not a dotted key)."""
+    key = item.split("=", 1)[0]
+    return "=" in item and key.isidentifier() and (CONFIG_DIR / key).is_dir()
+
+
+def _load_group(group: str, option: str, seen: tuple = ()) -> dict:
+    """The fragment ``configs/<group>/<option>.yaml``, after the options of the same group
+    that its own ``defaults:`` list names."""
+    if option in seen:
+        raise ValueError(f"{group} config {option!r} includes itself through 'defaults:'")
+    part = _read_yaml(_group_path(group, option))
+    defaults = part.pop("defaults", None) or []
+    if not isinstance(defaults, list) or not all(isinstance(d, str) for d in defaults):
+        raise ValueError(f"{group} config {option!r}: 'defaults' must list other {group} configs, got {defaults!r}")
+    merged: dict = {}
+    for entry in defaults:
+        merged = _merge(merged, _load_group(group, entry, (*seen, option)))
+    return _merge(merged, part)
+
+
+def _load_preset(preset: str | Path, seen: tuple = (), choices: dict | None = None) -> dict:
     path = _preset_path(preset)
     if path in seen:
         raise ValueError(f"preset {path} includes itself through 'defaults:'")
@@ -120,16 +150,20 @@ def _load_preset(preset: str | Path, seen: tuple = ()) -> dict:
         defaults = [base, *(defaults or [])]
     if defaults is None:
         return cfg
+    choices = choices if choices is not None else {}
     if not isinstance(defaults, list):
         raise ValueError(f"preset {path}: 'defaults' must be a list, got {defaults!r}")
     merged: dict = {}
     for entry in defaults:
         if isinstance(entry, str):
-            merged = _merge(merged, _load_preset(entry, (*seen, path)))
+            merged = _merge(merged, _load_preset(entry, (*seen, path), choices))
         elif isinstance(entry, dict) and len(entry) == 1:
             (group, option), = entry.items()
-            part = _read_yaml(_group_path(str(group), str(option)))
-            merged = _merge(merged, {group: part})
+            group = str(group)
+            if group in choices:  # `group=option` on the command line
+                option = choices[group]["option"]
+                choices[group]["used"] = True
+            merged = _merge(merged, {group: _load_group(group, str(option))})
         else:
             raise ValueError(f"preset {path}: a 'defaults' entry is a preset name or 'group: option', got {entry!r}")
     return _merge(merged, cfg)
@@ -173,7 +207,22 @@ def load_config(preset: str | Path, overrides: Iterable[str] = ()) -> dict:
     against the schema (:func:`gats_rl.schema.validate_config`)."""
     from gats_rl.schema import validate_config
 
-    return validate_config(apply_overrides(migrate_config(_load_preset(preset)), overrides))
+    overrides = list(overrides)
+    choices = {}
+    for item in filter(is_group_choice, overrides):
+        group, option = item.split("=", 1)
+        if option not in _group_options(group):
+            raise ValueError(f"override {item!r}: unknown {group} config {option!r}; the {group} configs are "
+                             f"{_group_options(group)}")
+        choices[group] = {"option": option, "used": False}
+    cfg = _load_preset(preset, choices=choices)
+    unused = [g for g, c in choices.items() if not c["used"]]
+    if unused:
+        raise ValueError(f"override {unused[0]}={choices[unused[0]]['option']!r}: preset {str(preset)!r} does not "
+                         f"take its {unused[0]!r} section from configs/{unused[0]}/ (no '{unused[0]}: ...' in its "
+                         f"'defaults:'); set single keys instead, e.g. {unused[0]}.batch_size=32")
+    rest = [o for o in overrides if not is_group_choice(o)]
+    return validate_config(apply_overrides(migrate_config(cfg), rest))
 
 
 #: Keys renamed when the presets moved to one schema: (old dotted key, new dotted key),

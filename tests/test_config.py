@@ -75,10 +75,32 @@ def test_defaults_compose_presets_and_config_groups(tmp_path):
     assert "defaults" not in gats and "defaults" not in gdm
     user = tmp_path / "mine.yaml"
     user.write_text("defaults:\n  - gdm_pong\n  - world_model: nope\n")
-    with pytest.raises(ValueError, match=r"unknown world_model config 'nope'.*\['pong'\]"):
+    with pytest.raises(ValueError, match=r"unknown world_model config 'nope'.*\['pong', 'pong_paper'\]"):
         load_config(user)
     user.write_text("base: gdm_pong\ntrain:\n  iterations: 7\n")  # the older form
     assert load_config(user)["train"]["iterations"] == 7 and load_config(user)["world_model"] == gdm["world_model"]
+
+
+def test_group_choice_on_the_command_line_swaps_the_world_model_fragment():
+    """``world_model=pong_paper`` (Hydra's group override) gives the paper's literal GDM form in both
+    presets that take ``world_model: pong``, with every other world-model key unchanged; it composes
+    with dotted overrides, and a bad option or a preset without the group is refused by name."""
+    for preset in ("gdm_pong", "gats_pong"):
+        default = load_config(preset)
+        paper = load_config(preset, ["world_model=pong_paper", "world_model.batch_size=32"])
+        wm = paper["world_model"]
+        assert (wm["model"]["generator_output"], wm["model"]["generator_final_skip"]) == ("frame", False)
+        assert (wm["loss"]["change_weight"], wm["loss"]["pixel_clip"]) == (1.0, None)
+        assert wm["batch_size"] == 32
+        differ = {f"{s}.{k}" for s in ("model", "loss") for k in wm[s] if wm[s][k] != default["world_model"][s][k]}
+        assert differ <= {"model.generator_output", "model.generator_final_skip", "loss.change_weight",
+                          "loss.pixel_clip"}, differ
+        assert {k: v for k, v in paper.items() if k != "world_model"} == \
+            {k: v for k, v in default.items() if k != "world_model"}
+    with pytest.raises(ValueError, match=r"unknown world_model config 'nope'; the world_model configs are \["):
+        load_config("gdm_pong", ["world_model=nope"])
+    with pytest.raises(ValueError, match=r"preset 'dqn_pong' does not take its 'world_model' section"):
+        load_config("dqn_pong", ["world_model=pong_paper"])
 
 
 def test_configs_of_the_older_schema_migrate_to_the_current_one():
