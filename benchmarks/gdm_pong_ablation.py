@@ -10,7 +10,7 @@ the same held-out frames::
 
 Forms (``--forms``, default all but ``best+skip``, which takes the keys of ``--best``):
 
-  paper            the paper's literal form (the presets' default before this ablation)
+  paper            the paper's literal form (world_model=pong_paper; every form starts from it)
   residual         world_model.model.generator_output=residual
   residual+cw      residual + world_model.loss.change_weight=W (default 30)
   residual+clip    residual + world_model.loss.pixel_clip=0.03 (SimPLe's port)
@@ -36,11 +36,13 @@ from pathlib import Path
 
 from _common import Column, default_out, make_parser, print_table, write_results
 
+# Every form starts from the paper's literal one (world_model=pong_paper), whatever pong.yaml's default is.
+PAPER = ["world_model=pong_paper"]
 FORM_KEYS = {
-    "paper": [],
-    "residual": ["world_model.model.generator_output=residual"],
-    "residual+cw": ["world_model.model.generator_output=residual", "world_model.loss.change_weight={W}"],
-    "residual+clip": ["world_model.model.generator_output=residual", "world_model.loss.pixel_clip=0.03"],
+    "paper": PAPER,
+    "residual": PAPER + ["world_model.model.generator_output=residual"],
+    "residual+cw": PAPER + ["world_model.model.generator_output=residual", "world_model.loss.change_weight={W}"],
+    "residual+clip": PAPER + ["world_model.model.generator_output=residual", "world_model.loss.pixel_clip=0.03"],
 }
 DEFAULT_FORMS = ["paper", "residual", "residual+cw", "residual+clip"]
 
@@ -120,6 +122,38 @@ for _c in ("-1", "0", "1"):
 COLUMNS.append(Column("wall s", "wall_s", ".0f"))
 
 
+def plot_forms(rows: list[dict], path: str | Path) -> Path:
+    """One PNG, three panels against the rollout step: whole-frame L2, changed-pixel L2, ball
+    centre error; a line per form and copy-last dashed (the same for every form)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("whole-frame L2", lambda e: e["l2"], lambda e: e["copy_last_l2"]),
+              ("changed-pixel L2", lambda e: e["changed"]["l2"], lambda e: e["changed"]["copy_last_l2"]),
+              ("ball centre error (px, median)", lambda e: (e.get("pong_objects") or {}).get("ball_error_px"),
+               lambda e: (e.get("pong_objects") or {}).get("copy_last_ball_error_px"))]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    for ax, (title, gdm, copy) in zip(axes, panels):
+        for row in rows:
+            values = gdm(row["eval"]) or []
+            ax.plot(range(1, len(values) + 1), [float("nan") if v is None else v for v in values], marker="o",
+                    label=row["form"])
+        base = copy(rows[0]["eval"]) or []
+        ax.plot(range(1, len(base) + 1), [float("nan") if v is None else v for v in base], "k--", label="copy-last")
+        ax.set(title=title, xlabel="rollout step")
+        if "L2" in title:
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
+
+
 def main(argv=None) -> list[dict]:
     p = make_parser(__doc__)
     p.add_argument("--train", required=True, help="a `gats-rl collect` folder to train on")
@@ -136,8 +170,10 @@ def main(argv=None) -> list[dict]:
                    help="world_model.autocast: null (float32) or bfloat16 (only on CPUs with native bf16: AMX or "
                         "AVX512-BF16; 18x slower than float32 on an AVX2-only AMD EPYC)")
     p.add_argument("--out", default=default_out("gdm_pong_ablation"))
+    p.add_argument("--plot", default=None, help="PNG of the errors against the rollout step (default: --out as .png)")
     args = p.parse_args(argv)
     rows = [run_form(f, form_keys(f, args.change_weight, args.best), args) for f in args.forms]
+    print("wrote", plot_forms(rows, args.plot or str(Path(args.out).with_suffix(".png"))))
     print_table(rows, COLUMNS, title=f"GDM forms on Pong: {args.iterations} iterations at batch {args.batch}")
     write_results(args.out, {"iterations": args.iterations, "batch": args.batch, "seed": args.seed,
                              "autocast": args.autocast,

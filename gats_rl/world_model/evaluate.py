@@ -230,7 +230,10 @@ def plot_rollouts(run_dir: str | Path, data_dir: str | Path, out: str | Path, *,
     actions unrolled by the generator (eval mode), drawn as one PNG grid: rows =
     sequences, column 0 = the start frame, column ``t`` = the frame after ``t``
     actions, titled with the action taken. Size: :func:`rollout_grid_size`.
-    Returns ``{"path", "actions", "action_names"}``.
+    On Pong data the start state shows the ball (the first of 64 seeded draws that does),
+    so that the grid shows whether the GDM moves it. Returns ``{"path", "actions",
+    "action_names", "start_has_ball"`` (``None`` for other games), ``"start_frame"`` (its
+    newest frame, uint8 ``[84, 84]``)``}``.
     """
     gen, _, _, state = load_world_model(run_dir)
     buffer, meta = load_frame_buffer(data_dir)
@@ -240,7 +243,15 @@ def plot_rollouts(run_dir: str | Path, data_dir: str | Path, out: str | Path, *,
         raise ValueError("--sequences and --length must be >= 1")
     g = torch.Generator().manual_seed(seed)
     hist = gen.action_seq_len - 1
-    start = sample_sequences(buffer, 1, hist + 1, generator=g)[0]
+    # On Pong, a start state without the ball (between points) shows nothing of what the
+    # GDM must learn: take the first of up to 64 seeded draws whose newest frame has one.
+    candidates = sample_sequences(buffer, 64 if str(meta.get("game", "")).lower() == "pong" else 1, hist + 1,
+                                  generator=g)
+    pick, has_ball = 0, None
+    if len(candidates) > 1:
+        seen = read_pong(candidates["pixels"][:, hist, -1])["ball_seen"]
+        pick, has_ball = (int(seen.nonzero()[0, 0]), True) if seen.any() else (0, False)
+    start = candidates[pick]
     stack = start["pixels"][hist].unsqueeze(0).expand(sequences, -1, -1, -1)
     actions = torch.randint(gen.num_actions, (sequences, length), generator=g)
     past = start["action"][:hist].unsqueeze(0).expand(sequences, -1) if hist else None
@@ -267,7 +278,8 @@ def plot_rollouts(run_dir: str | Path, data_dir: str | Path, out: str | Path, *,
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
     plt.close(fig)
-    return {"path": str(out), "actions": actions.tolist(), "action_names": [names[i] for i in range(len(names))]}
+    return {"path": str(out), "actions": actions.tolist(), "action_names": [names[i] for i in range(len(names))],
+            "start_has_ball": has_ball, "start_frame": stack[0, -1].clone()}
 
 
 

@@ -48,6 +48,18 @@ def test_rollouts_png_has_grid_size(trained, data, tmp_path):
     assert (w, h) == rollout_grid_size(8, 5) == (660, 840)
 
 
+def test_rollouts_on_pong_start_from_a_state_that_shows_the_ball(trained, data, tmp_path):
+    """Between points Pong has no ball; the grid's start state is one with the ball, for every seed."""
+    from gats_rl.envs.pong_objects import read_pong
+    from gats_rl.world_model import plot_rollouts
+
+    run, _, _ = trained
+    for seed in range(3):
+        info = plot_rollouts(run, data["test"], tmp_path / f"r{seed}.png", sequences=2, length=2, seed=seed)
+        assert info["start_has_ball"] is True
+        assert bool(read_pong(info["start_frame"])["ball_seen"]), seed
+
+
 def test_eval_errors_equal_a_hand_computation_on_the_same_windows(trained, data, dqn_run, tmp_path):
     """eval.json's per-step L1/L2 (GDM and copy-last) and the GDM's Q deviation at step 1,
     recomputed here from the same seeded windows and noise."""
