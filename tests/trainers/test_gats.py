@@ -104,7 +104,8 @@ def test_gats_pong_with_the_learned_model_runs_end_to_end(tmp_path):
     assert isinstance(trainer.model_env, GATSWorldModelEnv) and trainer.planner.num_actions == 3
     before = [p.detach().clone() for p in trainer.world_model.generator.parameters()]
     dtypes = set()
-    hook = trainer.world_model.generator.register_forward_hook(lambda m, i, o: dtypes.add(o.dtype))
+    # The first conv's output: the residual form adds its bf16 change to the float32 last frame.
+    hook = trainer.world_model.generator.encoder[0].register_forward_hook(lambda m, i, o: dtypes.add(o.dtype))
     summary = trainer.train()
     hook.remove()
     assert dtypes == {torch.float32, torch.bfloat16}, dtypes  # planning in fp32, updates in bf16

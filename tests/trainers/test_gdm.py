@@ -104,8 +104,10 @@ def test_nan_loss_rolls_back_to_last_good_checkpoint(data, tmp_path, capsys):
 
 def test_exploding_critic_stops_after_max_rollbacks(data, tmp_path, capsys):
     run = tmp_path / "run"
-    # A critic learning rate of 1e6 blows the (unconstrained) BatchNorm scales up at once.
+    # A critic learning rate of 1e6 blows the (unconstrained) BatchNorm scales up at once in the paper's
+    # form (a residual generator starts as copy-last and takes a step longer to be knocked off).
     args = ["gdm", "train", "--data", str(data["train"]), "--run-dir", str(run), *GDM_TRAIN_SMALL, "train.iterations=6",
+            "world_model=pong_paper",
             "world_model.optim.critic.lr=1e6", "guard.max_rollbacks=2", "guard.max_abs_wasserstein=100"]
     assert main(args) == 1
     err = capsys.readouterr()
@@ -116,12 +118,14 @@ def test_exploding_critic_stops_after_max_rollbacks(data, tmp_path, capsys):
     state = load_checkpoint(run / "checkpoint.pt")
     assert state["counters"]["rollbacks"] == 3
     # The checkpoint holds the last good state: here the initial weights (same seed, fresh build).
-    fresh = GDMTrainer(load_config("gdm_pong", [*GDM_TRAIN_SMALL, "train.iterations=6"]), tmp_path / "fresh",
+    fresh = GDMTrainer(load_config("gdm_pong", [*GDM_TRAIN_SMALL, "train.iterations=6", "world_model=pong_paper"]),
+                       tmp_path / "fresh",
                        data["train"])
     for key, value in fresh.generator.state_dict().items():
         assert torch.equal(state["generator"][key], value), key
     with pytest.raises(GDMDivergenceError):
-        GDMTrainer(load_config("gdm_pong", [*GDM_TRAIN_SMALL, "train.iterations=6", "world_model.optim.critic.lr=1e6",
+        GDMTrainer(load_config("gdm_pong", [*GDM_TRAIN_SMALL, "train.iterations=6", "world_model=pong_paper",
+                                            "world_model.optim.critic.lr=1e6",
                                             "guard.max_rollbacks=0", "guard.max_abs_wasserstein=100"]),
                    tmp_path / "run2", data["train"]).train()
 
@@ -149,7 +153,9 @@ def test_bf16_autocast_training_runs_and_learns_like_fp32(data, tmp_path):
     l2 = {}
     for autocast in ("null", "bfloat16"):
         seen = l2.setdefault(autocast, [])
-        trainer = GDMTrainer(gdm_train_cfg("train.iterations=15", f"world_model.autocast={autocast}", "checkpoint.every_iterations=0",
+        # The paper's form: its L2 starts high and falls (a residual generator starts at copy-last's L2).
+        trainer = GDMTrainer(gdm_train_cfg("world_model=pong_paper", "train.iterations=15",
+                                           f"world_model.autocast={autocast}", "checkpoint.every_iterations=0",
                                   "logger.image_interval=0", "world_model.optim.generator.lr=2e-3"),
                              tmp_path / autocast, data["train"], data["test"],
                              loss_hook=lambda it, out, seen=seen: seen.append(float(out["l2"])))

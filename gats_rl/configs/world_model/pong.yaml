@@ -2,11 +2,12 @@
 # optimisers, sampler and batch. One definition shared by `gats-rl gdm train` (preset gdm_pong) and the GATS
 # loop (preset gats_pong), which load it with `defaults: [world_model: pong]`.
 # Sources: "A" = paper appendix "GDM Architecture and parameters", "S5" = paper section 5 (GATS experiments),
-# "choice" = ours.
+# "choice" = ours. The GDM form (generator_output, change_weight) is the winner of the issue-12 ablation on Pong
+# (docs/gdm.md); the paper's literal form is one key away: `world_model=pong_paper` (configs/world_model/pong_paper.yaml).
 model:
   generator_channels: [32, 32, 64, 128, 256, 512, 512]  # A: encoder widths (decoder mirrors them); tests use [8, 8, 16, 16, 32, 32, 32]
   generator_final_skip: false  # A: "the last layer of decoder is not concatenated"; true = pix2pix's outermost skip (42x42) too
-  generator_output: frame        # A: the next frame; residual = the change to the last frame, zero-initialised (starts as copy-last; DIAMOND, Delta-IRIS)
+  generator_output: residual     # beyond A (issue 12 ablation, docs/gdm.md): the change added to the last frame, zero-initialised, so it starts as copy-last (DIAMOND, Delta-IRIS); A draws the frame itself: `frame`, or world_model=pong_paper
   noise_dim: 100                 # A: Gaussian noise of dimension 100
   action_seq_len: 1              # choice: A conditions on "the action sequence" without its length; 1 = the action at the last frame
   critic_channels: [64, 128, 256, 16]  # A: SN-conv widths, kernels 8, 4, 4, 3
@@ -20,7 +21,7 @@ loss:
   lambda_l2: 90
   lambda_adv: 1.0                # A: plain W-GAN generator term
   detach_rollout: false          # choice: gradient flows through generated frames (the multi-step loss)
-  change_weight: 1.0             # A: unweighted L1/L2; w > 1 weighs the pixels that change from the last frame w times (beyond the paper)
+  change_weight: 30.0            # beyond A (issue 12 ablation): pixels that change from the last frame weigh 30x in L1/L2 (~13% of the pixel loss on Pong); A: 1 (unweighted)
   change_threshold: 0.05         # what counts as changed (in [-1, 1]; about 6 grey levels): for change_weight and the changed-pixel metrics
   pixel_clip: null               # A: unclipped; c = SimPLe's relu(|e| - c) per pixel (tensor2tensor; 0.03 in the PyTorch port)
   rp_class_weights: null         # choice: plain cross-entropy; e.g. [10, 1, 10] to up-weight the rare reward events
