@@ -3,7 +3,7 @@
 # "code" = the authors' public code where the paper is silent; "choice" = ours.
 defaults:
   - dqn_pong
-  - world_model: pong       # the GDM + RP of `gats-rl gdm train` (configs/world_model/pong.yaml)
+  - world_model: pong       # the GDM + RP of `gats-rl gdm train` (configs/world_model/pong.yaml: residual + change weight 30, issue 12; the paper's form: world_model=pong_paper)
 env:
   num_envs: 1                # sequences for the GDM need one env's frames in time order
   atari:

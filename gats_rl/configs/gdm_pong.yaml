@@ -1,6 +1,6 @@
 # GDM + reward predictor on collected Pong frames (`gats-rl gdm train`). Sources: "A" = paper appendix "GDM Architecture and parameters", "choice" = ours.
 defaults:
-  - world_model: pong            # configs/world_model/pong.yaml: networks, losses, optimisers, sampler, batch size
+  - world_model: pong            # configs/world_model/pong.yaml: networks, losses, optimisers, sampler, batch size (residual + change weight 30 since issue 12; world_model=pong_paper for the paper's form)
 seed: 0
 device: cpu
 train:
