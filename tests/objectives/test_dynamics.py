@@ -91,7 +91,9 @@ def test_single_critic_pass_gradients_match_the_two_pass_form(lambda_adv):
         assert g1.keys() == g2.keys()
         for name in g1:
             if bn_eval or name.startswith("c."):
-                torch.testing.assert_close(g1[name], g2[name], rtol=1e-4, atol=1e-7, msg=name)
+                # atol at float32's rounding for gradients of size ~1: the two forms sum in another
+                # order, and AVX2 kernels (AMD EPYC) left 2.4e-7 where AVX-512 ones left < 1e-7.
+                torch.testing.assert_close(g1[name], g2[name], rtol=1e-4, atol=1e-6, msg=name)
         assert all(g1[n].abs().sum() > 0 for n in g1 if n.startswith("g.") and "weight" in n)
         if not bn_eval:
             gen_gap = max(((g1[n] - g2[n]).norm() / g2[n].norm()).item() for n in g1 if n.startswith("g."))
