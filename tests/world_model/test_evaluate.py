@@ -50,12 +50,19 @@ def test_rollouts_png_has_grid_size(trained, data, tmp_path):
 
 def test_rollouts_on_pong_start_from_a_state_that_shows_the_ball(trained, data, tmp_path):
     """Between points Pong has no ball; the grid's start state is one with the ball, for every seed."""
+    from gats_rl.data import sample_sequences
+    from gats_rl.data.frames import load_frame_buffer
     from gats_rl.envs.pong_objects import read_pong
     from gats_rl.world_model import plot_rollouts
 
     run, _, _ = trained
-    for seed in range(3):
-        info = plot_rollouts(run, data["test"], tmp_path / f"r{seed}.png", sequences=2, length=2, seed=seed)
+    buffer, _ = load_frame_buffer(data["test"])
+    # Seeds whose first of the 64 seeded draws (the state a plain pick would take) shows no ball.
+    ballless = [seed for seed in range(60) if not bool(read_pong(sample_sequences(
+        buffer, 64, 1, generator=torch.Generator().manual_seed(seed))["pixels"][0, 0, -1])["ball_seen"])]
+    assert ballless, "the test data should hold states between points"
+    for seed in [0, *ballless[:2]]:
+        info = plot_rollouts(run, data["test"], tmp_path / f"r{seed}.png", sequences=1, length=1, seed=seed)
         assert info["start_has_ball"] is True
         assert bool(read_pong(info["start_frame"])["ball_seen"]), seed
 
