@@ -23,7 +23,10 @@ from gats_rl.models import (
 )
 from gats_rl.objectives._utils import _unwrap
 
-__all__ = ["GDMLoss", "make_gdm_optimizers"]
+__all__ = ["GDMLoss", "make_gdm_optimizers", "CHANGE_MASKS"]
+
+#: Which pixels the change-weighted loss weighs (GDMLoss ``change_mask``).
+CHANGE_MASKS = ("target", "either")
 
 
 class _ReverseGrad(torch.autograd.Function):
@@ -72,6 +75,14 @@ class GDMLoss(LossModule):
         target (``|target - last| > change_threshold``) weigh ``w``, the others 1
         (``mean(weight * e)``). Whole-frame L1/L2 hardly see Pong's 2x4-pixel ball
         among 7,056 pixels; this is the change-weighted loss of docs/gdm.md.
+        ``change_mask`` says which pixels weigh ``w``: ``"target"`` (those the target
+        changes) or ``"either"`` (those the target *or the prediction* changes, both
+        from the last real frame). With ``"target"`` a ghost change costs 1 where a
+        missed one costs ``w``, so under uncertainty the minimiser draws the ball
+        wherever it may be (for L1, wherever its chance exceeds ``1 / (w + 1)``): a
+        halo of specks. With ``"either"`` a drawn change weighs ``w`` whatever the
+        truth, so the weighted L1/L2 minimisers are the median/mean again among drawn
+        changes.
       - ``pixel_clip = c``: SimPLe's clipped loss, ``relu(|e| - c)`` per pixel (and its
         square for L2), as in tensor2tensor's video models: pixels already within ``c``
         give no gradient, so the rare wrong ones dominate.
@@ -109,6 +120,8 @@ class GDMLoss(LossModule):
         change_threshold: what counts as changed, in [-1, 1] units. Defaults to 0.05
             (about 6 grey levels of 255).
         pixel_clip: SimPLe's per-pixel clip ``c`` (None: the paper's unclipped form).
+        change_mask: ``"target"`` (default) or ``"either"``: the pixels that weigh
+            ``change_weight`` (see above).
     """
 
     @dataclass
@@ -142,8 +155,12 @@ class GDMLoss(LossModule):
         change_weight: float = 1.0,
         change_threshold: float = 0.05,
         pixel_clip: float | None = None,
+        change_mask: str = "target",
     ):
         super().__init__()
+        if change_mask not in CHANGE_MASKS:
+            raise ValueError(f"unknown change_mask {change_mask!r}; choose one of {list(CHANGE_MASKS)}")
+        self.change_mask = change_mask
         if change_weight < 0 or change_threshold < 0 or (pixel_clip is not None and pixel_clip < 0):
             raise ValueError(f"change_weight, change_threshold and pixel_clip must be >= 0, got {change_weight}, "
                              f"{change_threshold}, {pixel_clip}")
@@ -205,7 +222,10 @@ class GDMLoss(LossModule):
         if self.pixel_clip is not None:  # SimPLe: already-correct pixels give no gradient
             shaped = (shaped - self.pixel_clip).relu()
         if self.change_weight != 1.0:
-            weight = 1.0 + (self.change_weight - 1.0) * changed.to(shaped.dtype)
+            heavy = changed
+            if self.change_mask == "either":  # a drawn change weighs w too, right or wrong
+                heavy = changed | ((fake.detach() - previous).abs() > self.change_threshold)
+            weight = 1.0 + (self.change_weight - 1.0) * heavy.to(shaped.dtype)
             loss_l1, loss_l2 = (weight * shaped).mean(), (weight * shaped.pow(2)).mean()
         elif self.pixel_clip is not None:
             loss_l1, loss_l2 = shaped.mean(), shaped.pow(2).mean()

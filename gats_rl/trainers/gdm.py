@@ -54,7 +54,7 @@ RESUMABLE_CHANGES = ("train.iterations", "logger", "checkpoint", "guard", "devic
 #: Settings added after the first checkpoints were written, and what their absence means.
 ADDED_SETTINGS = {"world_model.model.generator_final_skip": False, "world_model.autocast": None,
                   "world_model.model.generator_output": "frame", "world_model.loss.change_weight": 1.0,
-                  "world_model.loss.change_threshold": 0.05, "world_model.loss.pixel_clip": None}
+                  "world_model.loss.change_threshold": 0.05, "world_model.loss.pixel_clip": None, "world_model.loss.change_mask": "target"}
 
 
 class GDMDivergenceError(RuntimeError):

@@ -152,6 +152,7 @@ class WorldModelLearner:
                                 detach_rollout=bool(lcfg.get("detach_rollout", False)),
                                 change_weight=float(lcfg.get("change_weight", 1.0)),
                                 change_threshold=float(lcfg.get("change_threshold", 0.05)),
+                                change_mask=str(lcfg.get("change_mask", "target")),
                                 pixel_clip=lcfg.get("pixel_clip"))
         self.rp_loss = RewardPredictorLoss(self.reward_predictor, class_weights=lcfg.get("rp_class_weights")).to(device)
         self.opt_generator, self.opt_critic = make_gdm_optimizers(

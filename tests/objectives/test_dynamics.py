@@ -200,26 +200,72 @@ def _pixel_terms(loss, batch):
     return out, torch.stack(fakes, 1), frames
 
 
-@pytest.mark.parametrize("weight, clip", [(1.0, None), (4.0, None), (1.0, 0.1), (3.0, 0.05)])
-def test_change_weighted_and_clipped_pixel_losses_equal_their_formulas(weight, clip):
+@pytest.mark.parametrize("weight, clip, mask", [(1.0, None, "target"), (4.0, None, "target"), (1.0, 0.1, "target"),
+                                               (3.0, 0.05, "target"), (4.0, None, "either"), (3.0, 0.05, "either")])
+def test_change_weighted_and_clipped_pixel_losses_equal_their_formulas(weight, clip, mask):
     """loss_generator with lambda_adv 0 is 10 L1 + 90 L2 of the shaped errors:
     relu(|e| - c) with a clip, and weight w on the pixels that change from the last real
-    frame; l1/l2 stay the plain whole-frame errors; l2_changed is the error on what moves."""
+    frame (``change_mask="target"``), or that the target or the prediction changes from it
+    (``"either"``); l1/l2 stay the plain whole-frame errors; l2_changed is the error on what moves."""
     torch.manual_seed(0)
     g, c = GDMGenerator(NA, **SMALL_G).eval(), GDMCritic(NA, **SMALL_C)
-    loss = GDMLoss(g, c, rollout_steps=2, lambda_adv=0.0, change_weight=weight, pixel_clip=clip)
+    loss = GDMLoss(g, c, rollout_steps=2, lambda_adv=0.0, change_weight=weight, pixel_clip=clip, change_mask=mask)
     batch = _seq_batch(b=3, k=2)
     out, fake, frames = _pixel_terms(loss, batch)
     target, prev = frames[:, 4:6], frames[:, 3:5]
     err = fake - target
     changed = ((target - prev).abs() > 0.05).float()
     e = err.abs() if clip is None else (err.abs() - clip).relu()
-    w = 1 + (weight - 1) * changed
+    heavy = changed if mask == "target" else torch.maximum(changed, ((fake - prev).abs() > 0.05).float())
+    if mask == "either":  # random frames: the prediction changes pixels the target keeps
+        assert float(heavy.sum()) > float(changed.sum())
+    w = 1 + (weight - 1) * heavy
     expected = 10 * (w * e).mean() + 90 * (w * e.pow(2)).mean()
     torch.testing.assert_close(out["loss_generator"], expected, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(out["l1"], err.abs().mean().detach(), rtol=1e-5, atol=1e-7)
     torch.testing.assert_close(out["l2_changed"], (err.pow(2) * changed).sum().detach() / changed.sum(), rtol=1e-5,
                                atol=1e-7)
+
+
+class _FreeChange(torch.nn.Module):
+    """A stand-in generator: the last frame plus one free change per pixel (no network),
+    so that gradient descent finds the pixel loss's own minimiser."""
+
+    frames, num_actions, action_seq_len, action_encoding = 4, NA, 1, "auto"
+
+    def __init__(self):
+        super().__init__()
+        self.delta = torch.nn.Parameter(torch.zeros(84, 84))
+
+    def forward(self, stack, action):
+        return frames_to_gdm(stack)[:, -1] + self.delta
+
+
+@pytest.mark.parametrize("mask, low, high", [("target", 0.9, 1.0), ("either", 0.17, 0.27)])
+def test_change_mask_either_removes_the_ghost_change_that_target_rewards(mask, low, high):
+    """One pixel changes by +1 in 1 window of 4 (the ball may go there). With w = 30,
+    10 L1 + 90 L2 weighted on the target's changes is minimised by drawing 0.955 of the
+    change (a ghost ball: a miss costs 30, a ghost 1); weighted on the target's or the
+    prediction's changes, a drawn change weighs 30 either way and the minimiser is the
+    unweighted one. With p = 1/4: d/dx [10 (p (1 - x) + (1 - p) x) + 90 (p (1 - x)^2 + (1 - p) x^2)] = 0
+    gives x = (45 - 5) / 180 = 0.222; with the miss weighted 30 (p -> 30 p), x = 1417.5 / 1485."""
+    gen = _FreeChange()
+    loss = GDMLoss(gen, GDMCritic(NA, **SMALL_C), rollout_steps=1, lambda_adv=0.0, change_weight=30.0,
+                   change_mask=mask)
+    frames = torch.full((4, 5, 84, 84), 64, dtype=torch.uint8)
+    frames[0, 4, 40, 40] = 191  # +1 in [-1, 1] units (127.5 grey levels)
+    batch = TensorDict({"pixels_seq": frames, "action_seq": torch.zeros(4, 1, dtype=torch.long)}, [4])
+    with torch.no_grad():
+        gen.delta[40, 40] = 0.5  # start as a drawn change, so both masks see it
+    opt = torch.optim.Adam(gen.parameters(), lr=0.01)
+    for _ in range(400):
+        opt.zero_grad()
+        loss(batch)["loss_generator"].backward()
+        opt.step()
+    drawn = float(gen.delta.detach()[40, 40]) * 127.5 / 127
+    assert low < drawn < high, drawn
+    with pytest.raises(ValueError, match=r"unknown change_mask 'both'; choose one of \['target', 'either'\]"):
+        GDMLoss(gen, GDMCritic(NA, **SMALL_C), change_mask="both")
 
 
 def test_clipped_loss_sends_no_gradient_through_pixels_already_within_the_clip():
