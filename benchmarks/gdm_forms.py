@@ -9,8 +9,10 @@ its own frames:
   whole-frame L2 and changed-pixel L2 per step (copy-last for reference), change
   recall at step 1, and the ball's centre error in pixels at steps 1, 2 and 4.
 
-Forms: the paper's (``frame``), ``residual``, ``residual`` + change weight 3, ``residual``
-+ SimPLe's clip 0.03, and ``frame`` + the pix2pix final skip. This is a toy: Pong's ball
+Forms (``--forms``): the paper's (``frame``), ``residual``, ``residual`` + change weight 3,
+``residual`` + SimPLe's clip 0.03, and ``frame`` + the pix2pix final skip by default; also
+``residual`` + change weight 30 (Pong's default), and change weights 30 and 3 with
+``change_mask="either"`` (the drawn changes weigh w too). This is a toy: Pong's ball
 is 2x2 pixels on a 84x84 frame, this one 6x6, and the widths are far below the paper's.
 Writes ``benchmarks/results/gdm_forms.json``.
 
@@ -39,7 +41,11 @@ FORMS = {
     "residual + change w=3": dict(output="residual", change_weight=3.0),
     "residual + clip 0.03": dict(output="residual", pixel_clip=0.03),
     "frame + final skip": dict(output="frame", final_skip=True),
+    "residual + change w=30": dict(output="residual", change_weight=30.0),
+    "residual + w=30 either": dict(output="residual", change_weight=30.0, change_mask="either"),
+    "residual + w=3 either": dict(output="residual", change_weight=3.0, change_mask="either"),
 }
+DEFAULT_FORMS = list(FORMS)[:5]  # the first table's forms; the change_mask ones with --forms
 
 
 def run_form(name, spec, train, test, iterations, seed, steps=8):
@@ -47,7 +53,7 @@ def run_form(name, spec, train, test, iterations, seed, steps=8):
     g = GDMGenerator(NA, output=spec.get("output", "frame"), final_skip=spec.get("final_skip", False), **SMALL_G)
     c = GDMCritic(NA, **SMALL_C)
     loss = GDMLoss(g, c, rollout_steps=3, change_weight=spec.get("change_weight", 1.0),
-                   pixel_clip=spec.get("pixel_clip"))
+                   pixel_clip=spec.get("pixel_clip"), change_mask=spec.get("change_mask", "target"))
     t0 = time.perf_counter()
     train_gdm_on(loss, train, iterations, seed=seed)
     wall = time.perf_counter() - t0
@@ -65,6 +71,8 @@ def run_form(name, spec, train, test, iterations, seed, steps=8):
            "copy_last_l2": (last - target).pow(2).mean((0, 2, 3)).tolist(),
            "copy_last_l2_changed": (((last - target).pow(2) * truly).sum((0, 2, 3)) / n).tolist(),
            "recall_step1": float((((fake - prev).abs() > 0.05) & truly)[:, 0].sum() / n[0])}
+    drawn = (fake - prev).abs() > 0.05  # the prediction's changes, from the real frame before
+    row["precision"] = ((drawn & truly).sum((0, 2, 3)) / drawn.sum((0, 2, 3)).clamp(min=1)).tolist()
     for t in (1, 2, 4):
         tp, ts = ball_centres(target[:, t - 1])
         fp, fs = ball_centres(fake[:, t - 1])
@@ -75,7 +83,7 @@ def run_form(name, spec, train, test, iterations, seed, steps=8):
 
 
 COLUMNS = [
-    Column("form", "form", align="<", width=22),
+    Column("form", "form", align="<", width=23),
     Column("seed", "seed", "d"),
     Column("L2 s1", lambda r: r["l2"][0], ".4f"),
     Column("L2 s8", lambda r: r["l2"][-1], ".4f"),
@@ -83,6 +91,8 @@ COLUMNS = [
     Column("chg L2 s8", lambda r: r["l2_changed"][-1], ".3f"),
     Column("copy chg s1", lambda r: r["copy_last_l2_changed"][0], ".3f"),
     Column("recall s1", "recall_step1", ".2f"),
+    Column("prec s1", lambda r: r["precision"][0], ".2f"),
+    Column("prec s8", lambda r: r["precision"][-1], ".2f"),
     Column("ball px s1", "ball_px_step1", ".2f"),
     Column("ball px s4", "ball_px_step4", ".2f"),
     Column("drawn s4", "ball_drawn_step4", ".2f"),
@@ -94,6 +104,8 @@ def main():
     parser = make_parser(__doc__)
     parser.add_argument("--iterations", type=int, default=300)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--forms", nargs="+", default=DEFAULT_FORMS, choices=list(FORMS), metavar="FORM",
+                        help=f"forms to train (default: the first five); one of {list(FORMS)}")
     parser.add_argument("--out", default=default_out("gdm_forms"))
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -102,7 +114,7 @@ def main():
     test = make_replay_buffer(1000, 8, pixel_key="pixels")
     test.extend(collect(500, seed=5, policy_seed=7))
     rows = [run_form(name, spec, train, test, args.iterations, seed) for seed in args.seeds
-            for name, spec in FORMS.items()]
+            for name, spec in FORMS.items() if name in args.forms]
     print_table(rows, COLUMNS, title=f"synthetic ball game, {args.iterations} iterations of batch 8, "
                                      "8-step self-fed rollouts on 128 held-out windows")
     write_results(args.out, {"iterations": args.iterations, "seeds": args.seeds, "rows": rows})

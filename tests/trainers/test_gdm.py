@@ -13,6 +13,7 @@ from gats_rl.cli import main
 from gats_rl.config import load_config
 from gats_rl.trainers.gdm import GDMDivergenceError, GDMTrainer
 from gats_rl.world_model import read_scalar_csv
+from gats_rl.world_model.learner import cpu_has_native_bf16
 from tests.helpers import (
     GDM_TRAIN_SMALL,
     gdm_train_cfg,
@@ -20,6 +21,11 @@ from tests.helpers import (
 
 # One intra-op thread: these train networks (see tests/conftest.py).
 pytestmark = pytest.mark.usefixtures("one_thread")
+
+# Where bf16 is emulated (no AMX / AVX-512 BF16: an AVX2 AMD EPYC), bf16 work is ~18x slower
+# and the bf16 training test took 1.5-3.5 min, so there it joins the slow set (-m slow). The
+# bf16 gradient and planning tests (tests/objectives, tests/envs) still run everywhere.
+slow_where_bf16_is_emulated = (lambda test: test) if cpu_has_native_bf16() else pytest.mark.slow
 
 
 # ----------------------------------------------------------------------- train
@@ -147,6 +153,7 @@ def test_bad_inputs_exit_2_with_a_clear_message(data, tmp_path, capsys):
     assert "world_model.autocast = 'fp8' is not allowed: it must be one of null, 'bfloat16'" in capsys.readouterr().err
 
 
+@slow_where_bf16_is_emulated
 def test_bf16_autocast_training_runs_and_learns_like_fp32(data, tmp_path):
     """``world_model.autocast=bfloat16``: the step runs under autocast (bf16 activations), the
     checkpoint stays float32, and the training L2 falls as far as in float32."""
