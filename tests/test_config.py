@@ -112,7 +112,9 @@ def test_configs_of_the_older_schema_migrate_to_the_current_one():
                "guard": gdm["guard"], "logging": {"backend": "csv", "log_interval": 25},
                "checkpoint": {"interval": 250}}
     new = migrate_config(old_gdm)
-    assert new["world_model"] == gdm["world_model"] and new["train"] == {"iterations": 3000}
+    # rp_class_shares came after that schema (the trainers' ADDED_SETTINGS give its old meaning).
+    later = {k: v for k, v in gdm["world_model"].items() if k != "rp_class_shares"}
+    assert new["world_model"] == later and new["train"] == {"iterations": 3000}
     assert new["logger"] == {"backend": "csv", "log_interval": 25} and new["checkpoint"] == {"every_iterations": 250}
     assert migrate_config({"gdm": {"update_every": 16}, "planner": {}})["world_model"] == {"update_every": 16}
     study = migrate_config({"agents": ["dqn"], "seeds": 2, "steps": 10, "gamma": 0.9, "eps": 0.1, "buffer_size": 5,

@@ -5,15 +5,23 @@ model (:mod:`frames`), and per-member memories for ensembles (:mod:`ensemble_rep
 from gats_rl.data.ensemble_replay import EnsembleReplay
 from gats_rl.data.frames import collect_frames, load_frame_buffer
 from gats_rl.data.replay import CompactNextFrames, make_replay_buffer
-from gats_rl.data.samplers import RecencySampler, gdm_batch_from_sequences, sample_sequences
+from gats_rl.data.samplers import (
+    RecencySampler,
+    RewardClassSampler,
+    gdm_batch_from_sequences,
+    sample_reward_classes,
+    sample_sequences,
+)
 
 __all__ = [
     "CompactNextFrames",
     "EnsembleReplay",
     "RecencySampler",
+    "RewardClassSampler",
     "collect_frames",
     "gdm_batch_from_sequences",
     "load_frame_buffer",
     "make_replay_buffer",
+    "sample_reward_classes",
     "sample_sequences",
 ]

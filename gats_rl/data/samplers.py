@@ -28,7 +28,8 @@ from torchrl.data.replay_buffers import ReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
 
-__all__ = ["RecencySampler", "sample_sequences", "gdm_batch_from_sequences"]
+__all__ = ["RecencySampler", "RewardClassSampler", "sample_sequences", "sample_reward_classes",
+           "gdm_batch_from_sequences"]
 
 
 class RecencySampler(Sampler):
@@ -185,6 +186,72 @@ class RecencySampler(Sampler):
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         return
+
+
+class RewardClassSampler(RecencySampler):
+    """Samples single transitions so that each clipped-reward class (-1, 0, +1) gets a
+    set share of the draws; within a class, entries keep their recency weights.
+
+    Why: the reward predictor sees a Pong point in about 1 transition of 120, so a
+    mini-batch of the world model's windows holds about one event, and a plain or
+    class-weighted cross-entropy stays at "always 0" for thousands of updates
+    (docs/gdm.md). Oversampling the rare classes is the usual fix for such imbalance;
+    TorchRL's samplers weigh by TD error or age, not by a label, hence this one.
+
+    ``shares`` = ``(s_neg, s_zero, s_pos)``, non-negative, not all zero: the probability
+    that a draw comes from each class. A class absent from the storage gives its share to
+    the others in proportion, so before the first reward this is the recency sampler.
+    The other arguments are :class:`RecencySampler`'s (``seq_len`` is 1).
+
+    Reads ``reward_key`` (default ``("next", "reward")``; its sign is the class) from
+    the storage; writes nothing.
+    """
+
+    def __init__(self, shares, half_life: float | None = None, *, reward_key: NestedKey = ("next", "reward"),
+                 **kwargs):
+        shares = torch.as_tensor(shares, dtype=torch.float64).reshape(-1)
+        if shares.numel() != 3 or not torch.isfinite(shares).all() or (shares < 0).any() or shares.sum() <= 0:
+            raise ValueError(f"reward class shares must be 3 non-negative numbers (for -1, 0, +1), not all 0; "
+                             f"got {shares.tolist()}")
+        super().__init__(half_life, seq_len=1, **kwargs)
+        self.shares = shares / shares.sum()
+        self.reward_key = reward_key
+
+    def __repr__(self):
+        return f"{super().__repr__()[:-1]}, shares={self.shares.tolist()})"
+
+    def probabilities(self, storage: Storage) -> torch.Tensor:
+        p = super().probabilities(storage)
+        reward = storage[:].get(self.reward_key).reshape(len(storage))
+        cls = (torch.sign(reward).long() + 1)
+        mass = torch.zeros(3, dtype=p.dtype).index_add_(0, cls, p)
+        present = mass > 0
+        target = self.shares * present
+        if target.sum() == 0:  # only classes with a zero share are present: draw as recency
+            return p
+        target = target / target.sum()
+        scale = torch.where(present, target / mass.clamp_min(torch.finfo(p.dtype).tiny), 0.0)
+        return p * scale[cls]
+
+
+def sample_reward_classes(
+    source: ReplayBuffer | Storage,
+    batch_size: int,
+    shares,
+    *,
+    reward_key: NestedKey = ("next", "reward"),
+    half_life: float | None = None,
+    power: float | None = None,
+    uniform_mix: float = 0.0,
+    generator: torch.Generator | None = None,
+) -> TensorDictBase:
+    """``batch_size`` single transitions ``[batch_size]`` drawn by :class:`RewardClassSampler`
+    (class shares, recency weights within a class); ``source`` as in :func:`sample_sequences`."""
+    storage = source.storage if isinstance(source, ReplayBuffer) else source
+    sampler = RewardClassSampler(shares, half_life, power=power, uniform_mix=uniform_mix, reward_key=reward_key)
+    sampler._rng = generator
+    index, _ = sampler.sample(storage, batch_size)
+    return source[index]
 
 
 def sample_sequences(

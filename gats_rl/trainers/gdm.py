@@ -54,7 +54,8 @@ RESUMABLE_CHANGES = ("train.iterations", "logger", "checkpoint", "guard", "devic
 #: Settings added after the first checkpoints were written, and what their absence means.
 ADDED_SETTINGS = {"world_model.model.generator_final_skip": False, "world_model.autocast": None,
                   "world_model.model.generator_output": "frame", "world_model.loss.change_weight": 1.0,
-                  "world_model.loss.change_threshold": 0.05, "world_model.loss.pixel_clip": None, "world_model.loss.change_mask": "target"}
+                  "world_model.loss.change_threshold": 0.05, "world_model.loss.pixel_clip": None, "world_model.loss.change_mask": "target",
+                  "world_model.rp_class_shares": None}
 
 
 class GDMDivergenceError(RuntimeError):
@@ -221,7 +222,8 @@ class GDMTrainer:
         ``divergence_reason`` is not None."""
         it = self.counters["iteration"]
         hook = (lambda out: self.loss_hook(it, out)) if self.loss_hook is not None else None
-        return self.learner.step(self.learner.sample(self.buffer), check=self._check, hook=hook)
+        return self.learner.step(self.learner.sample(self.buffer), rp_transitions=self.learner.sample_rp(self.buffer),
+                                 check=self._check, hook=hook)
 
     def _rollback(self, reason: str, bar=None) -> None:
         it = self.counters["iteration"]

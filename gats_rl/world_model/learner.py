@@ -17,7 +17,12 @@ from gats_rl.checkpoint import (
     load_checkpoint,
 )
 from gats_rl.config import migrate_config
-from gats_rl.data.samplers import gdm_batch_from_sequences, sample_sequences
+from gats_rl.data.samplers import (
+    RewardClassSampler,
+    gdm_batch_from_sequences,
+    sample_reward_classes,
+    sample_sequences,
+)
 from gats_rl.envs.gdm_env import GATSWorldModelEnv
 from gats_rl.models import (
     GDMCritic,
@@ -97,8 +102,11 @@ class WorldModelLearner:
 
     ``cfg`` is a preset's ``world_model`` section (``configs/world_model/pong.yaml``):
     ``model``, ``loss``, ``optim``, ``sampler`` (``recency`` | ``uniform``),
-    ``batch_size``, ``rp_transitions`` (``all`` | ``first``) and ``autocast`` (``null`` or
-    ``bfloat16``: the losses' forward runs under ``torch.autocast``).
+    ``batch_size``, ``rp_transitions`` (``all`` | ``first``), ``rp_class_shares`` (``null``:
+    the RP trains on the windows' transitions, as in the paper; ``[s_neg, s_zero, s_pos]``:
+    on as many transitions of its own, drawn with those shares of the reward classes by
+    :class:`~gats_rl.data.RewardClassSampler`) and ``autocast`` (``null`` or ``bfloat16``:
+    the losses' forward runs under ``torch.autocast``).
 
     * :meth:`sample` draws ``batch_size`` windows of ``rollout_steps + action_seq_len - 1``
       consecutive transitions from a replay buffer that holds one env's transitions in
@@ -143,6 +151,9 @@ class WorldModelLearner:
         which = self.cfg.get("rp_transitions", "all")
         if which not in ("all", "first"):
             raise ValueError(f"rp_transitions must be 'all' or 'first', got {which!r}")
+        shares = self.cfg.get("rp_class_shares")
+        # Validated here, by the sampler that will use them.
+        self.rp_class_shares = None if shares is None else RewardClassSampler(shares).shares.tolist()
         self.generator, self.critic, self.reward_predictor = (
             m.to(device) for m in build_world_model(self.cfg, num_actions))
         lcfg, o = self.cfg["loss"], self.cfg["optim"]
@@ -196,6 +207,22 @@ class WorldModelLearner:
                                 uniform_mix=float(s.get("uniform_mix", 0.0)) if rec else 0.0, generator=generator)
         return seqs.to(self.device)
 
+    def sample_rp(self, buffer, generator: torch.Generator | None = None) -> TensorDictBase | None:
+        """The RP's own transitions when ``rp_class_shares`` is set (as many as
+        :meth:`rp_batch` takes from the windows, drawn by reward class with the GDM's
+        recency weights within a class), else None (the RP trains on the windows)."""
+        if self.rp_class_shares is None:
+            return None
+        s = self.cfg["sampler"]
+        rec = s.get("type", "recency") == "recency"
+        per_window = self.gdm_loss.rollout_steps if self.cfg.get("rp_transitions", "all") == "all" else 1
+        batch = sample_reward_classes(buffer, int(self.cfg["batch_size"]) * per_window, self.rp_class_shares,
+                                      half_life=s.get("half_life") if rec else None,
+                                      power=s.get("power") if rec else None,
+                                      uniform_mix=float(s.get("uniform_mix", 0.0)) if rec else 0.0,
+                                      generator=generator)
+        return batch.to(self.device)
+
     def rp_batch(self, seqs: TensorDictBase) -> TensorDictBase:
         """The transitions of the windows the RP trains on (``rp_transitions``: all, or the first of each)."""
         tr = seqs[:, self.history:]
@@ -213,9 +240,12 @@ class WorldModelLearner:
             return f"loss_reward is {float(rp_out['loss_reward'])}"
         return None
 
-    def step(self, seqs: TensorDictBase, *, check: Callable | None = None,
+    def step(self, seqs: TensorDictBase, *, rp_transitions: TensorDictBase | None = None,
+             check: Callable | None = None,
              hook: Callable[[TensorDictBase], None] | None = None) -> tuple[TensorDictBase, TensorDictBase, str | None]:
-        """One GDM + RP update on the windows ``seqs``; returns ``(gdm_out, rp_out, veto)``.
+        """One GDM + RP update on the windows ``seqs`` (the RP on ``rp_transitions`` when
+        given, e.g. from :meth:`sample_rp`, else on :meth:`rp_batch` of the windows);
+        returns ``(gdm_out, rp_out, veto)``.
 
         ``check(gdm_out, rp_out)`` returns a reason to skip the step or None (default:
         :meth:`finite`); ``hook(gdm_out)`` sees the losses before the check (tests use it
@@ -225,7 +255,7 @@ class WorldModelLearner:
         try:
             with autocast_context(self.autocast, self.device):
                 out = self.gdm_loss(gdm_batch_from_sequences(seqs, history=self.history))
-                rp_out = self.rp_loss(self.rp_batch(seqs))
+                rp_out = self.rp_loss(rp_transitions if rp_transitions is not None else self.rp_batch(seqs))
             if hook is not None:
                 hook(out)
             reason = (check or self.finite)(out, rp_out)
@@ -248,9 +278,10 @@ class WorldModelLearner:
         losses are not finite."""
         try:
             seqs = self.sample(buffer)
+            rp_transitions = self.sample_rp(buffer)
         except (RuntimeError, ValueError):
             return None  # not enough consecutive frames yet
-        out, rp_out, reason = self.step(seqs)
+        out, rp_out, reason = self.step(seqs, rp_transitions=rp_transitions)
         if reason is not None:
             return None
         return {"gdm/l2": float(out["l2"]), "gdm/wasserstein": float(out["wasserstein"]),

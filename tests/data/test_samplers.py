@@ -7,7 +7,13 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from gats_rl.data import RecencySampler, gdm_batch_from_sequences, sample_sequences
+from gats_rl.data import (
+    RecencySampler,
+    RewardClassSampler,
+    gdm_batch_from_sequences,
+    sample_reward_classes,
+    sample_sequences,
+)
 from gats_rl.data.replay import make_replay_buffer
 from tests.helpers import (
     NA,
@@ -59,6 +65,57 @@ def test_recency_sampler_matches_weights(kind):
     # and through a replay buffer
     rb2 = TensorDictReplayBuffer(storage=st, sampler=RecencySampler(half_life=5.0), batch_size=256)
     assert rb2.sample()["t"].float().mean() > 240
+
+
+def _rewarded_storage(rewards, capacity):
+    st = LazyTensorStorage(capacity)
+    rb = TensorDictReplayBuffer(storage=st, batch_size=4)
+    n = len(rewards)
+    td = TensorDict({"t": torch.arange(n), "next": {"done": torch.zeros(n, 1, dtype=torch.bool),
+                                                   "reward": torch.tensor(rewards, dtype=torch.float32)[:, None]}}, [n])
+    for chunk in td.split(37):
+        rb.extend(chunk)
+    return rb, st
+
+
+def test_reward_class_sampler_gives_each_class_its_share_with_recency_inside():
+    rewards = torch.zeros(250)
+    rewards[[20, 160, 170, 245]] = torch.tensor([-1.0, -3.0, -1.0, -1.0])  # raw rewards: the sign is the class
+    rewards[[200, 248]] = torch.tensor([1.0, 0.5])
+    rb, st = _rewarded_storage(rewards.tolist(), 100)  # wrapped: positions hold t = 150..249
+    shares = (0.25, 0.5, 0.25)
+    sampler = RewardClassSampler(shares, half_life=20.0)
+    p = sampler.probabilities(st)
+    # Brute force: per class, the recency weights renormalised to that class's share.
+    ages = (249 - st[:]["t"]).double()
+    w = 2.0 ** (-ages / 20)
+    cls = torch.sign(st[:]["next", "reward"].reshape(-1)).long() + 1
+    present = [c for c in range(3) if (cls == c).any()]
+    total = sum(shares[c] for c in present)
+    expected = torch.zeros(100, dtype=torch.float64)
+    for c in present:
+        m = cls == c
+        expected[m] = shares[c] / total * w[m] / w[m].sum()
+    assert torch.allclose(p, expected)
+    sampler._rng = torch.Generator().manual_seed(1)
+    n = 100_000
+    idx, _ = sampler.sample(st, n)
+    drawn = torch.bincount(cls[idx], minlength=3).double() / n
+    assert torch.allclose(drawn, torch.tensor([shares[c] / total if c in present else 0.0 for c in range(3)],
+                                             dtype=torch.float64), atol=0.01)
+    # a class that is absent gives its share to the others; with only zeros it is the recency sampler
+    rb0, st0 = _rewarded_storage([0.0] * 50, 100)
+    assert torch.allclose(RewardClassSampler(shares, half_life=20.0).probabilities(st0),
+                          RecencySampler(half_life=20.0).probabilities(st0))
+    # through a replay buffer, rebuilt by sample_reward_classes
+    batch = sample_reward_classes(rb, 4000, (0.5, 0.0, 0.5), generator=torch.Generator().manual_seed(2))
+    assert batch.shape == (4000,) and (batch["next", "reward"] != 0).all()
+
+
+@pytest.mark.parametrize("shares", [(1.0, 2.0), (0.0, 0.0, 0.0), (-1.0, 1.0, 1.0), (float("nan"), 1.0, 1.0)])
+def test_reward_class_sampler_rejects_bad_shares(shares):
+    with pytest.raises(ValueError, match="3 non-negative numbers"):
+        RewardClassSampler(shares)
 
 
 def test_recency_sampler_not_full_storage_uniform_default():

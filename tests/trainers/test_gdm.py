@@ -216,3 +216,36 @@ def test_guard_lr_factor_scales_the_rates_at_each_rollback_and_on_resume(data, t
     base = resumed.cfg["world_model"]["optim"]
     for opt, name in zip(resumed.learner.optimizers, ("generator", "critic", "reward_predictor")):
         assert opt.param_groups[0]["lr"] == pytest.approx(float(base[name]["lr"]) * 0.5**3), name
+
+
+def test_rp_class_shares_give_the_reward_predictor_its_own_class_balanced_transitions():
+    """``world_model.rp_class_shares``: the RP trains on transitions of its own, drawn with
+    those shares of the reward classes (here only events), as many as the windows would
+    give it; unset, it trains on the windows' transitions, which are mostly reward 0."""
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from gats_rl.world_model.learner import WorldModelLearner
+    from tests.helpers import NA, collect
+
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(600), batch_size=8)
+    buffer.extend(collect(600, seed=0))
+    rewards = buffer.storage[:]["next", "reward"].reshape(-1)
+    assert 0 < int((rewards != 0).sum()) < 200
+    wm = gdm_train_cfg()["world_model"]
+    balanced = WorldModelLearner({**wm, "rp_class_shares": [0.5, 0.0, 0.5]}, NA)
+    seen = []
+    forward = balanced.rp_loss.forward
+    balanced.rp_loss.forward = lambda td: (seen.append(td["next", "reward"].clone()), forward(td))[1]
+    assert balanced.update(buffer) is not None
+    k = int(wm["loss"]["rollout_steps"])
+    assert seen[0].shape == (int(wm["batch_size"]) * k, 1) and (seen[0] != 0).all()
+    assert {-1.0, 1.0} <= set(seen[0].reshape(-1).tolist())
+    plain = WorldModelLearner(wm, NA)
+    assert plain.sample_rp(buffer) is None
+    seen.clear()
+    plain_forward = plain.rp_loss.forward
+    plain.rp_loss.forward = lambda td: (seen.append(td["next", "reward"].clone()), plain_forward(td))[1]
+    plain.update(buffer)
+    assert (seen[0] == 0).float().mean() > 0.5  # the windows: mostly no event
+    with pytest.raises(ValueError, match=r"3 non-negative numbers .*\[1.0, -1.0, 1.0\]"):
+        WorldModelLearner({**wm, "rp_class_shares": [1.0, -1.0, 1.0]}, NA)

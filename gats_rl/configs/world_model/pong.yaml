@@ -37,4 +37,5 @@ sampler:
   uniform_mix: 0.1               # choice: 10% of the probability spread uniformly so old data stays in play
 batch_size: 128                  # S5: mini-batches of size 128
 rp_transitions: all              # choice: the RP trains on all k transitions of each window (`first`: one per window)
+rp_class_shares: null            # S5: the RP trains on the GDM's mini-batches; [s-1, s0, s+1] = it draws as many transitions of its own, with these shares of the reward classes (e.g. [0.25, 0.5, 0.25]: a Pong point is ~1 transition in 120, docs/gdm.md)
 autocast: null                   # choice: null = float32; bfloat16 = torch.autocast (2x faster steps on CPUs with AMX/AVX-512 BF16, docs/benchmarks.md)
