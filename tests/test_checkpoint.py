@@ -110,9 +110,19 @@ def _cli(args, env=None):
                           env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}, timeout=300)
 
 
+@pytest.fixture(scope="module")
+def uninterrupted_kill_run(tmp_path_factory):
+    """The uninterrupted run every kill case compares its logs with: the same in each
+    case, so it runs once per module (a subprocess run costs ~10 s on 2 cores)."""
+    whole = tmp_path_factory.mktemp("whole")
+    out = _cli(["dqn", "--run-dir", str(whole), *KILL_RUN])
+    assert out.returncode == 0, out.stderr[-2000:]
+    return _scalars(whole)
+
+
 @pytest.mark.parametrize("point", ["before_folder:buffer:2", "before_checkpoint:2", "checkpoint_written:2",
                                    "after_checkpoint:2"])
-def test_a_kill_anywhere_in_save_leaves_one_consistent_state_that_resumes(tmp_path, point):
+def test_a_kill_anywhere_in_save_leaves_one_consistent_state_that_resumes(tmp_path, point, uninterrupted_kill_run):
     """A real ``gats-rl dqn`` process killed at a point inside its 2nd checkpoint save:
     ``checkpoint.pt`` names a buffer holding exactly its frames, the run resumes to the
     end, and its logs hold every step once and equal an uninterrupted run's up to the checkpoint."""
@@ -128,9 +138,7 @@ def test_a_kill_anywhere_in_save_leaves_one_consistent_state_that_resumes(tmp_pa
     out = _cli(["dqn", "--resume", str(killed), "logger.progress=false"])
     assert out.returncode == 0, out.stderr[-2000:]
     assert not list(killed.glob("checkpoint.pt.*.tmp")) and len(list((killed / "state").iterdir())) == 1
-    whole = tmp_path / "whole"
-    assert _cli(["dqn", "--run-dir", str(whole), *KILL_RUN]).returncode == 0
-    a, b = _scalars(killed), _scalars(whole)
+    a, b = _scalars(killed), uninterrupted_kill_run
     assert a.keys() == b.keys()
     for name in a:
         steps = [s for s, _ in a[name]]
