@@ -148,7 +148,7 @@ _WORLD_MODEL = {
     "sampler.type": Choice(("recency", "uniform")), "sampler.half_life": Number(0, open_low=True, nullable=True),
     "sampler.power": Number(0, open_low=True, nullable=True), "sampler.uniform_mix": PROB,
     "batch_size": POS_INT, "rp_transitions": Choice(("all", "first")),
-    "rp_class_shares": Items(Number(0), nullable=True, min_len=3), "autocast": Choice((None, "bfloat16")),
+    "rp_class_shares": Items(Number(0), nullable=True, min_len=3), "rp_prior_correction": Flag(), "autocast": Choice((None, "bfloat16")),
     "update_every": POS, "learning_starts": NONNEG_INT,
 }
 

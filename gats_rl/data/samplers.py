@@ -220,18 +220,30 @@ class RewardClassSampler(RecencySampler):
     def __repr__(self):
         return f"{super().__repr__()[:-1]}, shares={self.shares.tolist()})"
 
-    def probabilities(self, storage: Storage) -> torch.Tensor:
+    def class_masses(self, storage: Storage) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(p_recency [n], class [n], recency mass of each class [3], share drawn from each class [3])``."""
         p = super().probabilities(storage)
         reward = storage[:].get(self.reward_key).reshape(len(storage))
         cls = (torch.sign(reward).long() + 1)
         mass = torch.zeros(3, dtype=p.dtype).index_add_(0, cls, p)
-        present = mass > 0
-        target = self.shares * present
-        if target.sum() == 0:  # only classes with a zero share are present: draw as recency
-            return p
-        target = target / target.sum()
-        scale = torch.where(present, target / mass.clamp_min(torch.finfo(p.dtype).tiny), 0.0)
+        target = self.shares * (mass > 0)
+        # Only classes with a zero share are present: draw as recency.
+        target = mass.clone() if target.sum() == 0 else target / target.sum()
+        return p, cls, mass, target
+
+    def probabilities(self, storage: Storage) -> torch.Tensor:
+        p, cls, mass, target = self.class_masses(storage)
+        scale = torch.where(mass > 0, target / mass.clamp_min(torch.finfo(p.dtype).tiny), 0.0)
         return p * scale[cls]
+
+    def log_prior_ratio(self, storage: Storage) -> torch.Tensor:
+        """``[3]`` ``log(drawn share / recency mass)`` per class (0 for a class not drawn):
+        what resampling adds to the log-odds of each class, so a classifier trained on
+        ``logits + this`` learns the posterior of the recency distribution (logit
+        adjustment, Menon et al. 2021)."""
+        _, _, mass, target = self.class_masses(storage)
+        drawn = (mass > 0) & (target > 0)
+        return torch.where(drawn, target.clamp_min(1e-300).log() - mass.clamp_min(1e-300).log(), 0.0).float()
 
 
 def sample_reward_classes(
@@ -244,14 +256,20 @@ def sample_reward_classes(
     power: float | None = None,
     uniform_mix: float = 0.0,
     generator: torch.Generator | None = None,
+    adjustment_key: NestedKey | None = None,
 ) -> TensorDictBase:
     """``batch_size`` single transitions ``[batch_size]`` drawn by :class:`RewardClassSampler`
-    (class shares, recency weights within a class); ``source`` as in :func:`sample_sequences`."""
+    (class shares, recency weights within a class); ``source`` as in :func:`sample_sequences`.
+    With ``adjustment_key`` set, also writes there the sampler's ``[3]``
+    :meth:`~RewardClassSampler.log_prior_ratio`, expanded to ``[batch_size, 3]``."""
     storage = source.storage if isinstance(source, ReplayBuffer) else source
     sampler = RewardClassSampler(shares, half_life, power=power, uniform_mix=uniform_mix, reward_key=reward_key)
     sampler._rng = generator
     index, _ = sampler.sample(storage, batch_size)
-    return source[index]
+    batch = source[index]
+    if adjustment_key is not None:
+        batch.set(adjustment_key, sampler.log_prior_ratio(storage).expand(batch_size, 3).clone())
+    return batch
 
 
 def sample_sequences(

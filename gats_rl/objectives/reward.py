@@ -60,7 +60,11 @@ class RewardPredictorLoss(LossModule):
     Reads (keys settable with ``set_keys``) ``"pixels"`` (state stack ``[B, 4, H, W]``),
     ``"action"`` (categorical or one-hot), ``("next", "pixels")`` (next frame or next
     stack) and the true reward ``("next", "reward")`` (``[B, 1]``; its sign is the class).
-    Writes ``loss_reward`` and diagnostics ``accuracy``, ``mistakes_per_1000``.
+    Writes ``loss_reward`` and diagnostics ``accuracy``, ``mistakes_per_1000``. When the
+    batch holds ``"reward_logit_adjustment"`` (``[B, 3]``, e.g. the log prior ratio of a
+    class-resampled batch from :func:`~gats_rl.data.sample_reward_classes`), the
+    cross-entropy is taken on ``logits + adjustment``, so the RP's own logits keep the
+    class priors of the unresampled data (logit adjustment, Menon et al. 2021).
 
     Args:
         reward_predictor: a :class:`RewardPredictor` (or a ``TensorDictModule`` around one).
@@ -76,12 +80,15 @@ class RewardPredictorLoss(LossModule):
             action (NestedKey): action. Defaults to ``"action"``.
             next_pixels (NestedKey): next frame/stack. Defaults to ``("next", "pixels")``.
             reward (NestedKey): true reward. Defaults to ``("next", "reward")``.
+            logit_adjustment (NestedKey): optional per-class offsets added to the logits
+                in the loss only. Defaults to ``"reward_logit_adjustment"``.
         """
 
         pixels: NestedKey = "pixels"
         action: NestedKey = "action"
         next_pixels: NestedKey = ("next", "pixels")
         reward: NestedKey = ("next", "reward")
+        logit_adjustment: NestedKey = "reward_logit_adjustment"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -109,7 +116,9 @@ class RewardPredictorLoss(LossModule):
                                        tensordict.get(k.next_pixels))
         target = reward_to_class(tensordict.get(k.reward)).reshape(-1)
         logits = logits.reshape(-1, logits.shape[-1])
-        loss = nn.functional.cross_entropy(logits, target, weight=self.class_weights)
+        adjustment = tensordict.get(k.logit_adjustment, None)
+        fit = logits if adjustment is None else logits + adjustment.reshape(logits.shape).to(logits.dtype)
+        loss = nn.functional.cross_entropy(fit, target, weight=self.class_weights)
         with torch.no_grad():
             wrong = (logits.argmax(-1) != target).float().mean()
         return TensorDict({"loss_reward": loss, "accuracy": 1.0 - wrong, "mistakes_per_1000": wrong * 1000.0},

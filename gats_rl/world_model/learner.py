@@ -105,7 +105,9 @@ class WorldModelLearner:
     ``batch_size``, ``rp_transitions`` (``all`` | ``first``), ``rp_class_shares`` (``null``:
     the RP trains on the windows' transitions, as in the paper; ``[s_neg, s_zero, s_pos]``:
     on as many transitions of its own, drawn with those shares of the reward classes by
-    :class:`~gats_rl.data.RewardClassSampler`) and ``autocast`` (``null`` or ``bfloat16``:
+    :class:`~gats_rl.data.RewardClassSampler`), ``rp_prior_correction`` (with shares: the
+    RP's loss adds the resampling's log prior ratio to its logits, so its predictions keep
+    the data's class priors) and ``autocast`` (``null`` or ``bfloat16``:
     the losses' forward runs under ``torch.autocast``).
 
     * :meth:`sample` draws ``batch_size`` windows of ``rollout_steps + action_seq_len - 1``
@@ -220,7 +222,9 @@ class WorldModelLearner:
                                       half_life=s.get("half_life") if rec else None,
                                       power=s.get("power") if rec else None,
                                       uniform_mix=float(s.get("uniform_mix", 0.0)) if rec else 0.0,
-                                      generator=generator)
+                                      generator=generator,
+                                      adjustment_key=self.rp_loss.tensor_keys.logit_adjustment
+                                      if self.cfg.get("rp_prior_correction", True) else None)
         return batch.to(self.device)
 
     def rp_batch(self, seqs: TensorDictBase) -> TensorDictBase:

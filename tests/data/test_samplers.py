@@ -103,13 +103,21 @@ def test_reward_class_sampler_gives_each_class_its_share_with_recency_inside():
     drawn = torch.bincount(cls[idx], minlength=3).double() / n
     assert torch.allclose(drawn, torch.tensor([shares[c] / total if c in present else 0.0 for c in range(3)],
                                              dtype=torch.float64), atol=0.01)
+    # the log prior ratio a logit-adjusted loss adds: log(drawn share / recency mass) per class
+    mass = torch.tensor([float(w[cls == c].sum() / w.sum()) for c in range(3)], dtype=torch.float64)
+    ratio = torch.tensor([shares[c] / total for c in range(3)], dtype=torch.float64) / mass
+    assert torch.allclose(sampler.log_prior_ratio(st).double(), ratio.log(), atol=1e-5)
     # a class that is absent gives its share to the others; with only zeros it is the recency sampler
     rb0, st0 = _rewarded_storage([0.0] * 50, 100)
     assert torch.allclose(RewardClassSampler(shares, half_life=20.0).probabilities(st0),
                           RecencySampler(half_life=20.0).probabilities(st0))
     # through a replay buffer, rebuilt by sample_reward_classes
-    batch = sample_reward_classes(rb, 4000, (0.5, 0.0, 0.5), generator=torch.Generator().manual_seed(2))
+    batch = sample_reward_classes(rb, 4000, (0.5, 0.0, 0.5), generator=torch.Generator().manual_seed(2),
+                                  adjustment_key="adj")
     assert batch.shape == (4000,) and (batch["next", "reward"] != 0).all()
+    adj = RewardClassSampler((0.5, 0.0, 0.5)).log_prior_ratio(st)
+    assert adj[1] == 0 and adj[0] > 0 and adj[2] > 0  # the zero class is not drawn: no offset
+    assert torch.equal(batch["adj"], adj.expand(4000, 3))
 
 
 @pytest.mark.parametrize("shares", [(1.0, 2.0), (0.0, 0.0, 0.0), (-1.0, 1.0, 1.0), (float("nan"), 1.0, 1.0)])

@@ -57,6 +57,27 @@ def test_reward_predictor_loss_keys(one_hot):
     assert make_reward_predictor_optimizer(loss).param_groups[0]["lr"] == 1e-4
 
 
+def test_a_logit_adjustment_in_the_batch_shifts_the_loss_and_not_the_prediction():
+    """With ``"reward_logit_adjustment"`` in the batch, the loss is the cross-entropy of
+    ``logits + adjustment``; the RP's own logits are untouched."""
+    torch.manual_seed(0)
+    rp = RewardPredictor(NA, num_cells=(8, 16, 16), hidden=(16,))
+    td = TensorDict({"pixels": _frames(6), "action": torch.randint(0, NA, (6,)),
+                     ("next", "pixels"): _frames(6)[:, 0],
+                     ("next", "reward"): torch.tensor([-1.0, 0, 1, 0, 0, 1])[:, None]}, [6])
+    loss = RewardPredictorLoss(rp)
+    with torch.no_grad():
+        logits = rp(td["pixels"], td["action"], td["next", "pixels"])
+    target = torch.tensor([0, 1, 2, 1, 1, 2])
+    plain = loss(td)["loss_reward"]
+    assert torch.allclose(plain, torch.nn.functional.cross_entropy(logits, target))
+    adj = torch.tensor([2.0, -1.0, 0.5]).expand(6, 3)
+    td["reward_logit_adjustment"] = adj
+    adjusted = loss(td)["loss_reward"]
+    assert torch.allclose(adjusted, torch.nn.functional.cross_entropy(logits + adj, target))
+    assert not torch.allclose(adjusted, plain)
+
+
 def test_reward_predictor_learns_reward_events():
     """Class-balanced batches of 3 x 16, 400 Adam(1e-3) steps, reduced conv widths."""
     torch.manual_seed(0)

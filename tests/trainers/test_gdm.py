@@ -240,6 +240,12 @@ def test_rp_class_shares_give_the_reward_predictor_its_own_class_balanced_transi
     k = int(wm["loss"]["rollout_steps"])
     assert seen[0].shape == (int(wm["batch_size"]) * k, 1) and (seen[0] != 0).all()
     assert {-1.0, 1.0} <= set(seen[0].reshape(-1).tolist())
+    # rp_prior_correction (default true): the batch carries the resampling's log prior ratio
+    rp_batch = balanced.sample_rp(buffer)
+    assert rp_batch["reward_logit_adjustment"].shape == (int(wm["batch_size"]) * k, 3)
+    assert (rp_batch["reward_logit_adjustment"][:, [0, 2]] > 0).all()
+    uncorrected = WorldModelLearner({**wm, "rp_class_shares": [0.5, 0.0, 0.5], "rp_prior_correction": False}, NA)
+    assert "reward_logit_adjustment" not in uncorrected.sample_rp(buffer).keys()
     plain = WorldModelLearner(wm, NA)
     assert plain.sample_rp(buffer) is None
     seen.clear()

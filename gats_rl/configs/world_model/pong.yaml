@@ -38,4 +38,5 @@ sampler:
 batch_size: 128                  # S5: mini-batches of size 128
 rp_transitions: all              # choice: the RP trains on all k transitions of each window (`first`: one per window)
 rp_class_shares: null            # S5: the RP trains on the GDM's mini-batches; [s-1, s0, s+1] = it draws as many transitions of its own, with these shares of the reward classes (e.g. [0.25, 0.5, 0.25]: a Pong point is ~1 transition in 120, docs/gdm.md)
+rp_prior_correction: true        # choice: with rp_class_shares, the RP's loss adds log(drawn share / data share) to its logits (logit adjustment, Menon et al. 2021), so it keeps the data's class priors; false = plain resampling (more false events)
 autocast: null                   # choice: null = float32; bfloat16 = torch.autocast (2x faster steps on CPUs with AMX/AVX-512 BF16, docs/benchmarks.md)
