@@ -112,8 +112,8 @@ def test_configs_of_the_older_schema_migrate_to_the_current_one():
                "guard": gdm["guard"], "logging": {"backend": "csv", "log_interval": 25},
                "checkpoint": {"interval": 250}}
     new = migrate_config(old_gdm)
-    # rp_class_shares came after that schema (the trainers' ADDED_SETTINGS give its old meaning).
-    later = {k: v for k, v in gdm["world_model"].items() if k != "rp_class_shares"}
+    # rp_class_shares and rp_prior_correction came after that schema (the trainers' ADDED_SETTINGS give its old meaning).
+    later = {k: v for k, v in gdm["world_model"].items() if k not in ("rp_class_shares", "rp_prior_correction")}
     assert new["world_model"] == later and new["train"] == {"iterations": 3000}
     assert new["logger"] == {"backend": "csv", "log_interval": 25} and new["checkpoint"] == {"every_iterations": 250}
     assert migrate_config({"gdm": {"update_every": 16}, "planner": {}})["world_model"] == {"update_every": 16}

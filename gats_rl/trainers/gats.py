@@ -64,7 +64,7 @@ class GATSTrainer(DQNTrainer):
                       "planner.uct": {"num_simulations": 20, "max_depth": 10, "exploration": "puct", "c": None,
                                       "prior_temperature": 1.0, "backup": "max", "action_rule": "max_value"},
                       "world_model.rp_transitions": "all", "world_model.rp_class_shares": None,
-                  "world_model.rp_prior_correction": True}
+                  "world_model.rp_prior_correction": False}
 
     policy_output_keys = POLICY_OUTPUT_KEYS
 

@@ -224,7 +224,7 @@ class WorldModelLearner:
                                       uniform_mix=float(s.get("uniform_mix", 0.0)) if rec else 0.0,
                                       generator=generator,
                                       adjustment_key=self.rp_loss.tensor_keys.logit_adjustment
-                                      if self.cfg.get("rp_prior_correction", True) else None)
+                                      if self.cfg.get("rp_prior_correction", False) else None)
         return batch.to(self.device)
 
     def rp_batch(self, seqs: TensorDictBase) -> TensorDictBase:

@@ -232,7 +232,7 @@ def test_rp_class_shares_give_the_reward_predictor_its_own_class_balanced_transi
     rewards = buffer.storage[:]["next", "reward"].reshape(-1)
     assert 0 < int((rewards != 0).sum()) < 200
     wm = gdm_train_cfg()["world_model"]
-    balanced = WorldModelLearner({**wm, "rp_class_shares": [0.5, 0.0, 0.5]}, NA)
+    balanced = WorldModelLearner({**wm, "rp_class_shares": [0.5, 0.0, 0.5], "rp_prior_correction": False}, NA)
     seen = []
     forward = balanced.rp_loss.forward
     balanced.rp_loss.forward = lambda td: (seen.append(td["next", "reward"].clone()), forward(td))[1]
@@ -240,13 +240,13 @@ def test_rp_class_shares_give_the_reward_predictor_its_own_class_balanced_transi
     k = int(wm["loss"]["rollout_steps"])
     assert seen[0].shape == (int(wm["batch_size"]) * k, 1) and (seen[0] != 0).all()
     assert {-1.0, 1.0} <= set(seen[0].reshape(-1).tolist())
-    # rp_prior_correction (default true): the batch carries the resampling's log prior ratio
-    rp_batch = balanced.sample_rp(buffer)
+    # rp_prior_correction: the batch carries the resampling's log prior ratio
+    corrected = WorldModelLearner({**wm, "rp_class_shares": [0.5, 0.0, 0.5], "rp_prior_correction": True}, NA)
+    rp_batch = corrected.sample_rp(buffer)
     assert rp_batch["reward_logit_adjustment"].shape == (int(wm["batch_size"]) * k, 3)
     assert (rp_batch["reward_logit_adjustment"][:, [0, 2]] > 0).all()
-    uncorrected = WorldModelLearner({**wm, "rp_class_shares": [0.5, 0.0, 0.5], "rp_prior_correction": False}, NA)
-    assert "reward_logit_adjustment" not in uncorrected.sample_rp(buffer).keys()
-    plain = WorldModelLearner(wm, NA)
+    assert "reward_logit_adjustment" not in balanced.sample_rp(buffer).keys()
+    plain = WorldModelLearner({**wm, "rp_class_shares": None}, NA)  # the paper's form
     assert plain.sample_rp(buffer) is None
     seen.clear()
     plain_forward = plain.rp_loss.forward

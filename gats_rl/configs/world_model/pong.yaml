@@ -37,6 +37,6 @@ sampler:
   uniform_mix: 0.1               # choice: 10% of the probability spread uniformly so old data stays in play
 batch_size: 128                  # S5: mini-batches of size 128
 rp_transitions: all              # choice: the RP trains on all k transitions of each window (`first`: one per window)
-rp_class_shares: null            # S5: the RP trains on the GDM's mini-batches; [s-1, s0, s+1] = it draws as many transitions of its own, with these shares of the reward classes (e.g. [0.25, 0.5, 0.25]: a Pong point is ~1 transition in 120, docs/gdm.md)
-rp_prior_correction: true        # choice: with rp_class_shares, the RP's loss adds log(drawn share / data share) to its logits (logit adjustment, Menon et al. 2021), so it keeps the data's class priors; false = plain resampling (more false events)
+rp_class_shares: [0.25, 0.5, 0.25]  # beyond S5 (issue 12, docs/gdm.md): the RP draws its own transitions, a quarter from each event class (a Pong point is ~1 transition in 120; on the GDM's windows it never left "always 0"); null = S5: the RP trains on the GDM's mini-batches
+rp_prior_correction: false       # choice: true adds log(drawn share / data share) to the logits in the loss (logit adjustment, Menon et al. 2021) to keep the data's priors; at 1,500 iterations on Pong it learned far less (docs/gdm.md)
 autocast: null                   # choice: null = float32; bfloat16 = torch.autocast (2x faster steps on CPUs with AMX/AVX-512 BF16, docs/benchmarks.md)
