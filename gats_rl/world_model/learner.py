@@ -201,13 +201,17 @@ class WorldModelLearner:
     def sample(self, buffer, generator: torch.Generator | None = None) -> TensorDictBase:
         """``batch_size`` windows ``[B, seq_len]`` from ``buffer``, on the learner's device.
         Raises ``ValueError``/``RuntimeError`` when the buffer holds no valid window yet."""
-        s = self.cfg["sampler"]
-        rec = s.get("type", "recency") == "recency"
-        seqs = sample_sequences(buffer, int(self.cfg["batch_size"]), self.seq_len,
-                                half_life=s.get("half_life") if rec else None,
-                                power=s.get("power") if rec else None,
-                                uniform_mix=float(s.get("uniform_mix", 0.0)) if rec else 0.0, generator=generator)
+        seqs = sample_sequences(buffer, int(self.cfg["batch_size"]), self.seq_len, generator=generator,
+                                **self._recency())
         return seqs.to(self.device)
+
+    def _recency(self) -> dict:
+        """The ``sampler`` section as :class:`~gats_rl.data.RecencySampler` weights (none for ``uniform``)."""
+        s = self.cfg["sampler"]
+        if s.get("type", "recency") != "recency":
+            return {"half_life": None, "power": None, "uniform_mix": 0.0}
+        return {"half_life": s.get("half_life"), "power": s.get("power"),
+                "uniform_mix": float(s.get("uniform_mix", 0.0))}
 
     def sample_rp(self, buffer, generator: torch.Generator | None = None) -> TensorDictBase | None:
         """The RP's own transitions when ``rp_class_shares`` is set (as many as
@@ -215,16 +219,11 @@ class WorldModelLearner:
         recency weights within a class), else None (the RP trains on the windows)."""
         if self.rp_class_shares is None:
             return None
-        s = self.cfg["sampler"]
-        rec = s.get("type", "recency") == "recency"
         per_window = self.gdm_loss.rollout_steps if self.cfg.get("rp_transitions", "all") == "all" else 1
+        correct = self.cfg.get("rp_prior_correction", False)
         batch = sample_reward_classes(buffer, int(self.cfg["batch_size"]) * per_window, self.rp_class_shares,
-                                      half_life=s.get("half_life") if rec else None,
-                                      power=s.get("power") if rec else None,
-                                      uniform_mix=float(s.get("uniform_mix", 0.0)) if rec else 0.0,
-                                      generator=generator,
-                                      adjustment_key=self.rp_loss.tensor_keys.logit_adjustment
-                                      if self.cfg.get("rp_prior_correction", False) else None)
+                                      generator=generator, **self._recency(),
+                                      adjustment_key=self.rp_loss.tensor_keys.logit_adjustment if correct else None)
         return batch.to(self.device)
 
     def rp_batch(self, seqs: TensorDictBase) -> TensorDictBase:
