@@ -139,7 +139,7 @@ _WORLD_MODEL = {
     "loss.lambda_adv": Number(0), "loss.detach_rollout": Flag(),
     "model.generator_output": Choice(("frame", "residual")), "loss.change_weight": Number(0),
     "loss.change_threshold": Number(0, 2), "loss.pixel_clip": Number(0, nullable=True),
-    "loss.change_mask": Choice(("target", "either")),
+    "loss.change_mask": Choice(("target", "either")), "loss.ghost_weight": Number(0, nullable=True),
     "loss.rp_class_weights": Items(Number(0), nullable=True, min_len=3),
     "optim.generator.lr": LR, "optim.generator.weight_decay": Number(0),
     "optim.generator.betas": Items(Number(0, 1), min_len=2), "optim.reward_predictor.betas": Items(Number(0, 1), min_len=2),

@@ -82,7 +82,10 @@ class GDMLoss(LossModule):
         wherever it may be (for L1, wherever its chance exceeds ``1 / (w + 1)``): a
         halo of specks. With ``"either"`` a drawn change weighs ``w`` whatever the
         truth, so the weighted L1/L2 minimisers are the median/mean again among drawn
-        changes.
+        changes. ``ghost_weight = g`` sets the weight of a ghost change (the prediction
+        changes a pixel the target keeps) between the two: ``"target"`` is ``g = 1``,
+        ``"either"`` is ``g = w``. For L2 alone, a pixel that changes with chance ``p``
+        is then drawn at ``w p / (w p + g (1 - p))`` of the change.
       - ``pixel_clip = c``: SimPLe's clipped loss, ``relu(|e| - c)`` per pixel (and its
         square for L2), as in tensor2tensor's video models: pixels already within ``c``
         give no gradient, so the rare wrong ones dominate.
@@ -122,6 +125,8 @@ class GDMLoss(LossModule):
         pixel_clip: SimPLe's per-pixel clip ``c`` (None: the paper's unclipped form).
         change_mask: ``"target"`` (default) or ``"either"``: the pixels that weigh
             ``change_weight`` (see above).
+        ghost_weight: the weight of a ghost change (None: 1 with ``"target"``,
+            ``change_weight`` with ``"either"``); given, it needs ``change_mask="target"``.
     """
 
     @dataclass
@@ -156,16 +161,26 @@ class GDMLoss(LossModule):
         change_threshold: float = 0.05,
         pixel_clip: float | None = None,
         change_mask: str = "target",
+        ghost_weight: float | None = None,
     ):
         super().__init__()
         if change_mask not in CHANGE_MASKS:
             raise ValueError(f"unknown change_mask {change_mask!r}; choose one of {list(CHANGE_MASKS)}")
+        if ghost_weight is not None and change_mask != "target":
+            raise ValueError(f"ghost_weight={ghost_weight} and change_mask={change_mask!r} both set the weight of a "
+                             "ghost change; give ghost_weight with change_mask='target' (either = ghost_weight "
+                             "equal to change_weight)")
+        if ghost_weight is not None and ghost_weight < 0:
+            raise ValueError(f"ghost_weight must be >= 0, got {ghost_weight}")
         self.change_mask = change_mask
         if change_weight < 0 or change_threshold < 0 or (pixel_clip is not None and pixel_clip < 0):
             raise ValueError(f"change_weight, change_threshold and pixel_clip must be >= 0, got {change_weight}, "
                              f"{change_threshold}, {pixel_clip}")
         self.change_weight, self.change_threshold = float(change_weight), float(change_threshold)
         self.pixel_clip = None if pixel_clip is None else float(pixel_clip)
+        if ghost_weight is None:
+            ghost_weight = self.change_weight if change_mask == "either" else 1.0
+        self.ghost_weight = float(ghost_weight)
         # Not converted to functional parameters (``convert_to_functional``): there is
         # no target network, and both nets carry BatchNorm/spectral-norm buffers that
         # must be updated in place on the modules themselves.
@@ -221,11 +236,11 @@ class GDMLoss(LossModule):
         shaped = err.abs()
         if self.pixel_clip is not None:  # SimPLe: already-correct pixels give no gradient
             shaped = (shaped - self.pixel_clip).relu()
-        if self.change_weight != 1.0:
-            heavy = changed
-            if self.change_mask == "either":  # a drawn change weighs w too, right or wrong
-                heavy = changed | ((fake.detach() - previous).abs() > self.change_threshold)
-            weight = 1.0 + (self.change_weight - 1.0) * heavy.to(shaped.dtype)
+        if self.change_weight != 1.0 or self.ghost_weight != 1.0:
+            weight = 1.0 + (self.change_weight - 1.0) * changed.to(shaped.dtype)
+            if self.ghost_weight != 1.0:  # a drawn change the target does not make weighs g
+                ghost = ~changed & ((fake.detach() - previous).abs() > self.change_threshold)
+                weight = weight + (self.ghost_weight - 1.0) * ghost.to(shaped.dtype)
             loss_l1, loss_l2 = (weight * shaped).mean(), (weight * shaped.pow(2)).mean()
         elif self.pixel_clip is not None:
             loss_l1, loss_l2 = shaped.mean(), shaped.pow(2).mean()

@@ -60,6 +60,7 @@ class GATSTrainer(DQNTrainer):
     added_settings = {"world_model.autocast": None, "world_model.model.generator_final_skip": False,
                       "world_model.model.generator_output": "frame", "world_model.loss.change_weight": 1.0,
                       "world_model.loss.change_threshold": 0.05, "world_model.loss.pixel_clip": None, "world_model.loss.change_mask": "target",
+                      "world_model.loss.ghost_weight": None,
                       "planner.type": "full",
                       "planner.uct": {"num_simulations": 20, "max_depth": 10, "exploration": "puct", "c": None,
                                       "prior_temperature": 1.0, "backup": "max", "action_rule": "max_value"},

@@ -55,6 +55,7 @@ RESUMABLE_CHANGES = ("train.iterations", "logger", "checkpoint", "guard", "devic
 ADDED_SETTINGS = {"world_model.model.generator_final_skip": False, "world_model.autocast": None,
                   "world_model.model.generator_output": "frame", "world_model.loss.change_weight": 1.0,
                   "world_model.loss.change_threshold": 0.05, "world_model.loss.pixel_clip": None, "world_model.loss.change_mask": "target",
+                  "world_model.loss.ghost_weight": None,
                   "world_model.rp_class_shares": None,
                   "world_model.rp_prior_correction": False}
 

@@ -166,6 +166,7 @@ class WorldModelLearner:
                                 change_weight=float(lcfg.get("change_weight", 1.0)),
                                 change_threshold=float(lcfg.get("change_threshold", 0.05)),
                                 change_mask=str(lcfg.get("change_mask", "target")),
+                                ghost_weight=lcfg.get("ghost_weight"),
                                 pixel_clip=lcfg.get("pixel_clip"))
         self.rp_loss = RewardPredictorLoss(self.reward_predictor, class_weights=lcfg.get("rp_class_weights")).to(device)
         self.opt_generator, self.opt_critic = make_gdm_optimizers(

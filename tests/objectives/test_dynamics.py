@@ -201,25 +201,32 @@ def _pixel_terms(loss, batch):
 
 
 @pytest.mark.parametrize("weight, clip, mask", [(1.0, None, "target"), (4.0, None, "target"), (1.0, 0.1, "target"),
-                                               (3.0, 0.05, "target"), (4.0, None, "either"), (3.0, 0.05, "either")])
+                                               (3.0, 0.05, "target"), (4.0, None, "either"), (3.0, 0.05, "either"),
+                                               (4.0, None, 2.0), (1.0, 0.05, 3.0)])
 def test_change_weighted_and_clipped_pixel_losses_equal_their_formulas(weight, clip, mask):
     """loss_generator with lambda_adv 0 is 10 L1 + 90 L2 of the shaped errors:
     relu(|e| - c) with a clip, and weight w on the pixels that change from the last real
     frame (``change_mask="target"``), or that the target or the prediction changes from it
-    (``"either"``); l1/l2 stay the plain whole-frame errors; l2_changed is the error on what moves."""
+    (``"either"``), or weight g on a ghost change (a number ``mask``: ``ghost_weight``); l1/l2 stay
+    the plain whole-frame errors; l2_changed is the error on what moves."""
     torch.manual_seed(0)
     g, c = GDMGenerator(NA, **SMALL_G).eval(), GDMCritic(NA, **SMALL_C)
-    loss = GDMLoss(g, c, rollout_steps=2, lambda_adv=0.0, change_weight=weight, pixel_clip=clip, change_mask=mask)
+    ghost = mask if isinstance(mask, float) else None
+    loss = GDMLoss(g, c, rollout_steps=2, lambda_adv=0.0, change_weight=weight, pixel_clip=clip,
+                   change_mask="target" if ghost else mask, ghost_weight=ghost)
     batch = _seq_batch(b=3, k=2)
     out, fake, frames = _pixel_terms(loss, batch)
     target, prev = frames[:, 4:6], frames[:, 3:5]
     err = fake - target
     changed = ((target - prev).abs() > 0.05).float()
     e = err.abs() if clip is None else (err.abs() - clip).relu()
-    heavy = changed if mask == "target" else torch.maximum(changed, ((fake - prev).abs() > 0.05).float())
-    if mask == "either":  # random frames: the prediction changes pixels the target keeps
+    drawn = ((fake - prev).abs() > 0.05).float()
+    heavy = changed if mask == "target" else torch.maximum(changed, drawn)
+    if mask != "target":  # random frames: the prediction changes pixels the target keeps
         assert float(heavy.sum()) > float(changed.sum())
     w = 1 + (weight - 1) * heavy
+    if ghost:  # brute force: every pixel's weight by cases
+        w = torch.where(changed.bool(), torch.tensor(weight), torch.where(drawn.bool(), torch.tensor(ghost), torch.tensor(1.0)))
     expected = 10 * (w * e).mean() + 90 * (w * e.pow(2)).mean()
     torch.testing.assert_close(out["loss_generator"], expected, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(out["l1"], err.abs().mean().detach(), rtol=1e-5, atol=1e-7)
@@ -241,17 +248,19 @@ class _FreeChange(torch.nn.Module):
         return frames_to_gdm(stack)[:, -1] + self.delta
 
 
-@pytest.mark.parametrize("mask, low, high", [("target", 0.9, 1.0), ("either", 0.17, 0.27)])
-def test_change_mask_either_removes_the_ghost_change_that_target_rewards(mask, low, high):
+@pytest.mark.parametrize("mask, ghost, low, high", [("target", None, 0.9, 1.0), ("either", None, 0.17, 0.27),
+                                                     ("target", 6.0, 0.6, 0.68)])
+def test_change_mask_either_removes_the_ghost_change_that_target_rewards(mask, ghost, low, high):
     """One pixel changes by +1 in 1 window of 4 (the ball may go there). With w = 30,
     10 L1 + 90 L2 weighted on the target's changes is minimised by drawing 0.955 of the
     change (a ghost ball: a miss costs 30, a ghost 1); weighted on the target's or the
     prediction's changes, a drawn change weighs 30 either way and the minimiser is the
     unweighted one. With p = 1/4: d/dx [10 (p (1 - x) + (1 - p) x) + 90 (p (1 - x)^2 + (1 - p) x^2)] = 0
-    gives x = (45 - 5) / 180 = 0.222; with the miss weighted 30 (p -> 30 p), x = 1417.5 / 1485."""
+    gives x = (45 - 5) / 180 = 0.222; with the miss weighted 30 (p -> 30 p), x = 1417.5 / 1485.
+    A ghost weight g in between: x = (190 p w - 10 (1 - p) g) / (180 (p w + (1 - p) g)), 0.639 at g = 6."""
     gen = _FreeChange()
     loss = GDMLoss(gen, GDMCritic(NA, **SMALL_C), rollout_steps=1, lambda_adv=0.0, change_weight=30.0,
-                   change_mask=mask)
+                   change_mask=mask, ghost_weight=ghost)
     frames = torch.full((4, 5, 84, 84), 64, dtype=torch.uint8)
     frames[0, 4, 40, 40] = 191  # +1 in [-1, 1] units (127.5 grey levels)
     batch = TensorDict({"pixels_seq": frames, "action_seq": torch.zeros(4, 1, dtype=torch.long)}, [4])
@@ -266,6 +275,10 @@ def test_change_mask_either_removes_the_ghost_change_that_target_rewards(mask, l
     assert low < drawn < high, drawn
     with pytest.raises(ValueError, match=r"unknown change_mask 'both'; choose one of \['target', 'either'\]"):
         GDMLoss(gen, GDMCritic(NA, **SMALL_C), change_mask="both")
+    with pytest.raises(ValueError, match=r"ghost_weight=6.0 and change_mask='either' both set"):
+        GDMLoss(gen, GDMCritic(NA, **SMALL_C), change_mask="either", ghost_weight=6.0)
+    with pytest.raises(ValueError, match="ghost_weight must be >= 0, got -1"):
+        GDMLoss(gen, GDMCritic(NA, **SMALL_C), ghost_weight=-1)
 
 
 def test_clipped_loss_sends_no_gradient_through_pixels_already_within_the_clip():

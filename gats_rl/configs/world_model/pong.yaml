@@ -23,6 +23,7 @@ loss:
   detach_rollout: false          # choice: gradient flows through generated frames (the multi-step loss)
   change_weight: 30.0            # beyond A (issue 12 ablation): pixels that change from the last frame weigh 30x in L1/L2 (~13% of the pixel loss on Pong); A: 1 (unweighted)
   change_mask: target            # beyond A: which pixels weigh change_weight: `target` (those the truth changes) or `either` (truth or prediction; no reward for ghost changes, docs/gdm.md)
+  ghost_weight: null             # beyond A: the weight of a ghost change (the prediction changes a pixel the truth keeps); null = 1 with `target`, change_weight with `either`
   change_threshold: 0.05         # what counts as changed (in [-1, 1]; about 6 grey levels): for change_weight and the changed-pixel metrics
   pixel_clip: null               # A: unclipped; c = SimPLe's relu(|e| - c) per pixel (tensor2tensor; 0.03 in the PyTorch port)
   rp_class_weights: null         # choice: plain cross-entropy; e.g. [10, 1, 10] to up-weight the rare reward events
