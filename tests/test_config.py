@@ -90,11 +90,11 @@ def test_group_choice_on_the_command_line_swaps_the_world_model_fragment():
         paper = load_config(preset, ["world_model=pong_paper", "world_model.batch_size=32"])
         wm = paper["world_model"]
         assert (wm["model"]["generator_output"], wm["model"]["generator_final_skip"]) == ("frame", False)
-        assert (wm["loss"]["change_weight"], wm["loss"]["pixel_clip"]) == (1.0, None)
+        assert (wm["loss"]["change_weight"], wm["loss"]["pixel_clip"], wm["loss"]["ghost_weight"]) == (1.0, None, None)
         assert wm["batch_size"] == 32
         differ = {f"{s}.{k}" for s in ("model", "loss") for k in wm[s] if wm[s][k] != default["world_model"][s][k]}
         assert differ <= {"model.generator_output", "model.generator_final_skip", "loss.change_weight",
-                          "loss.pixel_clip"}, differ
+                          "loss.pixel_clip", "loss.ghost_weight"}, differ
         assert {k: v for k, v in paper.items() if k != "world_model"} == \
             {k: v for k, v in default.items() if k != "world_model"}
     with pytest.raises(ValueError, match=r"unknown world_model config 'nope'; the world_model configs are \["):

@@ -3,7 +3,7 @@
 # loop (preset gats_pong), which load it with `defaults: [world_model: pong]`.
 # Sources: "A" = paper appendix "GDM Architecture and parameters", "S5" = paper section 5 (GATS experiments),
 # "choice" = ours. The GDM form (generator_output, change_weight) is the winner of the issue-12 ablation on Pong
-# (docs/gdm.md); the paper's literal form is one key away: `world_model=pong_paper` (configs/world_model/pong_paper.yaml).
+# (docs/gdm.md), with the ghost weight of the 3,000-iteration runs; the paper's literal form is one key away: `world_model=pong_paper` (configs/world_model/pong_paper.yaml).
 model:
   generator_channels: [32, 32, 64, 128, 256, 512, 512]  # A: encoder widths (decoder mirrors them); tests use [8, 8, 16, 16, 32, 32, 32]
   generator_final_skip: false  # A: "the last layer of decoder is not concatenated"; true = pix2pix's outermost skip (42x42) too
@@ -23,7 +23,7 @@ loss:
   detach_rollout: false          # choice: gradient flows through generated frames (the multi-step loss)
   change_weight: 30.0            # beyond A (issue 12 ablation): pixels that change from the last frame weigh 30x in L1/L2 (~13% of the pixel loss on Pong); A: 1 (unweighted)
   change_mask: target            # beyond A: which pixels weigh change_weight: `target` (those the truth changes) or `either` (truth or prediction; no reward for ghost changes, docs/gdm.md)
-  ghost_weight: null             # beyond A: the weight of a ghost change (the prediction changes a pixel the truth keeps); null = 1 with `target`, change_weight with `either`
+  ghost_weight: 6                # beyond A (issue 12, docs/gdm.md): a ghost change (the prediction changes a pixel the truth keeps) weighs 6; at 3,000 iterations on Pong the only form below copy-last on the whole frame at steps 1-8 that keeps the ball (81-96% drawn); null = 1 with `target` (specks), change_weight with `either` (the ball fades)
   change_threshold: 0.05         # what counts as changed (in [-1, 1]; about 6 grey levels): for change_weight and the changed-pixel metrics
   pixel_clip: null               # A: unclipped; c = SimPLe's relu(|e| - c) per pixel (tensor2tensor; 0.03 in the PyTorch port)
   rp_class_weights: null         # choice: plain cross-entropy; e.g. [10, 1, 10] to up-weight the rare reward events

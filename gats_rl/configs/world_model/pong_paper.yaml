@@ -8,4 +8,5 @@ model:
 loss:
   change_weight: 1.0             # A: unweighted L1/L2
   pixel_clip: null               # A: unclipped
+  ghost_weight: null             # A: unweighted (no ghost-change weight)
 rp_class_shares: null            # S5: the RP trains on the GDM's prioritised mini-batches
