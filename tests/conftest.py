@@ -4,9 +4,17 @@ the trained tiny GDM run and the tiny DQN run that several test files read."""
 from __future__ import annotations
 
 import contextlib
+import os
 
 import pytest
 import torch
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # Test workers side by side (pytest-xdist, `-n`): one intra-op thread each, and for the
+    # processes they start, since two 2-thread processes on 2 cores slow each other down
+    # many times over.
+    os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = "1"
+    torch.set_num_threads(1)
 
 from gats_rl.cli import main
 from gats_rl.config import load_config
