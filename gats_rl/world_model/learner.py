@@ -159,6 +159,12 @@ class WorldModelLearner:
         self.generator, self.critic, self.reward_predictor = (
             m.to(device) for m in build_world_model(self.cfg, num_actions))
         lcfg, o = self.cfg["loss"], self.cfg["optim"]
+        if lcfg.get("change_mask", "target") == "either" and lcfg.get("ghost_weight") is not None:
+            # The Pong preset sets ghost_weight, so `change_mask=either` alone would meet
+            # GDMLoss's library-level error; say which keys to type instead.
+            raise ValueError(f"world_model.loss.change_mask=either weighs a ghost change as change_weight, and "
+                             f"world_model.loss.ghost_weight={lcfg['ghost_weight']} weighs it too: add "
+                             "world_model.loss.ghost_weight=null (or keep change_mask=target and set ghost_weight)")
         self.gdm_loss = GDMLoss(self.generator, self.critic, rollout_steps=int(lcfg["rollout_steps"]),
                                 lambda_l1=float(lcfg["lambda_l1"]), lambda_l2=float(lcfg["lambda_l2"]),
                                 lambda_adv=float(lcfg.get("lambda_adv", 1.0)),

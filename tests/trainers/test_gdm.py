@@ -182,6 +182,20 @@ def test_bf16_autocast_training_runs_and_learns_like_fp32(data, tmp_path):
             assert all(v.dtype == torch.float32 for k, v in slot.items() if k != "step" and v.is_floating_point())
 
 
+def test_change_mask_either_on_the_pong_preset_names_the_key_to_clear():
+    """The Pong preset sets ghost_weight 6; `change_mask=either` weighs ghost changes too, so
+    the pair is refused with the key that fixes it, and with that key the `either` form builds."""
+    from gats_rl.world_model.learner import WorldModelLearner
+
+    wm = gdm_train_cfg("world_model.loss.change_mask=either")["world_model"]
+    assert wm["loss"]["ghost_weight"] == 6
+    with pytest.raises(ValueError, match=r"ghost_weight=6 weighs it too: add world_model.loss.ghost_weight=null"):
+        WorldModelLearner(wm, 6)
+    small = gdm_train_cfg("world_model.loss.change_mask=either", "world_model.loss.ghost_weight=null")["world_model"]
+    loss = WorldModelLearner(small, 6).gdm_loss
+    assert (loss.change_mask, loss.ghost_weight) == ("either", loss.change_weight)
+
+
 @pytest.mark.parametrize("native", [False, True])
 def test_bf16_autocast_warns_on_a_cpu_that_emulates_bf16(native, monkeypatch):
     """bf16 autocast on a CPU without AMX / AVX-512 BF16 is emulated (measured 18x slower than

@@ -22,7 +22,7 @@ loss:
   lambda_adv: 1.0                # A: plain W-GAN generator term
   detach_rollout: false          # choice: gradient flows through generated frames (the multi-step loss)
   change_weight: 30.0            # beyond A (issue 12 ablation): pixels that change from the last frame weigh 30x in L1/L2 (~13% of the pixel loss on Pong); A: 1 (unweighted)
-  change_mask: target            # beyond A: which pixels weigh change_weight: `target` (those the truth changes) or `either` (truth or prediction; no reward for ghost changes, docs/gdm.md)
+  change_mask: target            # beyond A: which pixels weigh change_weight: `target` (those the truth changes) or `either` (truth or prediction; no reward for ghost changes, docs/gdm.md; with ghost_weight: null)
   ghost_weight: 6                # beyond A (issue 12, docs/gdm.md): a ghost change (the prediction changes a pixel the truth keeps) weighs 6; at 3,000 iterations on Pong the only form below copy-last on the whole frame at steps 1-8 that keeps the ball (81-96% drawn); null = 1 with `target` (specks), change_weight with `either` (the ball fades)
   change_threshold: 0.05         # what counts as changed (in [-1, 1]; about 6 grey levels): for change_weight and the changed-pixel metrics
   pixel_clip: null               # A: unclipped; c = SimPLe's relu(|e| - c) per pixel (tensor2tensor; 0.03 in the PyTorch port)
