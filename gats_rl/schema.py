@@ -173,7 +173,7 @@ SCHEMA: dict[str, Any] = {
     "collector.worker_threads": Number(1, integer=True, nullable=True), "collector.log_checksum": Flag(),
     "collector.ray.address": Text(nullable=True), "collector.ray.num_cpus": Number(1, integer=True, nullable=True),
     "collector.ray.num_cpus_per_worker": POS, "collector.ray.include_dashboard": Flag(),
-    "collector.ray.memory_per_worker_gb": POS,
+    "collector.ray.memory_per_worker_gb": POS, "collector.ray.connect_timeout_s": POS,
     "exploration.eps_init": PROB, "exploration.eps_end": PROB, "exploration.annealing_frames": POS_INT,
     "exploration.eps": PROB,
     "buffer.size": AnyOf((POS_INT, Choice(("all",)))), "buffer.batch_size": POS_INT, "buffer.storage": Choice(("tensor", "memmap")),

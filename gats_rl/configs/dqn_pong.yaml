@@ -33,6 +33,7 @@ collector:
     num_cpus_per_worker: 1
     memory_per_worker_gb: 2
     include_dashboard: false
+    connect_timeout_s: 300   # how long the learner waits for the actors to join the weight sync (TorchRL: 60 s)
 exploration:
   eps_init: 1.0              # Mnih: initial exploration 1
   eps_end: 0.01              # van Hasselt 2016 (tuned): 0.01 (Mnih: 0.1)

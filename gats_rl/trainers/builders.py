@@ -121,6 +121,21 @@ def ray_init_config(cfg: dict) -> dict:
     return out
 
 
+def _set_ray_weight_sync_timeout(seconds: float) -> None:
+    """How long this (the sending) process waits for the Ray actors to join the weight sync.
+
+    TorchRL 0.14's ``RayWeightSyncScheme`` builds its Gloo group with a module constant of
+    60 s (``torchrl.weight_update._ray._DIST_TIMEOUT``; its ``timeout`` argument, documented
+    as 300 s, is not used there). Actors that import torch on a loaded machine took longer
+    (a CI run beside a training job failed so), and there is no public knob: set it here."""
+    import datetime
+
+    from torchrl.weight_update import _ray
+
+    if hasattr(_ray, "_DIST_TIMEOUT"):  # a later TorchRL without it: nothing to do
+        _ray._DIST_TIMEOUT = datetime.timedelta(seconds=seconds)
+
+
 def make_collector(cfg: dict, env, policy, *, frames_done: int = 0):
     """A TorchRL ``Collector`` of ``policy`` for what is left of ``collector.total_frames``
     after ``frames_done``, on ``collector.backend``:
@@ -161,6 +176,7 @@ def make_collector(cfg: dict, env, policy, *, frames_done: int = 0):
     options = {"ray_init_config": ray_init_config(cfg), "collector_kwargs": inner,
                "remote_configs": {"num_cpus": float(r.get("num_cpus_per_worker", 1)),
                                   "memory": int(float(r.get("memory_per_worker_gb", 2)) * 2**30)}}
+    _set_ray_weight_sync_timeout(float(r.get("connect_timeout_s", 300)))
     collector = Collector(factories, policy, backend="ray", num_collectors=workers, sync=True,
                           backend_options=options, **kwargs)
     # Ray's first weight sync is lazy: send the current weights before the first batch.

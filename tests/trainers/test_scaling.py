@@ -112,6 +112,22 @@ def test_a_killed_multi_worker_run_resumes_its_counters_and_new_trajectory_ids(t
         assert worker[stored["collector", "traj_ids"] == t].unique().numel() == 1
 
 
+def test_the_ray_weight_sync_waits_as_long_as_collector_ray_connect_timeout_s(monkeypatch):
+    """TorchRL 0.14 waits a module constant (60 s) for the actors to join its Ray weight sync;
+    the builder sets it from the config, and the constant still exists in this TorchRL."""
+    import datetime
+
+    from torchrl.weight_update import _ray
+
+    from gats_rl.trainers.builders import _set_ray_weight_sync_timeout
+
+    # TorchRL's constant (60 s, unless a Ray test in this process already raised it)
+    assert isinstance(_ray._DIST_TIMEOUT, datetime.timedelta)
+    monkeypatch.setattr(_ray, "_DIST_TIMEOUT", datetime.timedelta(seconds=60))  # restored after the test
+    _set_ray_weight_sync_timeout(float(load_config("dqn_goldfish")["collector"]["ray"]["connect_timeout_s"]))
+    assert _ray._DIST_TIMEOUT == datetime.timedelta(seconds=300)
+
+
 def test_bad_collector_settings_say_what_is_allowed(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="collector.backend 'direct' runs one worker .* got collector.num_workers=2"):
         DQNTrainer(load_config("dqn_goldfish", [*RUN, "collector.backend=direct"]), tmp_path / "a")
