@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import random
 
+import numpy as np
 import pytest
 import torch
 
@@ -32,6 +34,16 @@ def _threads(n: int):
         yield
     finally:
         torch.set_num_threads(old)
+
+
+@pytest.fixture(autouse=True)
+def _fixed_global_seeds():
+    """Each test starts from the same global RNG state, whichever tests ran before it on its
+    worker: under pytest-xdist that order varies from run to run, and a test that drew from
+    torch's global stream (an action spec's rand()) failed in CI on one such order."""
+    random.seed(0)
+    np.random.seed(0)
+    torch.manual_seed(0)
 
 
 @pytest.fixture

@@ -38,15 +38,20 @@ def test_read_pong_finds_drawn_objects_exactly_on_both_scales():
 def test_read_pong_on_real_frames_follows_a_ball_that_moves_a_few_pixels_a_step():
     env = make_atari_env("Pong", num_envs=1)
     env.set_seed(0)
+    # The actions from a seeded generator, not the spec's rand(): that draws from torch's
+    # global stream, whose state depends on which tests ran before on this worker, and one
+    # such draw left the CPU paddle behind the wall for 21% of the frames.
+    actions = torch.Generator().manual_seed(0)
     td = env.reset()
     frames = []
     for _ in range(300):
-        td["action"] = env.action_spec.rand()
+        td["action"] = torch.randint(0, env.action_spec.space.n, env.action_spec.shape, generator=actions)
         td = env.step(td)["next"].clone()
         frames.append(td["pixels"][0, -1])
     env.close()
     out = read_pong(torch.stack(frames))
-    assert out["paddle_seen"].all() and float(out["cpu_paddle_seen"].float().mean()) > 0.8  # (hidden by a wall at times)
+    assert out["paddle_seen"].all() and float(out["cpu_paddle_seen"].float().mean()) > 0.7
+    # (it goes behind a wall at times: 0.76-0.97 of the frames over action seeds 0-11)
     seen = out["ball_seen"]
     assert 0.3 < float(seen.float().mean()) < 1.0  # the ball is in play most of the time, not always
     both = seen[1:] & seen[:-1]
