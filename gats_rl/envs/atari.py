@@ -328,8 +328,12 @@ class AtariEnv(EnvBase):
         self._seed = None
         self._pending_seed = None
         self._backend = self._make_backend(None)
-        self._episode_reward = torch.zeros(num_envs, 1)
-        self._episode_reward_raw = torch.zeros(num_envs, 1)
+        self._on_cpu = self.device.type == "cpu"
+        # Running returns as numpy arrays: the per-step bookkeeping below is done in numpy,
+        # whose ops cost ~1 us against torch's ~5 us dispatch at these sizes (the step's
+        # non-emulator work at one env was 130 us, a quarter of the emulator's).
+        self._episode_reward = np.zeros((num_envs, 1), dtype=np.float32)
+        self._episode_reward_raw = np.zeros((num_envs, 1), dtype=np.float32)
         self._make_specs()
 
     def _make_backend(self, seed):
@@ -380,19 +384,18 @@ class AtariEnv(EnvBase):
         seed, self._pending_seed = self._pending_seed, None
         obs = self._backend.reset(None if seed is not None else mask, seed)
         if mask is None or seed is not None:
-            self._episode_reward.zero_()
-            self._episode_reward_raw.zero_()
+            self._episode_reward[:] = 0.0
+            self._episode_reward_raw[:] = 0.0
         else:
-            m = torch.from_numpy(mask).unsqueeze(-1)
-            self._episode_reward.masked_fill_(m, 0.0)
-            self._episode_reward_raw.masked_fill_(m, 0.0)
+            self._episode_reward[mask] = 0.0
+            self._episode_reward_raw[mask] = 0.0
         n = self.batch_size[0]
         done = torch.zeros(n, 1, dtype=torch.bool)
         return self._as_tensordict(
             {
                 "pixels": torch.from_numpy(obs),
-                "episode_reward": self._episode_reward.clone(),
-                "episode_reward_raw": self._episode_reward_raw.clone(),
+                "episode_reward": torch.from_numpy(self._episode_reward.copy()),
+                "episode_reward_raw": torch.from_numpy(self._episode_reward_raw.copy()),
                 "done": done,
                 "terminated": done.clone(),
                 "truncated": done.clone(),
@@ -400,26 +403,34 @@ class AtariEnv(EnvBase):
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._as_tensordict(self._step_entries(tensordict)[0])
+
+    def _step_entries(self, tensordict: TensorDictBase) -> tuple[dict, bool]:
+        """The next step's entries as a dict of tensors, and whether any env is done."""
         action = decode_actions(tensordict.get("action"), self._decode_spec)
         obs, reward, term, trunc = self._backend.step(action.cpu().numpy())
-        raw = torch.from_numpy(np.asarray(reward, dtype=np.float32)).unsqueeze(-1)
-        clipped = raw.sign() if self.clip_rewards else raw
-        self._episode_reward += clipped
-        self._episode_reward_raw += raw
-        terminated = torch.from_numpy(np.asarray(term, dtype=bool)).unsqueeze(-1)
-        truncated = torch.from_numpy(np.asarray(trunc, dtype=bool)).unsqueeze(-1) & ~terminated
-        return self._as_tensordict(
-            {
-                "pixels": torch.from_numpy(obs),
-                "reward": clipped,
-                "reward_raw": raw,
-                "episode_reward": self._episode_reward.clone(),
-                "episode_reward_raw": self._episode_reward_raw.clone(),
-                "done": terminated | truncated,
-                "terminated": terminated,
-                "truncated": truncated,
-            }
-        )
+        n = self.batch_size[0]
+        raw = np.asarray(reward, dtype=np.float32).reshape(n, 1)
+        clipped = np.sign(raw) if self.clip_rewards else raw
+        # In place through locals: ``self.x += y`` would go through EnvBase.__setattr__,
+        # whose spec checks cost more than the addition.
+        episode_reward, episode_reward_raw = self._episode_reward, self._episode_reward_raw
+        episode_reward += clipped
+        episode_reward_raw += raw
+        terminated = np.asarray(term, dtype=bool).reshape(n, 1)
+        truncated = np.asarray(trunc, dtype=bool).reshape(n, 1) & ~terminated
+        done = terminated | truncated
+        entries = {
+            "pixels": torch.from_numpy(obs),
+            "reward": torch.from_numpy(clipped),
+            "reward_raw": torch.from_numpy(raw),
+            "episode_reward": torch.from_numpy(episode_reward.copy()),
+            "episode_reward_raw": torch.from_numpy(episode_reward_raw.copy()),
+            "done": torch.from_numpy(done),
+            "terminated": torch.from_numpy(terminated),
+            "truncated": torch.from_numpy(truncated),
+        }
+        return entries, np.count_nonzero(done) > 0  # (count_nonzero: a third of any()'s call cost)
 
     def _step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         # A fused step + step_mdp + partial reset. EnvBase's generic version spends
@@ -428,18 +439,19 @@ class AtariEnv(EnvBase):
         # per step. This env's keys are fixed, so the next root is built directly;
         # anything unusual (partial steps, preset "next", other devices) takes the
         # generic path.
-        if "_step" in tensordict.keys() or "next" in tensordict.keys() or tensordict.device != self.device:
+        keys = tensordict.keys()
+        if "_step" in keys or "next" in keys or tensordict.device != self.device:
             return super()._step_and_maybe_reset(tensordict)
-        next_td = self._step(tensordict)
-        tensordict._set_str("next", next_td, validated=True, inplace=False)
-        root = {k: v for k, v in next_td.items() if k not in ("reward", "reward_raw")}
-        for key, value in tensordict.items():
+        entries, any_done = self._step_entries(tensordict)
+        tensordict._set_str("next", self._as_tensordict(entries), validated=True, inplace=False)
+        root = {k: v for k, v in entries.items() if k not in ("reward", "reward_raw")}
+        for key in keys:
             # step_mdp keeps other root entries (e.g. the collector's trajectory ids),
             # but not the action or the policy's outputs that the next step rewrites.
             if key not in root and key not in ("next", "action"):
-                root[key] = value
+                root[key] = tensordict._get_str(key, None)
         root = self._as_tensordict(root)
-        if next_td.get("done").any():
+        if any_done:
             root = self.maybe_reset(root)
         return tensordict, root
 
@@ -447,7 +459,7 @@ class AtariEnv(EnvBase):
         # ``_new_unsafe`` skips tensordict's per-entry validation: the entries are
         # built above with the right shapes, and the checked constructor costs
         # more per step than the emulator's own work at these step rates.
-        if self.device.type == "cpu":
+        if self._on_cpu:
             return TensorDict._new_unsafe(data, batch_size=self.batch_size, device=self.device)
         return TensorDict._new_unsafe(data, batch_size=self.batch_size).to(self.device)
 
