@@ -6,14 +6,20 @@ random actions, 84x84x4 uint8 output, frame skip 4):
   (a) a plain gymnasium loop: AtariPreprocessing + FrameStackObservation
       (1 env: a bare loop; 2 envs: gymnasium's SyncVectorEnv and AsyncVectorEnv, the faster kept)
   (b) ale-py's AtariVectorEnv (native C++ preprocessing, threaded)
-  (c) gats_rl's AtariEnv in a TorchRL ``Collector`` (each backend, and "auto")
+  (c) gats_rl's AtariEnv in a TorchRL ``Collector`` built by the trainers' own
+      ``make_collector`` (``collector.backend: direct``; each env backend, and "auto"),
+      and once more with TorchRL's default trajectory-id tracking (``auto_traj_ids``),
+      which the direct trainers turn off
   (d) the same on 2 workers: ``Collector(backend="process", num_collectors=2)``, each
       worker running half the envs (``auto`` backend), for 2+ envs
 
-and reports (c) / max(a, b). Measurements are interleaved and repeated; the median
-is kept. Writes ``benchmarks/results/collect.json``.
+and reports (c) / max(a, b). Measurements are interleaved and repeated; the ratio of
+each round is taken against the best baseline of the same round, and its median (and
+range) over the rounds is reported, since this VM's speed drifts by ±20% from one
+minute to the next. Writes ``benchmarks/results/collect.json``.
 
     python benchmarks/collect.py [--seconds 4] [--repeats 3] [--envs 1 2]
+    python benchmarks/collect.py --overhead --envs 1 2 8   # all but the emulator, us/step
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from _common import (
     default_out,
     interleaved_medians,
     make_parser,
+    paired_ratios,
     print_table,
     steps_per_second,
     write_results,
@@ -84,16 +91,21 @@ def bench_ale_vector(n_envs: int, seconds: float) -> float:
     return rate
 
 
-def bench_project(n_envs: int, seconds: float, backend: str) -> float:
+def bench_project(n_envs: int, seconds: float, backend: str, traj_ids: bool = False) -> float:
     from torchrl.collectors import Collector
     from torchrl.envs.utils import RandomPolicy
 
     from gats_rl.envs import make_atari_env
+    from gats_rl.trainers.builders import make_collector
 
     env = make_atari_env("Pong", num_envs=n_envs, backend=backend)
     env.set_seed(0)
     fpb = 128 * n_envs
-    col = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=fpb, total_frames=-1, device="cpu")
+    if traj_ids:  # TorchRL's defaults
+        col = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=fpb, total_frames=-1, device="cpu")
+    else:  # the collector the DQN and GATS trainers build
+        cfg = {"collector": {"backend": "direct", "frames_per_batch": fpb, "total_frames": -1}, "device": "cpu"}
+        col = make_collector(cfg, env, RandomPolicy(env.action_spec))
     it = iter(col)
     next(it)  # warm-up: the first batch includes the carrier's set-up
     rate = steps_per_second(lambda: next(it).numel(), seconds)
@@ -128,11 +140,68 @@ def bench_two_workers(n_envs: int, seconds: float) -> float:
     return rate
 
 
+class _StubEmulator:
+    """An emulator that does no work: frames of zeros, no reward, one episode end every
+    800 steps. In place of an env's backend it leaves only the per-step cost of everything
+    else (the env wrapper, TorchRL's step, the policy, the collector), which this VM's
+    drifting emulator speed would otherwise hide."""
+
+    def __init__(self, n_envs: int):
+        self.n, self.steps = n_envs, 0
+        self.obs = np.zeros((n_envs, 4, 84, 84), dtype=np.uint8)
+
+    def reset(self, mask, seed):
+        return self.obs.copy()
+
+    def step(self, actions):
+        self.steps += 1
+        term = np.zeros(self.n, dtype=bool)
+        term[0] = self.steps % 800 == 0
+        return self.obs.copy(), np.zeros(self.n, dtype=np.float32), term, np.zeros(self.n, dtype=bool)
+
+
+def bench_overhead(n_envs: int, seconds: float, pipeline: str) -> float:
+    """Microseconds per batched step of everything but the emulator (:class:`_StubEmulator`):
+    ``hand`` (``step_and_maybe_reset`` and ``RandomPolicy`` in a loop), ``collector`` (the
+    trainers' ``make_collector``) or ``collector_traj_ids`` (TorchRL's defaults)."""
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import RandomPolicy
+
+    from gats_rl.envs import make_atari_env
+    from gats_rl.trainers.builders import make_collector
+
+    env = make_atari_env("Pong", num_envs=n_envs, backend="ale")
+    env._backend = _StubEmulator(n_envs)
+    env.set_seed(0)
+    policy = RandomPolicy(env.action_spec)
+    if pipeline == "hand":
+        state = {"td": env.reset()}
+
+        def step():
+            _, state["td"] = env.step_and_maybe_reset(policy(state["td"]))
+            return 1
+
+        return 1e6 / steps_per_second(step, seconds)
+    fpb = 128 * n_envs
+    if pipeline == "collector":
+        cfg = {"collector": {"backend": "direct", "frames_per_batch": fpb, "total_frames": -1}, "device": "cpu"}
+        col = make_collector(cfg, env, policy)
+    else:
+        col = Collector(env, policy, frames_per_batch=fpb, total_frames=-1, device="cpu")
+    it = iter(col)
+    next(it)
+    rate = steps_per_second(lambda: next(it).numel() // n_envs, seconds)
+    col.shutdown()
+    return 1e6 / rate
+
+
 COLUMNS = [
     Column("envs", "envs", "d", 4),
-    Column("pipeline", "pipeline", align="<", width=18),
+    Column("pipeline", "pipeline", align="<", width=22),
     Column("steps/s", "steps_per_s", ".0f", 9),
     Column("/ best of (a),(b)", "ratio_to_best_baseline", ".2f", 17),
+    Column("min", "ratio_min", ".2f", 5),
+    Column("max", "ratio_max", ".2f", 5),
 ]
 
 
@@ -142,7 +211,11 @@ def main():
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--envs", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--out", default=default_out("collect"))
+    parser.add_argument("--overhead", action="store_true",
+                        help="instead: microseconds per step of all but the emulator (a stub emulator)")
     args = parser.parse_args()
+    if args.overhead:
+        return overhead_table(args)
 
     cases = {}
     for n in args.envs:
@@ -152,21 +225,40 @@ def main():
         cases[(n, "ale_vector")] = lambda n=n: bench_ale_vector(n, args.seconds)
         for backend in ("auto", "ale", "vector"):
             cases[(n, f"gats_rl_{backend}")] = lambda n=n, b=backend: bench_project(n, args.seconds, b)
+        cases[(n, "gats_rl_auto_traj_ids")] = lambda n=n: bench_project(n, args.seconds, "auto", traj_ids=True)
         if n > 1 and n % 2 == 0:
             cases[(n, "gats_rl_2_workers")] = lambda n=n: bench_two_workers(n, args.seconds)
     samples, med = interleaved_medians(cases, args.repeats)
 
     rows = []
     for n in args.envs:
-        gym_best = max(v for (m, name), v in med.items() if m == n and name.startswith("gym"))
-        baseline = max(gym_best, med[(n, "ale_vector")])
+        # The best baseline of each round: the faster of (a) and (b) in that round.
+        base = [max(vs) for vs in zip(*(v for (m, name), v in samples.items()
+                                        if m == n and (name.startswith("gym") or name == "ale_vector")))]
         for (m, name), v in med.items():
             if m == n:
+                r = paired_ratios(samples[(m, name)], base)
                 rows.append({"envs": n, "pipeline": name, "steps_per_s": round(v, 1),
-                             "ratio_to_best_baseline": round(v / baseline, 3)})
+                             "ratio_to_best_baseline": round(r["median"], 3),
+                             "ratio_min": round(r["min"], 3), "ratio_max": round(r["max"], 3)})
     print_table(rows, COLUMNS)
     write_results(args.out, {"seconds": args.seconds, "repeats": args.repeats,
                              "samples": {f"{k[0]}:{k[1]}": v for k, v in samples.items()}, "rows": rows})
+
+
+def overhead_table(args):
+    pipelines = ("hand", "collector", "collector_traj_ids")
+    cases = {(n, p): (lambda n=n, p=p: bench_overhead(n, args.seconds, p)) for n in args.envs for p in pipelines}
+    samples, med = interleaved_medians(cases, args.repeats)
+    rows = [{"envs": n, "pipeline": p, "us_per_step": round(med[(n, p)], 1),
+             "us_min": round(min(samples[(n, p)]), 1), "us_max": round(max(samples[(n, p)]), 1)}
+            for n in args.envs for p in pipelines]
+    print_table(rows, [Column("envs", "envs", "d", 4), Column("pipeline", "pipeline", align="<", width=20),
+                       Column("us/step (stub emulator)", "us_per_step", ".0f"), Column("min", "us_min", ".0f", 5),
+                       Column("max", "us_max", ".0f", 5)])
+    out = args.out if args.out != default_out("collect") else default_out("collect_overhead")
+    write_results(out, {"seconds": args.seconds, "repeats": args.repeats,
+                        "samples": {f"{k[0]}:{k[1]}": v for k, v in samples.items()}, "rows": rows})
 
 
 if __name__ == "__main__":
