@@ -14,6 +14,7 @@ env:
     action_set: minimal      # "reduced" = stay/up/down, as in the GATS paper's Pong tables
     fire_reset: false
     clip_rewards: true       # Mnih: rewards clipped to {-1, 0, 1}; the raw return is logged too
+    num_threads: null        # choice: the `vector` backend's emulator threads; null = one per usable core (in a collector worker: collector.worker_threads)
     max_episode_frames: 108000   # 30 minutes of emulator frames
 network:
   type: nature_cnn           # Mnih: 32x8x8/4, 64x4x4/2, 64x3x3/1, 512 hidden

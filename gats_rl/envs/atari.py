@@ -10,8 +10,9 @@ batch dimension, so TorchRL's collectors, transforms and replay buffers apply.
 
 Two backends do the per-frame work:
 
-* ``"vector"``: ale-py's ``ALEVectorInterface`` (C++, one thread per env). The
-  fastest for 2+ envs, but it has no game mode or difficulty setting.
+* ``"vector"``: ale-py's ``AtariVectorEnv`` (C++, a pool of worker threads, by default
+  one per usable core and at most one per env). The fastest for 2+ envs, but it has no
+  game mode or difficulty setting.
 * ``"ale"``: one ``ALEInterface`` per env, frames pooled and resized with numpy/cv2.
   Supports every mode and difficulty the ROM offers, and is the faster one for a
   single env (no thread hand-off: 1,900 vs 1,380 steps/s through a collector, see
@@ -23,6 +24,7 @@ for, ``"vector"`` otherwise.
 
 from __future__ import annotations
 
+import os
 import re
 from collections.abc import Sequence
 from functools import cache
@@ -135,17 +137,36 @@ def _resolve_actions(info: dict, action_set) -> tuple[tuple[str, ...], bool]:
     return tuple(names), not all(n in minimal for n in names)
 
 
+def vector_threads(num_envs: int, num_threads: int | None = None) -> int:
+    """Worker threads for the ``"vector"`` backend: ``num_threads`` if given, else one per
+    core this process may run on (``os.sched_getaffinity``), at most one per env.
+
+    ale-py's own default (``num_threads=0``) counts the machine's cores, also in a process
+    restricted to fewer (``taskset``, a container's CPU set), and it never starts more
+    threads than the machine has cores, so an explicit value is capped there too. The
+    collector workers pass ``collector.worker_threads`` (default 1) here, so that 2 workers
+    on 2 cores run 2 emulator threads, not 4.
+    """
+    if num_threads is not None:
+        if int(num_threads) < 1:
+            raise ValueError(f"num_threads must be >= 1 (or None: one per usable core), got {num_threads!r}")
+        # ale-py starts at most one thread per core of the machine, whatever it is asked.
+        return min(int(num_threads), os.cpu_count() or 1)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(num_envs, cores))
+
+
 class _VectorBackend:
     """ale-py's native vector env (C++ preprocessing, threaded)."""
 
     def __init__(self, rom, num_envs, action_names, full_action_space, *, noop_max, sticky, fire_reset,
-                 max_frames, frame_skip):
+                 max_frames, frame_skip, num_threads=None):
         from ale_py.vector_env import AtariVectorEnv
 
         self.env = AtariVectorEnv(
             rom,
             num_envs,
-            num_threads=min(num_envs, 8),
+            num_threads=vector_threads(num_envs, num_threads),
             frameskip=frame_skip,
             stack_num=_STACK,
             img_height=_FRAME,
@@ -275,6 +296,9 @@ class AtariEnv(EnvBase):
     episode, for logging), and ``"done"``/``"terminated"``/``"truncated"``.
 
     Use :func:`make_atari_env` to build one; see the module docstring for backends.
+    ``num_threads`` sets the ``"vector"`` backend's worker threads (``None``: one per
+    usable core, at most one per env; :func:`vector_threads`); ``"auto"`` ignores it
+    when it picks ``"ale"``.
     """
 
     def __init__(
@@ -293,6 +317,7 @@ class AtariEnv(EnvBase):
         max_episode_frames: int = 108_000,
         action_encoding: str = "categorical",
         backend: str = "auto",
+        num_threads: int | None = None,
         device: torch.device | str = "cpu",
     ):
         info = atari_game_info(game)
@@ -308,13 +333,18 @@ class AtariEnv(EnvBase):
             raise ValueError(f"sticky_actions is a probability in [0, 1], got {sticky_actions}")
         if action_encoding not in ("categorical", "one_hot"):
             raise ValueError(f"action_encoding must be 'categorical' or 'one_hot', got {action_encoding!r}")
+        if num_threads is not None and backend == "ale":
+            raise ValueError(f"num_threads={num_threads!r} sets the 'vector' backend's worker threads; the 'ale' "
+                             "backend steps its games in this thread (leave num_threads unset, or use 'vector')")
         if backend == "auto":
             backend = "vector" if mode is None and difficulty is None and num_envs > 1 else "ale"
         if backend not in ("vector", "ale"):
             raise ValueError(f"backend must be 'auto', 'vector' or 'ale', got {backend!r}")
         if backend == "vector" and (mode is not None or difficulty is not None):
             raise ValueError("the 'vector' backend cannot set a mode or difficulty; use backend='ale' or 'auto'")
+        threads = vector_threads(num_envs, num_threads)  # (checks a given value whatever the backend)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.num_threads = threads if backend == "vector" else None
         self.mode, self.difficulty = mode, difficulty
         self.action_names, full = _resolve_actions(info, action_set)
         self.action_encoding = action_encoding
@@ -339,7 +369,7 @@ class AtariEnv(EnvBase):
     def _make_backend(self, seed):
         if self.backend_name == "vector":
             return _VectorBackend(self.rom, self.batch_size[0], self.action_names, self._full_action_space,
-                                  **self._backend_kwargs)
+                                  num_threads=self.num_threads, **self._backend_kwargs)
         return _ALEBackend(self.rom, self.batch_size[0], self.action_names, self._full_action_space,
                            mode=self.mode, difficulty=self.difficulty, seed=seed, **self._backend_kwargs)
 

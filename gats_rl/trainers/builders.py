@@ -68,15 +68,22 @@ class _EnvFactory:
 
     It runs in the worker, so it also sets the worker's intra-op threads
     (``collector.worker_threads``, default 1): small networks on several workers of a few
-    cores only lose to threads that contend."""
+    cores only lose to threads that contend. For the same reason an Atari env's emulator
+    threads (the ``vector`` backend's pool, ``env.atari.num_threads``) default to that
+    number in a worker, not to one per core: 2 workers on 2 cores would otherwise run 4."""
 
     def __init__(self, cfg, seed, threads: int | None = 1):
         self.cfg, self.seed, self.threads = cfg, seed, threads
 
     def __call__(self):
+        cfg = self.cfg
         if self.threads:
             torch.set_num_threads(int(self.threads))
-        return make_env(self.cfg, seed=self.seed)
+            env_cfg = cfg["env"]
+            if env_cfg["name"] != "goldfish" and (env_cfg.get("atari") or {}).get("num_threads") is None:
+                atari = {**(env_cfg.get("atari") or {}), "num_threads": int(self.threads)}
+                cfg = {**cfg, "env": {**env_cfg, "atari": atari}}
+        return make_env(cfg, seed=self.seed)
 
 
 #: ``collector.backend`` values: one process, TorchRL's multi-process collector, Ray actors.

@@ -175,3 +175,37 @@ def test_bad_arguments():
         AtariEnv("Pong", backend="gpu")
     with pytest.raises(ValueError, match="cannot set a mode"):
         AtariEnv("Pong", mode=1, backend="vector")
+    with pytest.raises(ValueError, match="num_threads must be >= 1.*got 0"):
+        AtariEnv("Pong", num_envs=2, num_threads=0)
+    with pytest.raises(ValueError, match="num_threads=2 sets the 'vector' backend"):
+        AtariEnv("Pong", backend="ale", num_threads=2)
+
+
+def _threads_of_this_process() -> int:
+    import os
+
+    return len(os.listdir("/proc/self/task"))
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir("/proc/self/task"), reason="counts threads through Linux /proc")
+@pytest.mark.parametrize("num_envs, num_threads", [(8, None), (3, 3), (2, 1)])
+def test_vector_backend_starts_the_worker_threads_it_says(num_envs, num_threads):
+    """The vector backend starts one thread per usable core by default, never more than
+    one per env, and a given number up to the machine's cores (ale-py's own cap)."""
+    import gc
+    import os
+
+    if num_threads is None:
+        expected = min(num_envs, len(os.sched_getaffinity(0)))
+    else:
+        expected = min(num_threads, os.cpu_count())
+    gc.collect()  # other tests' envs, so that none ends its threads during the count below
+    env = AtariEnv("Pong", num_envs=num_envs, backend="vector", num_threads=num_threads)
+    assert env.num_threads == expected
+    assert env.rollout(3).shape == (num_envs, 3)  # the pool steps every env
+    # Counted as the threads that end with the env (a thread started once per process,
+    # on the first env, would be miscounted by a count taken before it).
+    with_env = _threads_of_this_process()
+    del env
+    gc.collect()
+    assert with_env - _threads_of_this_process() == expected

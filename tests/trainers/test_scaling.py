@@ -179,3 +179,23 @@ def test_gats_with_wasserstein_optimism_on_two_process_workers(tmp_path):
         assert worker_sums == pytest.approx([sent[last_sync]] * len(worker_sums), rel=0, abs=1e-9), batch
         changed += sent[last_sync] != trainer.seen[0][2]
     assert changed > 0
+
+
+@pytest.mark.parametrize("atari_threads, expected", [(None, 1), (2, 2)])
+def test_a_workers_atari_env_runs_as_many_emulator_threads_as_the_worker_threads(monkeypatch, atari_threads,
+                                                                                  expected):
+    """A worker's ``vector`` Atari env follows ``collector.worker_threads``, unless
+    ``env.atari.num_threads`` says otherwise: 2 workers on 2 cores would otherwise start an
+    emulator thread per core each, 4 threads on 2 cores."""
+    import os
+
+    from gats_rl.trainers.builders import _EnvFactory
+
+    monkeypatch.setattr(torch, "set_num_threads", lambda n: None)  # (it runs in this process here)
+    overrides = ["env.num_envs=4", "collector.worker_threads=1"]
+    if atari_threads is not None:
+        overrides.append(f"env.atari.num_threads={atari_threads}")
+    cfg = load_config("dqn_pong", overrides)
+    env = _EnvFactory(cfg, seed=0, threads=cfg["collector"]["worker_threads"])()
+    assert env.backend_name == "vector" and env.num_threads == min(expected, os.cpu_count())
+    env.close()
