@@ -10,8 +10,9 @@ random actions, 84x84x4 uint8 output, frame skip 4):
       ``make_collector`` (``collector.backend: direct``; each env backend, and "auto"),
       and once more with TorchRL's default trajectory-id tracking (``auto_traj_ids``),
       which the direct trainers turn off
-  (d) the same on 2 workers: ``Collector(backend="process", num_collectors=2)``, each
-      worker running half the envs (``auto`` backend), for 2+ envs
+  (d) the same on 2 workers: ``Collector(backend="process", num_collectors=2)`` as
+      ``make_collector`` builds it (``collector.backend: process``), each worker running
+      half the envs (``auto`` backend, 1 thread), for 2+ envs
 
 and reports (c) / max(a, b). Measurements are interleaved and repeated; the ratio of
 each round is taken against the best baseline of the same round, and its median (and
@@ -20,9 +21,12 @@ minute to the next. Writes ``benchmarks/results/collect.json``.
 
     python benchmarks/collect.py [--seconds 4] [--repeats 3] [--envs 1 2]
     python benchmarks/collect.py --overhead --envs 1 2 8   # all but the emulator, us/step
+    python benchmarks/collect.py --handoff --envs 1 2 8    # the emulator step with Python work between steps
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 from _common import (
@@ -113,26 +117,23 @@ def bench_project(n_envs: int, seconds: float, backend: str, traj_ids: bool = Fa
     return rate
 
 
-def _half_env(n_envs: int):
-    from gats_rl.envs import make_atari_env
-
-    return make_atari_env("Pong", num_envs=n_envs, backend="auto")
-
-
 def bench_two_workers(n_envs: int, seconds: float) -> float:
-    """2 worker processes (TorchRL's ``MultiSyncCollector``), ``n_envs / 2`` envs each."""
-    import functools
-
-    from torchrl.collectors import Collector
+    """2 worker processes (TorchRL's ``MultiSyncCollector``), ``n_envs / 2`` envs each, built
+    as the trainers build them (``collector.backend: process``: ``make_collector`` on the
+    ``dqn_pong`` preset, 1 intra-op and emulator thread per worker)."""
     from torchrl.envs.utils import RandomPolicy
 
-    probe = _half_env(n_envs // 2)
+    from gats_rl.config import load_config
+    from gats_rl.envs import make_atari_env
+    from gats_rl.trainers.builders import make_collector
+
+    probe = make_atari_env("Pong", num_envs=n_envs // 2)
     policy = RandomPolicy(probe.action_spec)
     probe.close()
-    fpb = 128 * n_envs
-    col = Collector([functools.partial(_half_env, n_envs // 2)] * 2, policy, backend="process", num_collectors=2,
-                    sync=True, frames_per_batch=fpb, total_frames=-1, device="cpu")
-    col.set_seed(0)
+    cfg = load_config("dqn_pong", [f"env.num_envs={n_envs // 2}", "collector.backend=process",
+                                   "collector.num_workers=2", f"collector.frames_per_batch={128 * n_envs}",
+                                   "collector.total_frames=1000000000", "collector.init_random_frames=0"])
+    col = make_collector(cfg, None, policy)
     it = iter(col)
     next(it)
     rate = steps_per_second(lambda: next(it).numel(), seconds)
@@ -195,6 +196,63 @@ def bench_overhead(n_envs: int, seconds: float, pipeline: str) -> float:
     return 1e6 / rate
 
 
+def _busy(us: float):
+    end = time.perf_counter() + us * 1e-6
+    while time.perf_counter() < end:
+        pass
+
+
+def bench_handoff(n_envs: int, seconds: float, backend: str, work_us: float) -> float:
+    """Microseconds of one emulator step (the env's backend alone: frame skip, pooling,
+    resize, stack) when ``work_us`` of Python work runs between steps, as a policy and a
+    collector do; the work itself is not counted. With the ``vector`` backend the step is
+    handed to ale-py's worker threads, which wait on a semaphore between steps."""
+    from gats_rl.envs import make_atari_env
+
+    env = make_atari_env("Pong", num_envs=n_envs, backend=backend)
+    env.set_seed(0)
+    env.reset()
+    backend_ = env._backend
+    actions = np.random.default_rng(0).integers(env.num_actions, size=(4096, n_envs))
+    def step(i):
+        _, _, term, trunc = backend_.step(actions[i % 4096])
+        done = np.asarray(term) | np.asarray(trunc)
+        if backend == "ale" and done.any():  # (ale-py's vector env resets its own games)
+            backend_.reset(done, None)
+
+    for i in range(20):
+        step(i)
+    k, stepped, t0 = 0, 0.0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a = time.perf_counter()
+        step(k)
+        stepped += time.perf_counter() - a
+        k += 1
+        if work_us:
+            _busy(work_us)
+    env.close()
+    return stepped / k * 1e6
+
+
+def handoff_table(args):
+    works = (0, 150, 300)
+    cases = {(n, b, w): (lambda n=n, b=b, w=w: bench_handoff(n, args.seconds, b, w))
+             for n in args.envs for b in ("ale", "vector") for w in works}
+    samples, med = interleaved_medians(cases, args.repeats)
+    rows = []
+    for (n, b, w), v in med.items():
+        base = med[(n, b, 0)]
+        rows.append({"envs": n, "backend": b, "work_us": w, "step_us": round(v, 1),
+                     "step_us_min": round(min(samples[(n, b, w)]), 1), "step_us_max": round(max(samples[(n, b, w)]), 1),
+                     "extra_us_per_us_of_work": round((v - base) / w, 2) if w else None})
+    print_table(rows, [Column("envs", "envs", "d", 4), Column("backend", "backend", align="<", width=8),
+                       Column("work between steps (us)", "work_us", "d"), Column("emulator step (us)", "step_us", ".0f"),
+                       Column("min", "step_us_min", ".0f", 5), Column("max", "step_us_max", ".0f", 5)])
+    out = args.out if args.out != default_out("collect") else default_out("collect_handoff")
+    write_results(out, {"seconds": args.seconds, "repeats": args.repeats,
+                        "samples": {f"{k[0]}:{k[1]}:{k[2]}": v for k, v in samples.items()}, "rows": rows})
+
+
 COLUMNS = [
     Column("envs", "envs", "d", 4),
     Column("pipeline", "pipeline", align="<", width=22),
@@ -213,9 +271,13 @@ def main():
     parser.add_argument("--out", default=default_out("collect"))
     parser.add_argument("--overhead", action="store_true",
                         help="instead: microseconds per step of all but the emulator (a stub emulator)")
+    parser.add_argument("--handoff", action="store_true",
+                        help="instead: the emulator step's own time with 0/150/300 us of Python work between steps")
     args = parser.parse_args()
     if args.overhead:
         return overhead_table(args)
+    if args.handoff:
+        return handoff_table(args)
 
     cases = {}
     for n in args.envs:
