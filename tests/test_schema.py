@@ -29,6 +29,8 @@ def test_every_shipped_preset_passes_the_schema(preset):
     (["dqn", "buffer.storage=disk"], "buffer.storage = 'disk' is not allowed: it must be one of 'tensor', 'memmap'"),
     (["dqn", "optim.lr=[1,"], "override 'optim.lr=[1,': the value '[1,' is not valid YAML"),
     (["gats", "planner.depth=-1"], "planner.depth = -1 is not allowed: it must be an integer >= 0"),
+    (["dqn", "--preset", "dqn_pong", "env.atari.num_threads=0"],
+     "env.atari.num_threads = 0 is not allowed: it must be an integer >= 1"),
     (["gats", "--env", "pong", "world_model.autocast=fp8"], "world_model.autocast = 'fp8' is not allowed: it must be one of null, 'bfloat16'"),
     (["goldfish", "--seeds", "0"], "study.seeds = 0 is not allowed: it must be an integer >= 1"),
     (["goldfish", "--steps", "0"], "study.steps = 0 is not allowed: it must be an integer >= 1"),

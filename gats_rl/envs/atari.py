@@ -149,7 +149,7 @@ def vector_threads(num_envs: int, num_threads: int | None = None) -> int:
     """
     if num_threads is not None:
         if int(num_threads) < 1:
-            raise ValueError(f"num_threads must be >= 1 (or None: one per usable core), got {num_threads!r}")
+            raise ValueError(f"num_threads must be >= 1 (or unset: one per usable core), got {num_threads!r}")
         # ale-py starts at most one thread per core of the machine, whatever it is asked.
         return min(int(num_threads), os.cpu_count() or 1)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

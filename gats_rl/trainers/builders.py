@@ -80,9 +80,10 @@ class _EnvFactory:
         if self.threads:
             torch.set_num_threads(int(self.threads))
             env_cfg = cfg["env"]
-            if env_cfg["name"] != "goldfish" and (env_cfg.get("atari") or {}).get("num_threads") is None:
-                atari = {**(env_cfg.get("atari") or {}), "num_threads": int(self.threads)}
-                cfg = {**cfg, "env": {**env_cfg, "atari": atari}}
+            atari = env_cfg.get("atari") or {}
+            # (the 'ale' backend steps its games in the worker's own thread: nothing to set)
+            if env_cfg["name"] != "goldfish" and atari.get("num_threads") is None and atari.get("backend") != "ale":
+                cfg = {**cfg, "env": {**env_cfg, "atari": {**atari, "num_threads": int(self.threads)}}}
         return make_env(cfg, seed=self.seed)
 
 

@@ -199,3 +199,14 @@ def test_a_workers_atari_env_runs_as_many_emulator_threads_as_the_worker_threads
     env = _EnvFactory(cfg, seed=0, threads=cfg["collector"]["worker_threads"])()
     assert env.backend_name == "vector" and env.num_threads == min(expected, os.cpu_count())
     env.close()
+    assert cfg["env"]["atari"]["num_threads"] == atari_threads  # the learner's config is left as it was
+
+
+def test_a_workers_ale_backend_env_gets_no_emulator_threads(monkeypatch):
+    from gats_rl.trainers.builders import _EnvFactory
+
+    monkeypatch.setattr(torch, "set_num_threads", lambda n: None)
+    cfg = load_config("dqn_pong", ["env.num_envs=2", "+env.atari.backend=ale"])
+    env = _EnvFactory(cfg, seed=0, threads=1)()  # (the 'ale' backend refuses num_threads)
+    assert env.backend_name == "ale" and env.num_threads is None
+    env.close()
