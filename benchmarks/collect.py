@@ -22,6 +22,7 @@ minute to the next. Writes ``benchmarks/results/collect.json``.
     python benchmarks/collect.py [--seconds 4] [--repeats 3] [--envs 1 2]
     python benchmarks/collect.py --overhead --envs 1 2 8   # all but the emulator, us/step
     python benchmarks/collect.py --handoff --envs 1 2 8    # the emulator step with Python work between steps
+    python benchmarks/collect.py --end-of-batch --envs 8 --repeats 7   # stack + buffer write vs a lazy stack
 """
 
 from __future__ import annotations
@@ -253,6 +254,58 @@ def handoff_table(args):
                         "samples": {f"{k[0]}:{k[1]}:{k[2]}": v for k, v in samples.items()}, "rows": rows})
 
 
+def _step_td(n: int):
+    """One collector step of ``n`` envs with the env's keys (random pixels)."""
+    import torch
+    from tensordict import TensorDict
+
+    flag = torch.zeros(n, 1, dtype=torch.bool)
+    nxt = {"pixels": torch.randint(0, 256, (n, 4, 84, 84), dtype=torch.uint8), "reward": torch.zeros(n, 1),
+           "done": flag, "terminated": flag.clone()}
+    return TensorDict({"pixels": torch.randint(0, 256, (n, 4, 84, 84), dtype=torch.uint8),
+                       "action": torch.zeros(n, dtype=torch.int64), "next": TensorDict(nxt, [n])}, [n])
+
+
+def _end_of_batch_rows(n: int, repeats: int, steps: int = 128) -> list[dict]:
+    import torch
+    from tensordict import LazyStackedTensorDict
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    tds = [_step_td(n) for _ in range(steps)]
+    buffers = {k: ReplayBuffer(storage=LazyTensorStorage(8 * n * steps)) for k in ("a", "b")}
+    stacked = torch.stack(tds, dim=-1).reshape(-1)
+    work = {
+        "stack, then write": lambda: buffers["a"].extend(torch.stack(tds, dim=-1).reshape(-1)),
+        "lazy stack, then write": lambda: buffers["b"].extend(LazyStackedTensorDict.lazy_stack(tds, dim=-1).reshape(-1)),
+        "stack alone": lambda: torch.stack(tds, dim=-1),
+        "write alone (contiguous)": lambda: buffers["a"].extend(stacked),
+    }
+
+    def timed(f):
+        t0 = time.perf_counter()
+        f()
+        return (time.perf_counter() - t0) * 1e3
+
+    for f in work.values():
+        f()  # warm-up: the storages allocate on their first write
+    samples, med = interleaved_medians({k: (lambda f=f: timed(f)) for k, f in work.items()}, repeats)
+    return [{"envs": n, "work": k, "ms_per_batch": round(med[k], 1), "us_per_frame": round(med[k] * 1e3 / (n * steps), 1),
+             "ms_min": round(min(samples[k]), 1), "ms_max": round(max(samples[k]), 1)} for k in work]
+
+
+def end_of_batch_table(args):
+    """Milliseconds of the work at the end of a batch of 128 steps: the collector's
+    ``torch.stack`` then the trainer's write to a ``LazyTensorStorage`` replay buffer, against
+    the lazy stack that a collector given the buffer (``replay_buffer=...,
+    extend_buffer=True``) writes instead, and each part alone."""
+    rows = [row for n in args.envs for row in _end_of_batch_rows(n, args.repeats)]
+    print_table(rows, [Column("envs", "envs", "d", 4), Column("work", "work", align="<", width=26),
+                       Column("ms / batch of 128 steps", "ms_per_batch", ".1f"), Column("us / frame", "us_per_frame", ".1f"),
+                       Column("min", "ms_min", ".0f", 5), Column("max", "ms_max", ".0f", 5)])
+    out = args.out if args.out != default_out("collect") else default_out("collect_end_of_batch")
+    write_results(out, {"repeats": args.repeats, "rows": rows})
+
+
 COLUMNS = [
     Column("envs", "envs", "d", 4),
     Column("pipeline", "pipeline", align="<", width=22),
@@ -273,7 +326,11 @@ def main():
                         help="instead: microseconds per step of all but the emulator (a stub emulator)")
     parser.add_argument("--handoff", action="store_true",
                         help="instead: the emulator step's own time with 0/150/300 us of Python work between steps")
+    parser.add_argument("--end-of-batch", action="store_true",
+                        help="instead: the end-of-batch stack and replay-buffer write, against a lazy stack")
     args = parser.parse_args()
+    if args.end_of_batch:
+        return end_of_batch_table(args)
     if args.overhead:
         return overhead_table(args)
     if args.handoff:
