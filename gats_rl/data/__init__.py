@@ -2,6 +2,7 @@
 sequence sampling (:mod:`samplers`), Atari frames collected to disk for the world
 model (:mod:`frames`), and per-member memories for ensembles (:mod:`ensemble_replay`)."""
 
+from gats_rl import _tensordict_compat  # noqa: F401  (installs from_any's tensor fast path)
 from gats_rl.data.ensemble_replay import EnsembleReplay
 from gats_rl.data.frames import collect_frames, load_frame_buffer
 from gats_rl.data.replay import CompactNextFrames, make_replay_buffer

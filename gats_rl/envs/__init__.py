@@ -2,6 +2,7 @@
 and the two model envs the planner searches on (:class:`TrueModelEnv`, any exact
 deterministic model; :class:`GATSWorldModelEnv`, the learned GDM + RP)."""
 
+from gats_rl import _tensordict_compat  # noqa: F401  (installs from_any's tensor fast path)
 from gats_rl.envs.atari import (
     REDUCED_ACTION_SETS,
     AtariEnv,

@@ -2,6 +2,7 @@
 (:mod:`ensemble`), the GDM generator and critic (:mod:`dynamics`) and the reward
 predictor (:mod:`reward`)."""
 
+from gats_rl import _tensordict_compat  # noqa: F401  (installs from_any's tensor fast path)
 from gats_rl.models.dynamics import (
     GDMCritic,
     GDMGenerator,

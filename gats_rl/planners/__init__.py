@@ -3,6 +3,7 @@ policy that wraps it (:mod:`policy`), batched UCT at a fixed budget of model cal
 (:mod:`uct`), the table form of the full tree for small discrete models (:mod:`tabular`),
 and the stages that read a plan: Dyna-Q (:mod:`dyna`) and Wasserstein optimism (:mod:`optimism`)."""
 
+from gats_rl import _tensordict_compat  # noqa: F401  (installs from_any's tensor fast path)
 from gats_rl.planners.policy import PlanningSwitch, TreeSearchPolicy
 from gats_rl.planners.search import (
            TreeSearchResult,

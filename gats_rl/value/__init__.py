@@ -2,6 +2,7 @@
 for the optimism bonus network), the batched DQN of an ensemble (:mod:`ensemble`), and
 Q' on generated frames (:mod:`q_prime`)."""
 
+from gats_rl import _tensordict_compat  # noqa: F401  (installs from_any's tensor fast path)
 from gats_rl.value.dqn import DQNLearner, load_dqn_policy, make_optimizer, make_q_network
 from gats_rl.value.ensemble import EnsembleDQN
 from gats_rl.value.q_prime import QPrimeLearner

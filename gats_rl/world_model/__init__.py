@@ -3,6 +3,7 @@ used offline and online (:mod:`learner`), evaluation (:mod:`evaluate`) and figur
 (:mod:`plots`). The networks are in :mod:`gats_rl.models`, the losses in
 :mod:`gats_rl.objectives`, the env the planner steps in :mod:`gats_rl.envs.gdm_env`."""
 
+from gats_rl import _tensordict_compat  # noqa: F401  (installs from_any's tensor fast path)
 from gats_rl.world_model.evaluate import evaluate_gdm, plot_rollouts, rollout_grid_size
 from gats_rl.world_model.learner import (
     AUTOCAST_DTYPES,
