@@ -18,9 +18,8 @@ round: two independent processes, each running the ``direct`` case, timed from a
 start (a barrier after their warm-up batch), their frames/s summed. No collector joins
 them, so ``vs 2 x direct`` of a 2-worker backend is what the backend itself keeps of what
 the cores give (the faster process runs alone for its last moments: the ceiling is a
-slight overestimate). On a VM whose neighbours share its memory bandwidth the ceiling
-itself falls below 2x, and that is the machine, not the collector. ``--no-ceiling``
-skips it.
+slight overestimate). Where the ceiling itself falls below 2x, the shortfall is the
+machine's, not the collector's. ``--no-ceiling`` skips it.
 
     OMP_NUM_THREADS=1 python benchmarks/scale.py [--cases goldfish-1 goldfish-2 pong-1] [--repeats 2] [--no-ray] [--no-ceiling]
 
