@@ -25,7 +25,10 @@ _PLAIN = (torch.Tensor, torch.nn.Parameter)
 
 def install() -> None:
     """Route ``TensorDictBase.from_any`` of a plain tensor past its file-system check."""
-    current = TensorDictBase.__dict__["from_any"].__func__
+    method = TensorDictBase.__dict__.get("from_any")
+    if not isinstance(method, classmethod):  # another tensordict layout: leave it alone
+        return
+    current = method.__func__
     if getattr(current, "_gats_rl_fast_path", False):
         return
 
