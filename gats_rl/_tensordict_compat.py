@@ -5,14 +5,15 @@
 returns the tensor unchanged, but only after ``importlib.util.find_spec("pandas")``, a
 search of ``sys.path`` on the file system: about 50-60 us per output on this project's
 2-core VMs, on every call of every ``TensorDictModule`` (tensordict 0.14.3; the check came
-with its pandas support). That is a few per cent of a Goldfish planner step and of a DQN
-policy call at one env (``docs/benchmarks.md``, "tensordict's per-output cost").
+with its pandas support). Skipping it made the DQN trainer's acting policy at one env 1.16x
+and the depth-1 Goldfish planner policy 1.05x faster (``benchmarks/tensordict_fast_path.py``,
+``docs/benchmarks.md``, "tensordict's per-output cost").
 
 :func:`install` wraps ``from_any`` so that ``torch.Tensor`` and ``nn.Parameter``
 (exactly those types, not subclasses) return at once, as the original returns them;
 everything else goes to the original. Importing this module installs it, and every
-``gats_rl`` subpackage imports it first; it is idempotent. Written by hand because tensordict has no switch
-for it; drop it once tensordict checks tensors first.
+``gats_rl`` subpackage imports it first; it is idempotent. Written by hand because
+tensordict has no switch for it; drop it once tensordict checks tensors first.
 """
 
 from __future__ import annotations
