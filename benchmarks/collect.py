@@ -110,7 +110,7 @@ def bench_project(n_envs: int, seconds: float, backend: str, traj_ids: bool = Fa
         col = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=fpb, total_frames=-1, device="cpu")
     else:  # the collector the DQN and GATS trainers build
         cfg = {"collector": {"backend": "direct", "frames_per_batch": fpb, "total_frames": -1}, "device": "cpu"}
-        col = make_collector(cfg, env, RandomPolicy(env.action_spec))
+        col = make_collector(cfg, env, RandomPolicy(env.action_spec), reuse_batch=True)
     it = iter(col)
     next(it)  # warm-up: the first batch includes the carrier's set-up
     rate = steps_per_second(lambda: next(it).numel(), seconds)
@@ -187,7 +187,7 @@ def bench_overhead(n_envs: int, seconds: float, pipeline: str) -> float:
     fpb = 128 * n_envs
     if pipeline == "collector":
         cfg = {"collector": {"backend": "direct", "frames_per_batch": fpb, "total_frames": -1}, "device": "cpu"}
-        col = make_collector(cfg, env, policy)
+        col = make_collector(cfg, env, policy, reuse_batch=True)
     else:
         col = Collector(env, policy, frames_per_batch=fpb, total_frames=-1, device="cpu")
     it = iter(col)

@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> dict:
     env = make_env(cfg, seed=seed)                       # Goldfish: 16 fish as one batched env
     q = make_q_network(cfg, env).to(device)              # QValueActor: writes action, action_value
     greedy = make_egreedy(cfg, env.action_spec)          # annealed epsilon, stepped by frames
-    collector = make_collector(cfg, env, TensorDictSequential(q, greedy))
+    collector = make_collector(cfg, env, TensorDictSequential(q, greedy), reuse_batch=True)  # each batch is stored at once
     buffer = make_buffer(cfg)
     learner = DQNLearner(q, env.action_spec, cfg)        # DQNLoss (double_dqn) + Hard/SoftUpdate + optimiser
     logger = make_logger(cfg, "DQN")

@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> dict:
     stages = TensorDictSequential(*[s for s in (planner, dyna, optimistic) if s is not None])
     start = int(cfg["planner"].get("start_frames") or 0)        # act on Q alone during a warm-up (authors' code)
     actor = PlanningSwitch(q, stages, ready=lambda: frames >= start)
-    collector = make_collector(cfg, env, TensorDictSequential(actor, greedy))
+    collector = make_collector(cfg, env, TensorDictSequential(actor, greedy), reuse_batch=True)  # each batch is stored at once
     logger = make_logger(cfg, "GATS")
     ucfg, wcfg, ecfg = cfg["updates"], cfg.get("world_model") or {}, cfg["eval"]
     q_schedule = UpdateSchedule(ucfg["update_every"], start=int(ucfg.get("learning_starts", 0)))

@@ -122,9 +122,10 @@ def collect_frames(
     fpb = min(int(frames_per_batch), frames)
     # One env: the collector's [1, T] batches are one contiguous stretch of time, which
     # the sequence sampler relies on. Random (not greedy) exploration type so the
-    # epsilon of the DQN actor applies.
+    # epsilon of the DQN actor applies. Each batch is copied into the buffer before the
+    # next, so the collector may hand out its own batch buffer (``return_same_td``).
     collector = Collector(env, actor, frames_per_batch=fpb, total_frames=-(-frames // fpb) * fpb,
-                          storing_device="cpu", auto_register_policy_transforms=False)
+                          storing_device="cpu", auto_register_policy_transforms=False, return_same_td=True)
     bar = tqdm(total=frames, unit="frame", desc=f"collect {game}", disable=not progress, dynamic_ncols=True,
                mininterval=0.1 if sys.stderr.isatty() else 30.0)
     stored = episodes = 0

@@ -144,7 +144,7 @@ def _set_ray_weight_sync_timeout(seconds: float) -> None:
         _ray._DIST_TIMEOUT = datetime.timedelta(seconds=seconds)
 
 
-def make_collector(cfg: dict, env, policy, *, frames_done: int = 0):
+def make_collector(cfg: dict, env, policy, *, frames_done: int = 0, reuse_batch: bool = False):
     """A TorchRL ``Collector`` of ``policy`` for what is left of ``collector.total_frames``
     after ``frames_done``, on ``collector.backend``:
 
@@ -159,6 +159,12 @@ def make_collector(cfg: dict, env, policy, *, frames_done: int = 0):
 
     Several workers yield one batch ``[workers, envs, frames_per_batch / (workers * envs)]``
     per iteration, every worker's share of it.
+
+    ``reuse_batch`` (``direct`` only): yield the collector's own batch buffer, which the next
+    batch overwrites, rather than a copy of it (TorchRL's ``return_same_td``). For loops that
+    consume each batch before asking for the next, as the trainers do (copied into the
+    replay buffer): it saves a copy of every batch, 57 MB of frames (``pixels`` and the next
+    ``pixels``) at Pong's 8 envs x 128 steps. A loop that keeps batches must leave it off.
     """
     c = cfg["collector"]
     backend, workers = collector_backend(cfg)
@@ -169,7 +175,7 @@ def make_collector(cfg: dict, env, policy, *, frames_done: int = 0):
                   # The policies here need no env transforms (a planner holds its own model env).
                   auto_register_policy_transforms=False)
     if backend == "direct":
-        return Collector(env, policy, track_traj_ids=False, **kwargs)
+        return Collector(env, policy, track_traj_ids=False, return_same_td=reuse_batch, **kwargs)
     seed = int(cfg.get("seed", 0))
     threads = c.get("worker_threads", 1)
     factories = [_EnvFactory(cfg, seed + 1000 * (i + 1), threads) for i in range(workers)]

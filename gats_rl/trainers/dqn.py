@@ -218,7 +218,8 @@ class DQNTrainer:
             self.logger.log_scalar(name, float(value), step=step)
 
     def _make_collector(self):
-        return make_collector(self.cfg, self.env, self.policy, frames_done=self.counters["frames"])
+        # Each batch is copied into the replay buffer before the next one is collected.
+        return make_collector(self.cfg, self.env, self.policy, frames_done=self.counters["frames"], reuse_batch=True)
 
     #: Policy outputs not stored in the replay buffer (the loss recomputes them).
     policy_output_keys = ("action_value", "chosen_action_value")

@@ -6,6 +6,7 @@ import torch
 from gats_rl.checkpoint import load_checkpoint, rng_state
 from gats_rl.config import load_config
 from gats_rl.envs import GoldfishLayout
+from gats_rl.trainers.builders import make_collector
 from gats_rl.trainers.dqn import DQNTrainer, TrainingInterrupted
 from tests.helpers import SMALL_GOLDFISH
 
@@ -57,6 +58,38 @@ def test_seeded_runs_repeat_exactly(tmp_path):
         assert torch.equal(p1, p2)
     t3, _ = _short_run(tmp_path / "c", "seed=1")
     assert not all(torch.equal(p1, p3) for p1, p3 in zip(t1.q.parameters(), t3.q.parameters()))
+
+
+def test_trainer_stores_the_same_data_from_the_reused_batch_buffer_as_from_copied_batches(tmp_path):
+    """The trainer's direct collector yields its own batch buffer, overwritten by the next
+    batch (``reuse_batch``): the buffer, the episodes and the weights must equal those of
+    a trainer whose collector yields a fresh copy of every batch."""
+
+    class CopyingTrainer(DQNTrainer):
+        def _make_collector(self):
+            return make_collector(self.cfg, self.env, self.policy, frames_done=self.counters["frames"])
+
+    cfg = small_cfg("collector.total_frames=4096")
+    reused = DQNTrainer(cfg, tmp_path / "reused")
+    reused.train()  # (each run draws from the global RNG its constructor seeded: one after the other)
+    copied = CopyingTrainer(cfg, tmp_path / "copied")
+    copied.train()
+    assert len(reused.buffer) == len(copied.buffer) == 4096
+    stored_r, stored_c = reused.buffer[:4096], copied.buffer[:4096]
+    assert set(stored_r.keys(True, True)) == set(stored_c.keys(True, True))
+    for key in stored_c.keys(True, True):
+        assert torch.equal(stored_r[key], stored_c[key]), key
+    assert reused.episode_log == copied.episode_log and len(reused.episode_log) > 10
+    for p1, p2 in zip(reused.q.parameters(), copied.q.parameters()):
+        assert torch.equal(p1, p2)
+    # (after the runs: stepping an env here would change what the run sees)
+    for same in (True, False):
+        it = iter(make_collector(cfg, reused.env, reused.policy, reuse_batch=same))
+        first = next(it)
+        first_obs = first["observation"].clone()
+        second = next(it)
+        assert (second is first) == same  # the reused buffer is overwritten in place
+        assert not torch.equal(second["observation"], first_obs) and torch.equal(first["observation"], first_obs) != same
 
 
 def _assert_equal_state(a, b, where=""):
