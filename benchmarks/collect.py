@@ -12,7 +12,8 @@ random actions, 84x84x4 uint8 output, frame skip 4):
       which the direct trainers turn off
   (d) the same on 2 workers: ``Collector(backend="process", num_collectors=2)`` as
       ``make_collector`` builds it (``collector.backend: process``), each worker running
-      half the envs (``auto`` backend, 1 thread), for 2+ envs
+      half the envs (``auto`` backend, 1 thread), for 2+ envs; and once more with each
+      worker pinned to its own core (``collector.pin_workers: true``)
 
 and reports (c) / max(a, b). Measurements are interleaved and repeated; the ratio of
 each round is taken against the best baseline of the same round, and its median (and
@@ -27,6 +28,7 @@ minute to the next. Writes ``benchmarks/results/collect.json``.
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -118,10 +120,11 @@ def bench_project(n_envs: int, seconds: float, backend: str, traj_ids: bool = Fa
     return rate
 
 
-def bench_two_workers(n_envs: int, seconds: float) -> float:
+def bench_two_workers(n_envs: int, seconds: float, pin: bool = False) -> float:
     """2 worker processes (TorchRL's ``MultiSyncCollector``), ``n_envs / 2`` envs each, built
     as the trainers build them (``collector.backend: process``: ``make_collector`` on the
-    ``dqn_pong`` preset, 1 intra-op and emulator thread per worker)."""
+    ``dqn_pong`` preset, 1 intra-op and emulator thread per worker; ``pin``: each worker
+    pinned to its own core, ``collector.pin_workers``)."""
     from torchrl.envs.utils import RandomPolicy
 
     from gats_rl.config import load_config
@@ -133,7 +136,8 @@ def bench_two_workers(n_envs: int, seconds: float) -> float:
     probe.close()
     cfg = load_config("dqn_pong", [f"env.num_envs={n_envs // 2}", "collector.backend=process",
                                    "collector.num_workers=2", f"collector.frames_per_batch={128 * n_envs}",
-                                   "collector.total_frames=1000000000", "collector.init_random_frames=0"])
+                                   "collector.total_frames=1000000000", "collector.init_random_frames=0",
+                                   f"collector.pin_workers={str(pin).lower()}"])
     col = make_collector(cfg, None, policy)
     it = iter(col)
     next(it)
@@ -308,7 +312,7 @@ def end_of_batch_table(args):
 
 COLUMNS = [
     Column("envs", "envs", "d", 4),
-    Column("pipeline", "pipeline", align="<", width=22),
+    Column("pipeline", "pipeline", align="<", width=24),
     Column("steps/s", "steps_per_s", ".0f", 9),
     Column("/ best of (a),(b)", "ratio_to_best_baseline", ".2f", 17),
     Column("min", "ratio_min", ".2f", 5),
@@ -347,6 +351,8 @@ def main():
         cases[(n, "gats_rl_auto_traj_ids")] = lambda n=n: bench_project(n, args.seconds, "auto", traj_ids=True)
         if n > 1 and n % 2 == 0:
             cases[(n, "gats_rl_2_workers")] = lambda n=n: bench_two_workers(n, args.seconds)
+            if hasattr(os, "sched_setaffinity") and len(os.sched_getaffinity(0)) >= 2:
+                cases[(n, "gats_rl_2_workers_pinned")] = lambda n=n: bench_two_workers(n, args.seconds, pin=True)
     samples, med = interleaved_medians(cases, args.repeats)
 
     rows = []

@@ -172,6 +172,7 @@ SCHEMA: dict[str, Any] = {
     "collector.init_random_frames": NONNEG_INT, "collector.num_workers": POS_INT,
     "collector.backend": Choice((None, "direct", "process", "ray")), "collector.sync_every": POS_INT,
     "collector.worker_threads": Number(1, integer=True, nullable=True), "collector.log_checksum": Flag(),
+    "collector.pin_workers": Flag(),
     "collector.ray.address": Text(nullable=True), "collector.ray.num_cpus": Number(1, integer=True, nullable=True),
     "collector.ray.num_cpus_per_worker": POS, "collector.ray.include_dashboard": Flag(),
     "collector.ray.memory_per_worker_gb": POS, "collector.ray.connect_timeout_s": POS,

@@ -7,7 +7,7 @@ import itertools
 
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torchrl.data import (
     Categorical,
@@ -253,3 +253,18 @@ TRAIN_FRAMES, TEST_FRAMES = 300, 200
 
 def make_member():
     return nn.Sequential(nn.Linear(2, 50), nn.ReLU(), nn.Linear(50, 4))
+
+
+class CoresProbe(TensorDictModuleBase):
+    """A last policy stage that writes ``"worker_cores"`` (int64 ``[*B, 1]``): the bit mask
+    of the cores the acting thread may run on, as a collector worker saw it."""
+
+    in_keys: list = []
+    out_keys = ["worker_cores"]
+
+    def forward(self, tensordict):
+        import os
+
+        mask = sum(1 << c for c in os.sched_getaffinity(0))
+        tensordict.set("worker_cores", torch.full((*tensordict.batch_size, 1), mask, dtype=torch.int64))
+        return tensordict

@@ -27,6 +27,7 @@ collector:
   backend: direct            # direct (this process) | process (TorchRL multi-process workers) | ray (Ray actors, pip install -e '.[ray]')
   sync_every: 1              # send the learner's weights to the workers every this many batches
   worker_threads: 1          # intra-op threads per worker (OMP_NUM_THREADS inside workers)
+  pin_workers: false         # choice: pin worker i to its own core(s) (Linux; process/ray backends)
   log_checksum: false        # write "policy_checksum" (sum of the acting policy's weights) into each transition
   ray:
     address: null            # null: start a local cluster; "auto" or "ray://host:10001": join an existing one

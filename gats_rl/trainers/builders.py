@@ -8,6 +8,7 @@ Each GATS builder returns the library object, or None when its config switch is 
 
 from __future__ import annotations
 
+import os
 import warnings
 from pathlib import Path
 
@@ -70,13 +71,19 @@ class _EnvFactory:
     (``collector.worker_threads``, default 1): small networks on several workers of a few
     cores only lose to threads that contend. For the same reason an Atari env's emulator
     threads (the ``vector`` backend's pool, ``env.atari.num_threads``) default to that
-    number in a worker, not to one per core: 2 workers on 2 cores would otherwise run 4."""
+    number in a worker, not to one per core: 2 workers on 2 cores would otherwise run 4.
 
-    def __init__(self, cfg, seed, threads: int | None = 1):
-        self.cfg, self.seed, self.threads = cfg, seed, threads
+    With ``index`` set (``collector.pin_workers``), the worker pins itself to its own
+    ``threads`` cores before it builds the env (see :func:`worker_cores`), so that the
+    threads it starts (emulator, intra-op) inherit them."""
+
+    def __init__(self, cfg, seed, threads: int | None = 1, index: int | None = None):
+        self.cfg, self.seed, self.threads, self.index = cfg, seed, threads, index
 
     def __call__(self):
         cfg = self.cfg
+        if self.index is not None:
+            os.sched_setaffinity(0, worker_cores(self.index, int(self.threads or 1)))
         if self.threads:
             torch.set_num_threads(int(self.threads))
             env_cfg = cfg["env"]
@@ -85,6 +92,19 @@ class _EnvFactory:
             if env_cfg["name"] != "goldfish" and atari.get("num_threads") is None and atari.get("backend") != "ale":
                 cfg = {**cfg, "env": {**env_cfg, "atari": {**atari, "num_threads": int(self.threads)}}}
         return make_env(cfg, seed=self.seed)
+
+
+def worker_cores(index: int, threads: int = 1, cores=None) -> set[int]:
+    """The cores worker ``index`` is pinned to under ``collector.pin_workers``: the next
+    ``threads`` of ``cores`` (default: those this process may run on), round-robin, so
+    that workers 0, 1, ... on a machine with at least ``workers * threads`` cores share none.
+
+    Why pin: on the 2-core VM of ``docs/benchmarks.md``, 2 Pong workers (4 envs, 1 emulator
+    thread each) collected 0.84 of ale-py's 8-env loop pinned against 0.81 unpinned (median
+    of 6 interleaved rounds); a worker's Python thread and its emulator thread hand each step
+    to each other, and on one core neither waits for the other core to wake."""
+    cores = sorted(os.sched_getaffinity(0) if cores is None else cores)
+    return {cores[(index * threads + j) % len(cores)] for j in range(threads)}
 
 
 #: ``collector.backend`` values: one process, TorchRL's multi-process collector, Ray actors.
@@ -105,6 +125,12 @@ def collector_backend(cfg: dict) -> tuple[str, int]:
     if backend != "direct" and int(c["frames_per_batch"]) % workers:
         raise ValueError(f"collector.frames_per_batch ({c['frames_per_batch']}) must be a multiple of "
                          f"collector.num_workers ({workers}): each worker collects an equal share of a batch")
+    if c.get("pin_workers"):
+        if backend == "direct":
+            raise ValueError("collector.pin_workers pins each collector worker process to its own cores; backend "
+                             "'direct' has no worker processes: use backend 'process' or 'ray', or pin_workers=false")
+        if not hasattr(os, "sched_setaffinity"):
+            raise ValueError("collector.pin_workers needs os.sched_setaffinity (Linux); set pin_workers=false here")
     if backend == "ray":
         import importlib.util
 
@@ -178,7 +204,8 @@ def make_collector(cfg: dict, env, policy, *, frames_done: int = 0, reuse_batch:
         return Collector(env, policy, track_traj_ids=False, return_same_td=reuse_batch, **kwargs)
     seed = int(cfg.get("seed", 0))
     threads = c.get("worker_threads", 1)
-    factories = [_EnvFactory(cfg, seed + 1000 * (i + 1), threads) for i in range(workers)]
+    pin = bool(c.get("pin_workers", False))
+    factories = [_EnvFactory(cfg, seed + 1000 * (i + 1), threads, index=i if pin else None) for i in range(workers)]
     if backend == "process":
         # (the multi-process collector takes no track_traj_ids: its workers always track them)
         return Collector(factories, policy, backend="process", num_collectors=workers, sync=True, **kwargs)

@@ -68,7 +68,8 @@ RESUMABLE_CHANGES = ("collector.total_frames", "logger", "checkpoint", "eval", "
                      # Where and how many workers collect is not what is learned: a run may
                      # resume on another backend or worker count.
                      "collector.backend", "collector.num_workers", "collector.sync_every",
-                     "collector.worker_threads", "collector.log_checksum", "collector.ray")
+                     "collector.worker_threads", "collector.pin_workers", "collector.log_checksum",
+                     "collector.ray")
 
 
 class TrainingInterrupted(RuntimeError):

@@ -7,6 +7,7 @@ carries)."""
 from __future__ import annotations
 
 import importlib.util
+import os
 
 import pytest
 import torch
@@ -137,6 +138,9 @@ def test_bad_collector_settings_say_what_is_allowed(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="dyna.enabled with collector.backend 'process' is not supported yet"):
         GATSTrainer(load_config("gats_goldfish", [*RUN, "collector.backend=process", "dyna.enabled=true"]),
                     tmp_path / "c")
+    with pytest.raises(ValueError, match="collector.pin_workers pins each collector worker .* backend 'direct' has no"):
+        DQNTrainer(load_config("dqn_goldfish", [*RUN, "collector.backend=direct", "collector.num_workers=1",
+                                                "collector.pin_workers=true"]), tmp_path / "e")
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
     with pytest.raises(ValueError, match=r"needs Ray, which is not installed: pip install -e '\.\[ray\]'"):
@@ -210,3 +214,42 @@ def test_a_workers_ale_backend_env_gets_no_emulator_threads(monkeypatch):
     env = _EnvFactory(cfg, seed=0, threads=1)()  # (the 'ale' backend refuses num_threads)
     assert env.backend_name == "ale" and env.num_threads is None
     env.close()
+
+
+def test_worker_cores_give_each_worker_its_own_cores_round_robin():
+    from gats_rl.trainers.builders import worker_cores
+
+    assert [worker_cores(i, 1, [0, 1]) for i in range(3)] == [{0}, {1}, {0}]
+    assert [worker_cores(i, 2, range(4)) for i in range(3)] == [{0, 1}, {2, 3}, {0, 1}]
+    assert worker_cores(1, 1, [5, 3]) == {5}  # the cores this process may use, in order
+    assert worker_cores(0, 3, [0, 1]) == {0, 1}  # more threads than cores: all of them
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux and 2 usable cores")
+@pytest.mark.parametrize("backend, pin", [("process", True), ("process", False),
+                                          pytest.param("ray", True, marks=needs_ray)])
+def test_pinned_workers_each_act_on_their_own_core(backend, pin):
+    """``collector.pin_workers``: each worker (process or Ray actor) pins itself before it
+    builds its env, so the thread that steps the env and runs the policy is on its core alone."""
+    from tensordict.nn import TensorDictSequential
+
+    from gats_rl.envs.factory import make_env
+    from gats_rl.trainers.builders import make_collector
+    from gats_rl.value import make_q_network
+    from tests.helpers import CoresProbe
+
+    cfg = load_config("dqn_goldfish", [*RUN, f"collector.backend={backend}", "collector.init_random_frames=0",
+                                       "collector.total_frames=64", f"collector.pin_workers={str(pin).lower()}"])
+    policy = TensorDictSequential(make_q_network(cfg, make_env(cfg, seed=0)), CoresProbe())
+    collector = make_collector(cfg, None, policy)
+    try:
+        data = next(iter(collector))
+    finally:
+        collector.shutdown()
+    seen = [data[w]["worker_cores"].unique().tolist() for w in range(2)]
+    cores = sorted(os.sched_getaffinity(0))
+    if pin:
+        assert seen == [[1 << cores[0]], [1 << cores[1]]]
+    else:
+        assert seen == [[sum(1 << c for c in cores)]] * 2
