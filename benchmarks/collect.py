@@ -5,9 +5,11 @@ random actions, 84x84x4 uint8 output, frame skip 4):
 
   (a) a plain gymnasium loop: AtariPreprocessing + FrameStackObservation
       (1 env: a bare loop; 2 envs: gymnasium's SyncVectorEnv and AsyncVectorEnv, the faster kept)
-  (b) ale-py's AtariVectorEnv (native C++ preprocessing, threaded)
+  (b) ale-py's AtariVectorEnv (native C++ preprocessing, threaded), as ale-py starts it and
+      with its threads pinned, one core each (``thread_affinity_offset=0``)
   (c) gats_rl's AtariEnv in a TorchRL ``Collector`` built by the trainers' own
       ``make_collector`` (``collector.backend: direct``; each env backend, and "auto"),
+      the ``vector`` backend once more with its threads pinned (``env.atari.pin_threads``),
       and once more with TorchRL's default trajectory-id tracking (``auto_traj_ids``),
       which the direct trainers turn off
   (d) the same on 2 workers: ``Collector(backend="process", num_collectors=2)`` as
@@ -15,7 +17,7 @@ random actions, 84x84x4 uint8 output, frame skip 4):
       half the envs (``auto`` backend, 1 thread), for 2+ envs; and once more with each
       worker pinned to its own core (``collector.pin_workers: true``)
 
-and reports (c) / max(a, b). Measurements are interleaved and repeated; the ratio of
+and reports (c) / max(a, b) (the best of both (b) settings). Measurements are interleaved and repeated; the ratio of
 each round is taken against the best baseline of the same round, and its median (and
 range) over the rounds is reported, since this VM's speed drifts by ±20% from one
 minute to the next. Writes ``benchmarks/results/collect.json``.
@@ -82,10 +84,11 @@ def bench_gym_loop(n_envs: int, seconds: float, vector: str = "sync") -> float:
     return rate
 
 
-def bench_ale_vector(n_envs: int, seconds: float) -> float:
+def bench_ale_vector(n_envs: int, seconds: float, pin: bool = False) -> float:
     from ale_py.vector_env import AtariVectorEnv
 
-    env = AtariVectorEnv("pong", n_envs, num_threads=n_envs, noop_max=30, repeat_action_probability=0.0)
+    env = AtariVectorEnv("pong", n_envs, num_threads=n_envs, noop_max=30, repeat_action_probability=0.0,
+                         thread_affinity_offset=0 if pin else -1)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
 
@@ -98,14 +101,14 @@ def bench_ale_vector(n_envs: int, seconds: float) -> float:
     return rate
 
 
-def bench_project(n_envs: int, seconds: float, backend: str, traj_ids: bool = False) -> float:
+def bench_project(n_envs: int, seconds: float, backend: str, traj_ids: bool = False, pin: bool = False) -> float:
     from torchrl.collectors import Collector
     from torchrl.envs.utils import RandomPolicy
 
     from gats_rl.envs import make_atari_env
     from gats_rl.trainers.builders import make_collector
 
-    env = make_atari_env("Pong", num_envs=n_envs, backend=backend)
+    env = make_atari_env("Pong", num_envs=n_envs, backend=backend, pin_threads=pin)
     env.set_seed(0)
     fpb = 128 * n_envs
     if traj_ids:  # TorchRL's defaults
@@ -346,8 +349,10 @@ def main():
         if n > 1:
             cases[(n, "gym_async")] = lambda n=n: bench_gym_loop(n, args.seconds, "async")
         cases[(n, "ale_vector")] = lambda n=n: bench_ale_vector(n, args.seconds)
+        cases[(n, "ale_vector_pinned")] = lambda n=n: bench_ale_vector(n, args.seconds, pin=True)
         for backend in ("auto", "ale", "vector"):
             cases[(n, f"gats_rl_{backend}")] = lambda n=n, b=backend: bench_project(n, args.seconds, b)
+        cases[(n, "gats_rl_vector_pinned")] = lambda n=n: bench_project(n, args.seconds, "vector", pin=True)
         cases[(n, "gats_rl_auto_traj_ids")] = lambda n=n: bench_project(n, args.seconds, "auto", traj_ids=True)
         if n > 1 and n % 2 == 0:
             cases[(n, "gats_rl_2_workers")] = lambda n=n: bench_two_workers(n, args.seconds)
@@ -359,7 +364,7 @@ def main():
     for n in args.envs:
         # The best baseline of each round: the faster of (a) and (b) in that round.
         base = [max(vs) for vs in zip(*(v for (m, name), v in samples.items()
-                                        if m == n and (name.startswith("gym") or name == "ale_vector")))]
+                                        if m == n and name.startswith(("gym", "ale_vector"))))]
         for (m, name), v in med.items():
             if m == n:
                 r = paired_ratios(samples[(m, name)], base)

@@ -166,6 +166,7 @@ SCHEMA: dict[str, Any] = {
     "env.atari.clip_rewards": Flag(), "env.atari.max_episode_frames": Number(1, integer=True, nullable=True),
     "env.atari.mode": Number(0, integer=True, nullable=True), "env.atari.difficulty": Number(0, integer=True, nullable=True),
     "env.atari.num_threads": Number(1, integer=True, nullable=True),
+    "env.atari.pin_threads": Flag(),
     "network.type": Choice(("nature_cnn", "mlp")), "network.num_cells": Items(POS_INT),
     "network.activation": Choice(("relu", "tanh", "elu")), "network.in_key": Text(),
     "collector.total_frames": POS_INT, "collector.frames_per_batch": POS_INT,

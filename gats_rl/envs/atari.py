@@ -160,13 +160,16 @@ class _VectorBackend:
     """ale-py's native vector env (C++ preprocessing, threaded)."""
 
     def __init__(self, rom, num_envs, action_names, full_action_space, *, noop_max, sticky, fire_reset,
-                 max_frames, frame_skip, num_threads=None):
+                 max_frames, frame_skip, num_threads=None, pin_threads=False):
         from ale_py.vector_env import AtariVectorEnv
 
         self.env = AtariVectorEnv(
             rom,
             num_envs,
             num_threads=vector_threads(num_envs, num_threads),
+            # ale-py pins its thread i to core (offset + i) % cores-of-the-machine: start at
+            # the first core this process may use (a worker pinned by collector.pin_workers).
+            thread_affinity_offset=min(os.sched_getaffinity(0)) if pin_threads else -1,
             frameskip=frame_skip,
             stack_num=_STACK,
             img_height=_FRAME,
@@ -298,7 +301,10 @@ class AtariEnv(EnvBase):
     Use :func:`make_atari_env` to build one; see the module docstring for backends.
     ``num_threads`` sets the ``"vector"`` backend's worker threads (``None``: one per
     usable core, at most one per env; :func:`vector_threads`); ``"auto"`` ignores it
-    when it picks ``"ale"``.
+    when it picks ``"ale"``. So does ``pin_threads``, which pins those threads, one core
+    each (ale-py's ``thread_affinity_offset``). Pinned, the collector at 8 Pong envs on
+    the 2-core VM of ``docs/benchmarks.md`` ran at 0.88 of ale-py's own loop, against
+    0.76 unpinned; leave it off where other jobs pin their threads to the same cores.
     """
 
     def __init__(
@@ -318,6 +324,7 @@ class AtariEnv(EnvBase):
         action_encoding: str = "categorical",
         backend: str = "auto",
         num_threads: int | None = None,
+        pin_threads: bool = False,
         device: torch.device | str = "cpu",
     ):
         info = atari_game_info(game)
@@ -336,6 +343,11 @@ class AtariEnv(EnvBase):
         if num_threads is not None and backend == "ale":
             raise ValueError(f"num_threads={num_threads!r} sets the 'vector' backend's worker threads; the 'ale' "
                              "backend steps its games in this thread (leave num_threads unset, or use 'vector')")
+        if pin_threads and backend == "ale":
+            raise ValueError("pin_threads pins the 'vector' backend's worker threads; the 'ale' backend steps its "
+                             "games in this thread (leave pin_threads off, or use 'vector')")
+        if pin_threads and not hasattr(os, "sched_getaffinity"):
+            raise ValueError("pin_threads needs os.sched_getaffinity (Linux); leave it off here")
         if backend == "auto":
             backend = "vector" if mode is None and difficulty is None and num_envs > 1 else "ale"
         if backend not in ("vector", "ale"):
@@ -345,6 +357,7 @@ class AtariEnv(EnvBase):
         threads = vector_threads(num_envs, num_threads)  # (checks a given value whatever the backend)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.num_threads = threads if backend == "vector" else None
+        self.pin_threads = bool(pin_threads) and backend == "vector"
         self.mode, self.difficulty = mode, difficulty
         self.action_names, full = _resolve_actions(info, action_set)
         self.action_encoding = action_encoding
@@ -369,7 +382,8 @@ class AtariEnv(EnvBase):
     def _make_backend(self, seed):
         if self.backend_name == "vector":
             return _VectorBackend(self.rom, self.batch_size[0], self.action_names, self._full_action_space,
-                                  num_threads=self.num_threads, **self._backend_kwargs)
+                                  num_threads=self.num_threads, pin_threads=self.pin_threads,
+                                  **self._backend_kwargs)
         return _ALEBackend(self.rom, self.batch_size[0], self.action_names, self._full_action_space,
                            mode=self.mode, difficulty=self.difficulty, seed=seed, **self._backend_kwargs)
 

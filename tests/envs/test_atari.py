@@ -179,6 +179,8 @@ def test_bad_arguments():
         AtariEnv("Pong", num_envs=2, num_threads=0)
     with pytest.raises(ValueError, match="num_threads=2 sets the 'vector' backend"):
         AtariEnv("Pong", backend="ale", num_threads=2)
+    with pytest.raises(ValueError, match="pin_threads pins the 'vector' backend's worker threads; the 'ale'"):
+        AtariEnv("Pong", backend="ale", pin_threads=True)
 
 
 def _threads_of_this_process() -> int:
@@ -209,3 +211,40 @@ def test_vector_backend_starts_the_worker_threads_it_says(num_envs, num_threads)
     del env
     gc.collect()
     assert with_env - _threads_of_this_process() == expected
+
+
+def _thread_cores() -> dict[str, str]:
+    """``Cpus_allowed_list`` of each thread of this process (Linux ``/proc``)."""
+    import os
+
+    out = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/status") as f:
+                out[tid] = next(line.split()[1] for line in f if line.startswith("Cpus_allowed_list"))
+        except FileNotFoundError:  # a thread that ended meanwhile
+            pass
+    return out
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir("/proc/self/task"), reason="reads thread affinity through Linux /proc")
+@pytest.mark.parametrize("pin", [True, False])
+def test_pin_threads_pins_each_emulator_thread_to_its_own_core(pin):
+    import gc
+    import os
+
+    warm = AtariEnv("Pong", num_envs=2, backend="vector", num_threads=1)  # threads started once per process
+    del warm
+    gc.collect()
+    before = _thread_cores()
+    env = AtariEnv("Pong", num_envs=4, backend="vector", num_threads=2, pin_threads=pin)
+    assert env.rollout(2).shape == (4, 2)
+    new = [cores for tid, cores in _thread_cores().items() if tid not in before]
+    assert len(new) == env.num_threads == min(2, os.cpu_count())
+    usable = sorted(os.sched_getaffinity(0))
+    if pin:  # one core each, from the first this process may use
+        assert sorted(new) == sorted(str(usable[i % len(usable)]) for i in range(len(new)))
+    else:
+        assert set(new) == {before[str(os.getpid())]}  # as this process's main thread
+    del env
+    gc.collect()
