@@ -15,7 +15,7 @@ env:
     fire_reset: false
     clip_rewards: true       # Mnih: rewards clipped to {-1, 0, 1}; the raw return is logged too
     num_threads: null        # choice: the `vector` backend's emulator threads; null = one per usable core (in a collector worker: collector.worker_threads)
-    pin_threads: false       # choice: pin those threads, one core each (0.88 against 0.76 of ale-py's loop at 8 envs on 2 cores: docs/benchmarks.md)
+    pin_threads: false       # choice: pin those threads, one core each (0.84 against 0.69 of ale-py's loop at 8 envs on 2 cores: docs/benchmarks.md)
     max_episode_frames: 108000   # 30 minutes of emulator frames
 network:
   type: nature_cnn           # Mnih: 32x8x8/4, 64x4x4/2, 64x3x3/1, 512 hidden

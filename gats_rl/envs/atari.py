@@ -303,8 +303,8 @@ class AtariEnv(EnvBase):
     usable core, at most one per env; :func:`vector_threads`); ``"auto"`` ignores it
     when it picks ``"ale"``. So does ``pin_threads``, which pins those threads, one core
     each (ale-py's ``thread_affinity_offset``). Pinned, the collector at 8 Pong envs on
-    the 2-core VM of ``docs/benchmarks.md`` ran at 0.88 of ale-py's own loop, against
-    0.76 unpinned; leave it off where other jobs pin their threads to the same cores.
+    the 2-core VM of ``docs/benchmarks.md`` ran at 0.84 of ale-py's own loop (pinned too),
+    against 0.69 unpinned; leave it off where other jobs pin their threads to the same cores.
     """
 
     def __init__(

@@ -99,10 +99,10 @@ def worker_cores(index: int, threads: int = 1, cores=None) -> set[int]:
     ``threads`` of ``cores`` (default: those this process may run on), round-robin, so
     that workers 0, 1, ... on a machine with at least ``workers * threads`` cores share none.
 
-    Why pin: on the 2-core VM of ``docs/benchmarks.md``, 2 Pong workers (4 envs, 1 emulator
-    thread each) collected 0.84 of ale-py's 8-env loop pinned against 0.81 unpinned (median
-    of 6 interleaved rounds); a worker's Python thread and its emulator thread hand each step
-    to each other, and on one core neither waits for the other core to wake."""
+    Why pin: a worker's Python thread and its emulator thread hand each step to each other,
+    and pinned they stay on one core with their data. The effect on the 2-core VM of
+    ``docs/benchmarks.md`` is small: 2 Pong workers (4 envs, 1 emulator thread each) collected
+    0.75–0.82 of ale-py's 8-env loop pinned against 0.77–0.80 unpinned."""
     cores = sorted(os.sched_getaffinity(0) if cores is None else cores)
     return {cores[(index * threads + j) % len(cores)] for j in range(threads)}
 
