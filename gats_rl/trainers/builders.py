@@ -131,6 +131,11 @@ def collector_backend(cfg: dict) -> tuple[str, int]:
                              "'direct' has no worker processes: use backend 'process' or 'ray', or pin_workers=false")
         if not hasattr(os, "sched_setaffinity"):
             raise ValueError("collector.pin_workers needs os.sched_setaffinity (Linux); set pin_workers=false here")
+    atari = (cfg.get("env") or {}).get("atari") or {}
+    if backend != "direct" and atari.get("pin_threads") and not c.get("pin_workers"):
+        raise ValueError(f"env.atari.pin_threads with collector.backend {backend!r} would pin every worker's "
+                         "emulator threads to the same first cores: set collector.pin_workers=true as well (each "
+                         "worker's threads then stay on its own cores), or env.atari.pin_threads=false")
     if backend == "ray":
         import importlib.util
 

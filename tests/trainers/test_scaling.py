@@ -141,6 +141,12 @@ def test_bad_collector_settings_say_what_is_allowed(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="collector.pin_workers pins each collector worker .* backend 'direct' has no"):
         DQNTrainer(load_config("dqn_goldfish", [*RUN, "collector.backend=direct", "collector.num_workers=1",
                                                 "collector.pin_workers=true"]), tmp_path / "e")
+    from gats_rl.trainers.builders import collector_backend
+
+    pong = ["collector.backend=process", "collector.num_workers=2", "env.atari.pin_threads=true"]
+    with pytest.raises(ValueError, match="env.atari.pin_threads with collector.backend 'process' would pin every"):
+        collector_backend(load_config("dqn_pong", pong))
+    assert collector_backend(load_config("dqn_pong", [*pong, "collector.pin_workers=true"])) == ("process", 2)
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
     with pytest.raises(ValueError, match=r"needs Ray, which is not installed: pip install -e '\.\[ray\]'"):
