@@ -69,7 +69,9 @@ RESUMABLE_CHANGES = ("collector.total_frames", "logger", "checkpoint", "eval", "
                      # resume on another backend or worker count.
                      "collector.backend", "collector.num_workers", "collector.sync_every",
                      "collector.worker_threads", "collector.pin_workers", "collector.log_checksum",
-                     "collector.ray")
+                     "collector.ray",
+                     # Nor which cores the emulator threads run on.
+                     "env.atari.pin_threads")
 
 
 class TrainingInterrupted(RuntimeError):
