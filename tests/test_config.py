@@ -47,7 +47,6 @@ def test_config_mismatch_names_differing_keys():
     check_config_compatible(a, load_config("dqn_goldfish", ["collector.total_frames=5"]), mutable=RESUMABLE_CHANGES)  # extending is fine
 
 
-
 def test_a_run_resumes_with_other_pinning_and_from_a_checkpoint_older_than_the_pinning_keys():
     """Which cores collect is not what is learned: ``collector.pin_workers`` and
     ``env.atari.pin_threads`` may change, or be missing from an older checkpoint's config."""
@@ -60,6 +59,9 @@ def test_a_run_resumes_with_other_pinning_and_from_a_checkpoint_older_than_the_p
         check_config_compatible(current, saved, mutable=RESUMABLE_CHANGES)
     with pytest.raises(ValueError, match="env.atari.frame_skip: checkpoint has 4, config has 3"):  # the rest of env.atari counts
         check_config_compatible(saved, load_config("dqn_pong", ["env.atari.frame_skip=3"]), mutable=RESUMABLE_CHANGES)
+
+
+def test_settings_added_later_resume_old_checkpoints_at_their_old_meaning():
     """A checkpoint written before ``world_model.autocast`` existed resumes when the config
     keeps the old behaviour, and not when it asks for a new one."""
     from gats_rl.trainers.gdm import ADDED_SETTINGS
