@@ -106,7 +106,7 @@ def bench_project(n_envs: int, seconds: float, backend: str, traj_ids: bool = Fa
     from torchrl.envs.utils import RandomPolicy
 
     from gats_rl.envs import make_atari_env
-    from gats_rl.trainers.builders import make_collector
+    from gats_rl.trainers.collectors import make_collector
 
     env = make_atari_env("Pong", num_envs=n_envs, backend=backend, pin_threads=pin)
     env.set_seed(0)
@@ -132,7 +132,7 @@ def bench_two_workers(n_envs: int, seconds: float, pin: bool = False) -> float:
 
     from gats_rl.config import load_config
     from gats_rl.envs import make_atari_env
-    from gats_rl.trainers.builders import make_collector
+    from gats_rl.trainers.collectors import make_collector
 
     probe = make_atari_env("Pong", num_envs=n_envs // 2)
     policy = RandomPolicy(probe.action_spec)
@@ -177,7 +177,7 @@ def bench_overhead(n_envs: int, seconds: float, pipeline: str) -> float:
     from torchrl.envs.utils import RandomPolicy
 
     from gats_rl.envs import make_atari_env
-    from gats_rl.trainers.builders import make_collector
+    from gats_rl.trainers.collectors import make_collector
 
     env = make_atari_env("Pong", num_envs=n_envs, backend="ale")
     env._backend = _StubEmulator(n_envs)

@@ -46,8 +46,8 @@ from _common import (
 )
 
 from gats_rl.config import load_config
-from gats_rl.trainers.builders import make_collector
-from gats_rl.trainers.gats import GATSTrainer
+from gats_rl.trainers.collectors import make_collector
+from gats_rl.trainers.loop import GATSTrainer
 
 CASES = {
     # name: (preset, overrides, frames per batch)

@@ -56,7 +56,7 @@ def _with(from_any, fn):
 
 
 def _dqn_pong():
-    from gats_rl.trainers.dqn import DQNTrainer
+    from gats_rl.trainers.loop import DQNTrainer
 
     trainer = DQNTrainer(load_config("dqn_pong", ["env.num_envs=1", "device=cpu", "logger.progress=false"]),
                          tempfile.mkdtemp())
@@ -65,7 +65,7 @@ def _dqn_pong():
 
 
 def _goldfish():
-    from gats_rl.trainers.gats import GATSTrainer
+    from gats_rl.trainers.loop import GATSTrainer
 
     trainer = GATSTrainer(load_config("gats_goldfish", ["planner.depth=1", "env.num_envs=4", "logger.progress=false",
                                                         "collector.init_random_frames=0"]), tempfile.mkdtemp())

@@ -284,19 +284,14 @@ def check_config_compatible(saved: dict, current: dict, *, mutable: tuple[str, .
     (e.g. ``collector.total_frames``: extending a run is allowed).
 
     ``added``: dotted settings introduced after older checkpoints were written, with the
-    value that their absence means (the behaviour those checkpoints were trained with);
-    a config (saved, or current when it is the run's own older ``config.yaml``) that lacks
-    one is compared as if it held that value."""
+    value that their absence means (the behaviour those checkpoints were trained with;
+    :func:`gats_rl.schema.absent_values`); a config (saved, or current when it is the
+    run's own older ``config.yaml``) that lacks one, in a section it has, is compared as if
+    it held that value."""
     if added:
-        saved, current = copy.deepcopy(saved), copy.deepcopy(current)
-        for cfg in (saved, current):
-            for dotted, value in added.items():
-                *parents, leaf = dotted.split(".")
-                node = cfg
-                for part in parents:
-                    node = node.get(part) if isinstance(node, dict) else None
-                if isinstance(node, dict) and leaf not in node:
-                    node[leaf] = value
+        from gats_rl.schema import fill_missing
+
+        saved, current = (fill_missing(copy.deepcopy(c), added) for c in (saved, current))
     diffs = _diff(saved, current, prefix)
     diffs = [d for d in diffs if not any(d[0] == m or d[0].startswith(m + ".") for m in mutable)]
     if diffs:

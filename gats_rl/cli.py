@@ -152,10 +152,7 @@ def _cmd_dqn(args, trainer: str = "dqn") -> int:
     if args.print_config:
         print(yaml.safe_dump(cfg, sort_keys=False))
         return 0
-    if trainer == "gats":
-        from gats_rl.trainers.gats import train_gats as train
-    else:
-        from gats_rl.trainers.dqn import train_dqn as train
+    from gats_rl.trainers.loop import train  # GATS, and DQN as the same loop without a planner
 
     if run_dir is None:
         lcfg = cfg["logger"]

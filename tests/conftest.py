@@ -86,7 +86,7 @@ def trained(data, tmp_path_factory):
 def dqn_run(tmp_path_factory):
     """A real (barely trained) DQNTrainer run on Pong, for --dqn and --policy."""
     with _threads(1):
-        from gats_rl.trainers.dqn import DQNTrainer
+        from gats_rl.trainers.loop import DQNTrainer
 
         run = tmp_path_factory.mktemp("dqn") / "run"
         cfg = load_config("dqn_pong", [

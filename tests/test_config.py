@@ -6,7 +6,7 @@ import pytest
 
 from gats_rl.checkpoint import check_config_compatible
 from gats_rl.config import available_presets, load_config, migrate_config
-from gats_rl.trainers.dqn import RESUMABLE_CHANGES
+from gats_rl.trainers.loop import RESUMABLE_CHANGES
 
 
 def test_presets_resolve_base_and_overrides():

@@ -65,7 +65,7 @@ def test_resuming_from_a_damaged_checkpoint_exits_2(tmp_path, capsys, damage):
 
 
 def test_trainers_validate_a_config_given_as_a_dict(tmp_path):
-    from gats_rl.trainers.dqn import DQNTrainer
+    from gats_rl.trainers.loop import DQNTrainer
 
     cfg = load_config("dqn_goldfish")
     cfg["buffer"]["batch_size"] = 0

@@ -6,8 +6,8 @@ import torch
 from gats_rl.checkpoint import load_checkpoint, rng_state
 from gats_rl.config import load_config
 from gats_rl.envs import GoldfishLayout
-from gats_rl.trainers.builders import make_collector
-from gats_rl.trainers.dqn import DQNTrainer, TrainingInterrupted
+from gats_rl.trainers.collectors import make_collector
+from gats_rl.trainers.loop import DQNTrainer, TrainingInterrupted
 from tests.helpers import SMALL_GOLDFISH
 
 SMALL = [
@@ -65,14 +65,10 @@ def test_trainer_stores_the_same_data_from_the_reused_batch_buffer_as_from_copie
     batch (``reuse_batch``): the buffer, the episodes and the weights must equal those of
     a trainer whose collector yields a fresh copy of every batch."""
 
-    class CopyingTrainer(DQNTrainer):
-        def _make_collector(self):
-            return make_collector(self.cfg, self.env, self.policy, frames_done=self.counters["frames"])
-
     cfg = small_cfg("collector.total_frames=4096")
     reused = DQNTrainer(cfg, tmp_path / "reused")
     reused.train()  # (each run draws from the global RNG its constructor seeded: one after the other)
-    copied = CopyingTrainer(cfg, tmp_path / "copied")
+    copied = DQNTrainer(cfg, tmp_path / "copied", reuse_batch=False)
     copied.train()
     assert len(reused.buffer) == len(copied.buffer) == 4096
     stored_r, stored_c = reused.buffer[:4096], copied.buffer[:4096]

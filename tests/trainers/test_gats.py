@@ -13,7 +13,7 @@ from gats_rl.cli import main
 from gats_rl.config import load_config
 from gats_rl.envs import TrueModelEnv
 from gats_rl.planners.dyna import transition_keys
-from gats_rl.trainers.gats import GATSTrainer
+from gats_rl.trainers.loop import GATSTrainer
 from tests.helpers import (
     SMALL_GDM,
     SMALL_GOLDFISH,  # noqa: E402
@@ -43,7 +43,7 @@ def test_gats_with_the_true_model_improves_its_return(tmp_path, extra):
         assert type(trainer.planner).__name__ == "UCTSearchPolicy" and trainer.planner.num_simulations == 20
     elif extra:
         assert summary["generated_buffer_size"] > 1000
-        batch = trainer._sample_batch()
+        batch = trainer.sample_batch()
         assert batch.shape == (64,) and set(batch.keys(True, True)) == set(transition_keys(["observation", "position"]))
         # The planner's tree is consumed by the Dyna stage: it never reaches the real replay buffer.
         stored = trainer.buffer.storage[: len(trainer.buffer)]
@@ -253,10 +253,9 @@ def test_uct_plans_on_the_learned_model_in_the_loop(tmp_path):
     the planner's keys from before the switch on."""
     args = _tiny_pong("collector.total_frames=128", "planner.type=uct", "planner.uct.num_simulations=5",
                       "planner.uct.max_depth=4")
-    trainer = GATSTrainer(load_config("gats_pong_cpu_short", args), tmp_path / "run")
     batches = []
-    after = trainer._after_batch
-    trainer._after_batch = lambda data: (batches.append(data.clone()), after(data))[1]
+    trainer = GATSTrainer(load_config("gats_pong_cpu_short", args), tmp_path / "run",
+                          on_batch=lambda _, data: batches.append(data.clone()))
     trainer.train()
     planned = [b for b in batches if bool(b["model_calls"].gt(0).any())]
     assert len(planned) == (128 - 96) // 16

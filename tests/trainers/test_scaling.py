@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from gats_rl.config import load_config
-from gats_rl.trainers.dqn import DQNTrainer, TrainingInterrupted
-from gats_rl.trainers.gats import GATSTrainer
+from gats_rl.trainers.loop import DQNTrainer, TrainingInterrupted
+from gats_rl.trainers.loop import GATSTrainer
 from tests.helpers import SMALL_GOLDFISH
 
 HAS_RAY = importlib.util.find_spec("ray") is not None
@@ -28,17 +28,22 @@ RUN = [*SMALL_GOLDFISH, "env.num_envs=4", "collector.frames_per_batch=64", "coll
 
 
 def recording(trainer_cls):
-    class Recording(trainer_cls):
-        """Keeps, per batch, the checksums the workers wrote and the learner's at that time."""
+    """A constructor of ``trainer_cls`` whose trainer keeps, per batch (``on_batch``), the
+    checksums the workers wrote and the learner's at that time, and calls its ``spies``."""
 
-        def _after_batch(self, data):
-            self.seen = getattr(self, "seen", [])
-            self.planned = getattr(self, "planned", []) + ["plan_value" in data.keys()]
-            self.seen.append((self.counters["batches"], data["policy_checksum"].reshape(-1).unique().tolist(),
-                              self.checksum.checksum()))
-            super()._after_batch(data)
+    def record(trainer, data):
+        trainer.planned.append("plan_value" in data.keys())
+        trainer.seen.append((trainer.counters["batches"], data["policy_checksum"].reshape(-1).unique().tolist(),
+                             trainer.checksum.checksum()))
+        for spy in trainer.spies:
+            spy(data)
 
-    return Recording
+    def make(*args, **kwargs):
+        trainer = trainer_cls(*args, on_batch=record, **kwargs)
+        trainer.seen, trainer.planned, trainer.spies = [], [], []
+        return trainer
+
+    return make
 
 
 def check_run(trainer, summary, total, sync_every):
@@ -120,12 +125,12 @@ def test_the_ray_weight_sync_waits_as_long_as_collector_ray_connect_timeout_s(mo
 
     from torchrl.weight_update import _ray
 
-    from gats_rl.trainers.builders import _set_ray_weight_sync_timeout
+    from gats_rl.trainers.collectors import set_ray_weight_sync_timeout
 
     # TorchRL's constant (60 s, unless a Ray test in this process already raised it)
     assert isinstance(_ray._DIST_TIMEOUT, datetime.timedelta)
     monkeypatch.setattr(_ray, "_DIST_TIMEOUT", datetime.timedelta(seconds=60))  # restored after the test
-    _set_ray_weight_sync_timeout(float(load_config("dqn_goldfish")["collector"]["ray"]["connect_timeout_s"]))
+    set_ray_weight_sync_timeout(float(load_config("dqn_goldfish")["collector"]["ray"]["connect_timeout_s"]))
     assert _ray._DIST_TIMEOUT == datetime.timedelta(seconds=300)
 
 
@@ -141,7 +146,7 @@ def test_bad_collector_settings_say_what_is_allowed(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="collector.pin_workers pins each collector worker .* backend 'direct' has no"):
         DQNTrainer(load_config("dqn_goldfish", [*RUN, "collector.backend=direct", "collector.num_workers=1",
                                                 "collector.pin_workers=true"]), tmp_path / "e")
-    from gats_rl.trainers.builders import collector_backend
+    from gats_rl.trainers.collectors import collector_backend
 
     pong = ["collector.backend=process", "collector.num_workers=2", "env.atari.pin_threads=true"]
     with pytest.raises(ValueError, match="env.atari.pin_threads with collector.backend 'process' would pin every"):
@@ -164,7 +169,6 @@ def test_gats_with_wasserstein_optimism_on_two_process_workers(tmp_path):
     trainer = recording(GATSTrainer)(load_config("gats_pong_cpu_short", args), tmp_path / "run")
     before = [p.detach().clone() for p in trainer.c_net.parameters()]
     seen_optimistic = []
-    after_batch = trainer._after_batch
 
     def spy(data):
         seen_optimistic.append(bool(data["policy_checksum"].ne(0).all()))
@@ -172,9 +176,8 @@ def test_gats_with_wasserstein_optimism_on_two_process_workers(tmp_path):
             action = data["action"].argmax(-1) if data["action"].shape[-1] == 6 else data["action"]
             assert torch.equal(action.reshape(-1), data["optimistic_value"].argmax(-1).reshape(-1))
             assert not torch.equal(data["optimistic_value"], data["plan_value"])
-        return after_batch(data)
 
-    trainer._after_batch = spy
+    trainer.spies.append(spy)
     summary = trainer.train()
     assert summary["frames"] == 192 and len(trainer.buffer) == 192
     worker = trainer.buffer[torch.arange(192)]["collector", "worker"]
@@ -199,31 +202,31 @@ def test_a_workers_atari_env_runs_as_many_emulator_threads_as_the_worker_threads
     emulator thread per core each, 4 threads on 2 cores."""
     import os
 
-    from gats_rl.trainers.builders import _EnvFactory
+    from gats_rl.trainers.collectors import EnvFactory
 
     monkeypatch.setattr(torch, "set_num_threads", lambda n: None)  # (it runs in this process here)
     overrides = ["env.num_envs=4", "collector.worker_threads=1"]
     if atari_threads is not None:
         overrides.append(f"env.atari.num_threads={atari_threads}")
     cfg = load_config("dqn_pong", overrides)
-    env = _EnvFactory(cfg, seed=0, threads=cfg["collector"]["worker_threads"])()
+    env = EnvFactory(cfg, seed=0, threads=cfg["collector"]["worker_threads"])()
     assert env.backend_name == "vector" and env.num_threads == min(expected, os.cpu_count())
     env.close()
     assert cfg["env"]["atari"]["num_threads"] == atari_threads  # the learner's config is left as it was
 
 
 def test_a_workers_ale_backend_env_gets_no_emulator_threads(monkeypatch):
-    from gats_rl.trainers.builders import _EnvFactory
+    from gats_rl.trainers.collectors import EnvFactory
 
     monkeypatch.setattr(torch, "set_num_threads", lambda n: None)
     cfg = load_config("dqn_pong", ["env.num_envs=2", "+env.atari.backend=ale"])
-    env = _EnvFactory(cfg, seed=0, threads=1)()  # (the 'ale' backend refuses num_threads)
+    env = EnvFactory(cfg, seed=0, threads=1)()  # (the 'ale' backend refuses num_threads)
     assert env.backend_name == "ale" and env.num_threads is None
     env.close()
 
 
 def test_worker_cores_give_each_worker_its_own_cores_round_robin():
-    from gats_rl.trainers.builders import worker_cores
+    from gats_rl.trainers.collectors import worker_cores
 
     assert [worker_cores(i, 1, [0, 1]) for i in range(3)] == [{0}, {1}, {0}]
     assert [worker_cores(i, 2, range(4)) for i in range(3)] == [{0, 1}, {2, 3}, {0, 1}]
@@ -241,7 +244,7 @@ def test_pinned_workers_each_act_on_their_own_core(backend, pin):
     from tensordict.nn import TensorDictSequential
 
     from gats_rl.envs.factory import make_env
-    from gats_rl.trainers.builders import make_collector
+    from gats_rl.trainers.collectors import make_collector
     from gats_rl.value import make_q_network
     from tests.helpers import CoresProbe
 

@@ -1,0 +1,144 @@
+"""A run folder and its lifecycle, written once for every job that trains: the DQN / GATS
+loop (:mod:`gats_rl.trainers.loop`), ``gats-rl gdm train`` (:mod:`gats_rl.trainers.gdm`)
+and the Goldfish study.
+
+A run folder holds ``config.yaml``, ``checkpoint.pt`` with its ``state/<version>/``
+folders (one atomic state: :func:`gats_rl.checkpoint.save_run_state`), the logger's
+files under ``logs/`` and the job's outputs. :class:`RunFolder` is what a job does with
+it, in order:
+
+1. ``RunFolder(path, cfg, resume=...)``: a new run refuses a folder that holds a
+   checkpoint; a resumed one loads ``checkpoint.pt`` (``weights_only=True``), removes
+   what a killed save left behind, brings the checkpoint's config up to the current
+   schema and refuses settings that changed, except ``mutable`` ones
+   (:attr:`RunFolder.state`);
+2. :meth:`seed`: torch's and numpy's global RNGs from ``seed``;
+3. (the job builds its parts, then restores them from :attr:`state`)
+4. :meth:`resumed_at`: the RNG states of the checkpoint back, and the logs cut back to
+   its step, so that no step is logged twice;
+5. :meth:`write_config`; then :meth:`log` while the job runs, and :meth:`save` at
+   every checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.record.loggers import get_logger
+
+from gats_rl.checkpoint import (
+    atomic_write_text,
+    check_config_compatible,
+    clean_run_dir,
+    load_checkpoint,
+    portable_paths,
+    recover_dir,
+    save_run_state,
+    set_rng_state,
+    state_folder,
+    truncate_scalar_logs,
+)
+from gats_rl.config import migrate_config
+from gats_rl.schema import absent_values
+
+__all__ = ["RunFolder"]
+
+
+class RunFolder:
+    """One run's folder: its resume guard, checkpoint, config, logs and outputs.
+
+    Args:
+        path: the folder (created if need be).
+        cfg: the run's validated config.
+        resume: continue from ``checkpoint.pt`` in ``path``.
+        mutable: dotted settings that may differ between the checkpoint and ``cfg``
+            (``collector.total_frames``: a run may be extended).
+        require_checkpoint: with ``resume``, a folder without ``checkpoint.pt`` is an
+            error; otherwise the run starts again from step 0, and what it logged
+            before (and what a killed save left) goes.
+
+    Attributes:
+        state: the checkpoint's state, its config migrated and checked, or None for a
+            run that starts at step 0.
+    """
+
+    def __init__(self, path: str | Path, cfg: dict, *, resume: bool = False, mutable: Iterable[str] = (),
+                 require_checkpoint: bool = False):
+        self.path, self.cfg = Path(path), cfg
+        self.state: dict | None = None
+        self._logger = None
+        ckpt = self.checkpoint_path
+        if resume and require_checkpoint and not ckpt.exists():
+            raise ValueError(f"--resume: {self.path} holds no checkpoint.pt")
+        if not resume and ckpt.exists():
+            raise FileExistsError(f"{self.path} already holds a checkpoint; resume it or choose another run dir")
+        if resume and ckpt.exists():
+            state = load_checkpoint(ckpt)
+            clean_run_dir(self.path, keep=state.get("folders"))  # what a killed save left behind
+            state["config"] = migrate_config(state["config"])
+            check_config_compatible(state["config"], cfg, mutable=tuple(mutable), added=absent_values())
+            self.state = state
+        elif resume:
+            # Killed before its first checkpoint: the run starts again from step 0, so
+            # what it logged before goes (and what a killed save left behind).
+            clean_run_dir(self.path, keep={})
+            truncate_scalar_logs(self.path / "logs", -1)
+        self.path.mkdir(parents=True, exist_ok=True)
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.path / "checkpoint.pt"
+
+    # ------------------------------------------------------------------ RNG and resume
+    def seed(self) -> int:
+        """Seeds torch's and numpy's global RNGs with ``cfg["seed"]``; returns it."""
+        seed = int(self.cfg["seed"])
+        torch.manual_seed(seed)
+        np.random.seed(seed)
+        return seed
+
+    def resumed_at(self, step: int) -> None:
+        """After the job restored its parts from :attr:`state`: the checkpoint's RNG states
+        back, and the rows logged after ``step`` (logged again from here) dropped."""
+        set_rng_state(self.state["rng"])
+        truncate_scalar_logs(self.path / "logs", step)
+
+    def folder(self, name: str) -> Path | None:
+        """Where the checkpoint keeps its folder ``name`` (older runs kept it at ``RUN/name``), or None."""
+        if self.state.get("folders") is not None:
+            return state_folder(self.path, self.state, name)
+        legacy = recover_dir(self.path / name)
+        return legacy if legacy.exists() else None
+
+    def save(self, state: dict, folders: dict[str, Callable[[Path], None]] | None = None) -> None:
+        """``checkpoint.pt`` holding ``state``, with ``folders`` (name -> writer) as one atomic state."""
+        save_run_state(self.path, state, folders)
+
+    # ------------------------------------------------------------------ files
+    def write_config(self) -> None:
+        """``config.yaml`` (atomically: ``--resume`` reads it)."""
+        import yaml
+
+        atomic_write_text(self.path / "config.yaml", yaml.safe_dump(self.cfg, sort_keys=False))
+
+    def write_json(self, name: str, record: dict, path_keys: Iterable[str] = ()) -> None:
+        """``record`` as ``name``, its ``path_keys`` relative to the folder (committed results
+        must not carry the absolute paths of the machine that made them)."""
+        atomic_write_text(self.path / name, json.dumps(portable_paths(record, self.path, tuple(path_keys)), indent=2))
+
+    # ------------------------------------------------------------------ logs
+    @property
+    def logger(self):
+        """The ``torchrl.record.loggers`` logger of ``logger.backend`` under ``logs/`` (None: no logger)."""
+        if self._logger is None:
+            backend = self.cfg["logger"]["backend"]
+            self._logger = get_logger(backend, logger_name=str(self.path), experiment_name="logs") if backend else None
+        return self._logger
+
+    def log(self, name: str, value, step: int) -> None:
+        if self.logger is not None:
+            self.logger.log_scalar(name, float(value), step=step)
