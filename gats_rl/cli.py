@@ -152,11 +152,9 @@ def _cmd_dqn(args, trainer: str = "dqn") -> int:
     if args.print_config:
         print(yaml.safe_dump(cfg, sort_keys=False))
         return 0
-    from gats_rl.trainers.loop import train  # GATS, and DQN as the same loop without a planner
+    from gats_rl.trainers.loop import default_run_dir, train  # GATS, and DQN as the same loop without a planner
 
-    if run_dir is None:
-        lcfg = cfg["logger"]
-        run_dir = Path(lcfg.get("log_dir", "runs")) / f"{lcfg.get('exp_name', 'dqn')}-{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = run_dir or default_run_dir(cfg)
     print(f"gats-rl {trainer}: {cfg['env']['name']}, writing to {run_dir}", flush=True)
     summary = train(cfg, run_dir, resume=bool(args.resume))
     print(json.dumps(summary, indent=2))

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from typing import Any
 
 __all__ = ["ConfigError", "validate_config", "SCHEMA", "Setting", "Number", "Choice", "Flag", "Text", "Items", "AnyOf",
-           "defaults", "absent_values", "fill_missing"]
+           "defaults", "absent_values", "fill_missing", "with_defaults"]
 
 
 class ConfigError(ValueError):
@@ -293,6 +293,12 @@ def defaults() -> dict:
 def absent_values() -> dict:
     """dotted key -> what the key's absence means in an older checkpoint's config."""
     return {k: v.absent_value for k, v in SCHEMA.items() if isinstance(v, Setting)}
+
+
+def with_defaults(section: str, values: dict) -> dict:
+    """A copy of the section ``section`` (``"world_model"``) of a config, with the schema's
+    defaults of the keys it lacks: for the parts that take one section, not a whole config."""
+    return fill_missing({section: copy.deepcopy(values)}, defaults())[section]
 
 
 #: Sections that only some configs of a section's job have (an Atari env's ``atari``):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from utils import make_trainer, plot_curves  # noqa: E402
+from transfer_utils import make_trainer, plot_curves  # noqa: E402
 
 from gats_rl.config import load_config  # noqa: E402
 

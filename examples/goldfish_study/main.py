@@ -23,7 +23,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from utils import plot_layout  # noqa: E402
+from goldfish_study_utils import plot_layout  # noqa: E402
 
 from gats_rl.config import load_config  # noqa: E402
 from gats_rl.envs.factory import goldfish_layout  # noqa: E402

@@ -12,7 +12,6 @@ in :mod:`gats_rl.world_model.evaluate`.
 from __future__ import annotations
 
 import copy
-import json
 import sys
 import time
 from collections.abc import Callable
@@ -21,21 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
-from gats_rl.checkpoint import (
-    atomic_save,
-    atomic_write_text,
-    check_config_compatible,
-    clean_run_dir,
-    load_checkpoint,
-    portable_paths,
-    rng_state,
-    set_rng_state,
-    truncate_scalar_logs,
-)
-from gats_rl.config import migrate_config
+from gats_rl.checkpoint import rng_state
 from gats_rl.data.frames import load_frame_buffer
 from gats_rl.data.samplers import gdm_batch_from_sequences, sample_sequences
 from gats_rl.models import (
@@ -44,20 +31,14 @@ from gats_rl.models import (
     gdm_rollout,
 )
 from gats_rl.schema import validate_config
+from gats_rl.trainers.run import RunFolder
 from gats_rl.world_model.learner import WorldModelLearner
-from gats_rl.world_model.plots import _real_fake_grid, plot_training_curves
+from gats_rl.world_model.plots import plot_training_curves, real_fake_grid
 
-__all__ = ["GDMTrainer", "GDMDivergenceError", "train_gdm", "RESUMABLE_CHANGES", "ADDED_SETTINGS"]
+__all__ = ["GDMTrainer", "GDMDivergenceError", "train_gdm", "RESUMABLE_CHANGES"]
 
 #: Settings that may change between a GDM checkpoint and its resumed run.
 RESUMABLE_CHANGES = ("train.iterations", "logger", "checkpoint", "guard", "device")
-#: Settings added after the first checkpoints were written, and what their absence means.
-ADDED_SETTINGS = {"world_model.model.generator_final_skip": False, "world_model.autocast": None,
-                  "world_model.model.generator_output": "frame", "world_model.loss.change_weight": 1.0,
-                  "world_model.loss.change_threshold": 0.05, "world_model.loss.pixel_clip": None, "world_model.loss.change_mask": "target",
-                  "world_model.loss.ghost_weight": None,
-                  "world_model.rp_class_shares": None,
-                  "world_model.rp_prior_correction": False}
 
 
 class GDMDivergenceError(RuntimeError):
@@ -91,22 +72,12 @@ class GDMTrainer:
     def __init__(self, cfg: dict, run_dir: str | Path, data_dir: str | Path | None = None,
                  test_data_dir: str | Path | None = None, *, resume: bool = False,
                  loss_hook: Callable[[int, TensorDict], None] | None = None):
-        import yaml
-
         self.cfg = validate_config(copy.deepcopy(cfg))
-        self.run_dir = Path(run_dir)
+        self.run = RunFolder(run_dir, self.cfg, resume=resume, mutable=RESUMABLE_CHANGES, require_checkpoint=True)
+        self.run_dir = self.run.path
         self.loss_hook = loss_hook
-        ckpt = self.run_dir / "checkpoint.pt"
-        if resume and not ckpt.exists():
-            raise ValueError(f"--resume: {self.run_dir} holds no checkpoint.pt")
-        if not resume and ckpt.exists():
-            raise FileExistsError(f"{self.run_dir} already holds a checkpoint; resume it or choose another run dir")
-        if resume:
-            clean_run_dir(self.run_dir)  # what a killed save left behind
-        state = load_checkpoint(ckpt) if resume else None
+        state = self.run.state
         if state is not None:
-            state["config"] = migrate_config(state["config"])
-            check_config_compatible(state["config"], self.cfg, mutable=RESUMABLE_CHANGES, added=ADDED_SETTINGS)
             data_dir = data_dir or state["data"]["train"]
             test_data_dir = test_data_dir or state["data"]["test"]
         if data_dir is None:
@@ -121,19 +92,16 @@ class GDMTrainer:
                                  f"{self.meta['num_actions']}")
         else:
             self.test_buffer = self.buffer
-        seed = int(cfg.get("seed", 0))
-        torch.manual_seed(seed)
-        np.random.seed(seed)
+        seed = self.run.seed()
         self.num_actions = int(self.meta["num_actions"])
         # The networks, losses, optimisers and update step of the online GATS loop.
-        self.device = torch.device(self.cfg.get("device") or "cpu")
+        self.device = torch.device(self.cfg["device"] or "cpu")
         self.learner = WorldModelLearner(self.cfg["world_model"], self.num_actions, device=self.device)
         self.generator, self.critic, self.rp = self.learner.networks
         o = self.cfg["world_model"]["optim"]
         self._base_lrs = [float(o[k]["lr"]) for k in ("generator", "critic", "reward_predictor")]
         self.counters = {"iteration": 0, "rollbacks": 0, "lr_scale": 1.0, "wall_time": 0.0,
                          "last_good_iteration": 0}
-        self._logger = None
         # The fixed test batch: same windows at every image/test log, and on resume.
         g = torch.Generator().manual_seed(seed + 1)
         n_test = int(self.cfg["logger"]["test_sequences"])
@@ -142,13 +110,11 @@ class GDMTrainer:
                                       generator=g).to(self.device)
         if state is not None:
             self._load_state(state)
-            set_rng_state(state["rng"])
-            # Rows logged after the checkpoint are logged again from here: drop them.
-            truncate_scalar_logs(self.run_dir / "logs", self.counters["iteration"])
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(self.run_dir / "config.yaml", yaml.safe_dump(self.cfg, sort_keys=False))
-        atomic_write_text(self.run_dir / "run.json", json.dumps(self._data_info(), indent=2))
-        self._good = self._snapshot()
+            self.run.resumed_at(self.counters["iteration"])
+        self.run.write_config()
+        self.run.write_json("run.json", self._data_info())
+        #: The last good state, in memory: what a rollback restores (see the class docstring).
+        self.good = self.snapshot()
 
     # ------------------------------------------------------------------ state
     def _data_info(self) -> dict:
@@ -156,26 +122,32 @@ class GDMTrainer:
                 "num_actions": self.num_actions, "action_names": list(self.meta["action_names"]),
                 "game": self.meta["game"], "mode": self.meta["mode"], "difficulty": self.meta["difficulty"]}
 
-    def _nets_and_optims(self) -> dict:
-        return self.learner.modules()
-
-    def _snapshot(self) -> dict:
-        """A deep copy of everything a rollback restores."""
-        snap = {k: copy.deepcopy(v.state_dict()) for k, v in self._nets_and_optims().items()}
+    def snapshot(self) -> dict:
+        """A deep copy of everything a rollback restores (the learner's networks and optimisers)."""
+        snap = {k: copy.deepcopy(v.state_dict()) for k, v in self.learner.modules().items()}
         snap["iteration"] = self.counters["iteration"]
         return snap
 
-    def _restore(self, snap: dict) -> None:
-        for k, v in self._nets_and_optims().items():
+    def init_weights_from(self, state: dict) -> None:
+        """The generator's, critic's and RP's weights of another run's checkpoint ``state``
+        (not its optimisers': a transfer starts a new optimisation); also the new last good state."""
+        modules = self.learner.modules()
+        for key in ("generator", "critic", "reward_predictor"):
+            modules[key].load_state_dict(state[key])
+        self.good = self.snapshot()
+
+    def restore(self, snap: dict) -> None:
+        """Back to a :meth:`snapshot`."""
+        for k, v in self.learner.modules().items():
             v.load_state_dict(copy.deepcopy(snap[k]))
         self.counters["iteration"] = snap["iteration"]
 
     def state_dict(self) -> dict:
         return {"config": self.cfg, "data": self._data_info(), "counters": dict(self.counters), "rng": rng_state(),
-                **{k: v.state_dict() for k, v in self._nets_and_optims().items()}}
+                **{k: v.state_dict() for k, v in self.learner.modules().items()}}
 
     def _load_state(self, state: dict) -> None:
-        for k, v in self._nets_and_optims().items():
+        for k, v in self.learner.modules().items():
             v.load_state_dict(state[k])
         self.counters.update(state["counters"])
         # The learning rates the guard has reached (a checkpoint written after the last
@@ -183,21 +155,12 @@ class GDMTrainer:
         self._apply_lr_scale()
 
     def save(self) -> None:
-        atomic_save(self.state_dict(), self.run_dir / "checkpoint.pt")
+        self.run.save(self.state_dict())
 
     # ------------------------------------------------------------------ logging
-    @property
-    def logger(self):
-        if self._logger is None:
-            backend = self.cfg["logger"].get("backend", "csv")
-            self._logger = get_logger(backend, logger_name=str(self.run_dir), experiment_name="logs") \
-                if backend else None
-        return self._logger
-
     def _log(self, values: dict, step: int) -> None:
-        if self.logger is not None:
-            for name, value in values.items():
-                self.logger.log_scalar(name, float(value), step=step)
+        for name, value in values.items():
+            self.run.log(name, value, step)
 
     def _say(self, msg: str, bar=None) -> None:
         (bar.write if bar is not None else print)(msg)
@@ -231,18 +194,18 @@ class GDMTrainer:
         it = self.counters["iteration"]
         self.counters["rollbacks"] += 1
         n, limit = self.counters["rollbacks"], int(self.cfg["guard"]["max_rollbacks"])
-        self._restore(self._good)
+        self.restore(self.good)
         self.counters["lr_scale"] *= float(self.cfg["guard"].get("lr_factor", 1.0))
         self._apply_lr_scale()
         self._log({"guard/rollback": n, "guard/diverged_at": it}, it)
-        good = self._good["iteration"]
+        good = self.good["iteration"]
         where = f"the last good checkpoint (iteration {good})" if good else "the initial state (iteration 0)"
         msg = f"divergence at iteration {it}: {reason}; rolled back to {where}, rollback {n}/{limit}"
         self._say(msg, bar)
         if n > limit:
             self.save_if_any()
             raise GDMDivergenceError(f"training diverged {n} times (guard.max_rollbacks = {limit}); last: {reason}. "
-                                     f"The last good state (iteration {self._good['iteration']}) is in "
+                                     f"The last good state (iteration {self.good['iteration']}) is in "
                                      f"{self.run_dir / 'checkpoint.pt'}. Lower the learning rates or raise the "
                                      f"guard thresholds.")
 
@@ -255,10 +218,10 @@ class GDMTrainer:
 
     def save_if_any(self) -> None:
         """Writes the last good state as the checkpoint (models as they were then)."""
-        cur = self._snapshot()
-        self._restore(self._good)
+        cur = self.snapshot()
+        self.restore(self.good)
         self.save()
-        self._restore(cur)
+        self.restore(cur)
 
     # ------------------------------------------------------------------ test / images
     @torch.no_grad()
@@ -296,7 +259,7 @@ class GDMTrainer:
         fake, target, _ = self._rollout_test(batch)
         n = min(int(self.cfg["logger"]["image_sequences"]), fake.shape[0])
         path = self.run_dir / "images" / f"iter_{self.counters['iteration']:07d}.png"
-        _real_fake_grid(frames_from_gdm(target[:n]).cpu(), frames_from_gdm(fake[:n]).cpu(), path,
+        real_fake_grid(frames_from_gdm(target[:n]).cpu(), frames_from_gdm(fake[:n]).cpu(), path,
                         title=f"iteration {self.counters['iteration']}: real (top) / generated (bottom)")
         return path
 
@@ -341,16 +304,15 @@ class GDMTrainer:
                 if img_every and (it % img_every == 0 or it == total):
                     self.write_images()
                 if (ckpt_every and it % ckpt_every == 0) or it == total:
-                    if self.cfg["logger"].get("backend", "csv") == "csv":
+                    if self.cfg["logger"]["backend"] == "csv":
                         plot_training_curves(self.run_dir)
                     self.save()
-                    self._good = self._snapshot()
+                    self.good = self.snapshot()
                     self.counters["last_good_iteration"] = it
         finally:
             bar.close()
         summary = self.summary()
-        with open(self.run_dir / "summary.json", "w") as f:  # paths relative to the run folder
-            json.dump(portable_paths(summary, self.run_dir, ("run_dir", "data", "test_data")), f, indent=2)
+        self.run.write_json("summary.json", summary, ("run_dir", "data", "test_data"))
         return summary
 
     def summary(self) -> dict:

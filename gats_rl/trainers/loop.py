@@ -82,12 +82,17 @@ from gats_rl.trainers.builders import (
     update_bonus_network,
     updates_earned,
 )
-from gats_rl.trainers.collectors import WeightChecksum, collector_backend, label_workers, make_collector
+from gats_rl.trainers.collectors import (
+    WeightChecksum,
+    collector_backend,
+    label_workers,
+    make_collector,
+)
 from gats_rl.trainers.run import RunFolder
 from gats_rl.value.dqn import DQNLearner, make_q_network
 
 __all__ = ["GATSParts", "build_parts", "GATSTrainer", "DQNTrainer", "train", "TrainingInterrupted",
-           "RESUMABLE_CHANGES", "plot_returns"]
+           "RESUMABLE_CHANGES", "plot_returns", "default_run_dir", "log_phase_timings"]
 
 #: Settings that may change between a checkpoint and its resumed run.
 RESUMABLE_CHANGES = ("collector.total_frames", "logger", "checkpoint", "eval", "run_dir", "device",
@@ -329,13 +334,15 @@ class GATSTrainer:
         k, self.counters["update_credit"] = updates_earned(self.counters["update_credit"], frames, n,
                                                            float(self.cfg["updates"]["update_every"]),
                                                            self.learning_starts)
-        losses = []
+        losses, c_losses = [], []
         for _ in range(k):
             batch = self.sample_batch()
             losses.append(self.learner.update(batch))
             self.counters["updates"] += 1
             if self.bonus is not None:
-                update_bonus_network(self.bonus, self.c_learner, batch)
+                c_losses.append(update_bonus_network(self.bonus, self.c_learner, batch))
+        if c_losses:
+            self.run.log("optimism/loss", float(torch.stack(c_losses).mean()), frames)
         if not losses:
             return None
         loss = float(torch.stack(losses).mean())
@@ -562,9 +569,24 @@ def plot_returns(episode_log, eval_log, path, title="") -> None:
     plt.close(fig)
 
 
+def log_phase_timings(run: RunFolder, step: int) -> dict[str, float]:
+    """Total seconds per phase timed with ``torchrl._utils.timeit`` (as the example trainers
+    do), printed and logged under ``time/<phase>``; returns them."""
+    from torchrl._utils import timeit
+
+    timings = {k: v for k, v in timeit.todict(percall=False).items() if v > 0}
+    for name, seconds in timings.items():
+        run.log(f"time/{name}", seconds, step)
+    print("time per phase:", ", ".join(f"{k} {v:.2f} s" for k, v in sorted(timings.items())))
+    return timings
+
+
+def default_run_dir(cfg: dict) -> Path:
+    """``<logger.log_dir>/<logger.exp_name>-<date>-<time>``: a new run's folder when none is given."""
+    lcfg = cfg["logger"]
+    return Path(lcfg.get("log_dir", "runs")) / f"{lcfg.get('exp_name', 'dqn')}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
 def train(cfg: dict, run_dir: str | Path | None = None, *, resume: bool = False, **kwargs) -> dict:
     """Builds a :class:`GATSTrainer` (DQN without a ``planner`` section) and trains it; returns its summary."""
-    if run_dir is None:
-        lcfg = cfg["logger"]
-        run_dir = Path(lcfg.get("log_dir", "runs")) / f"{lcfg.get('exp_name', 'dqn')}-{time.strftime('%Y%m%d-%H%M%S')}"
-    return GATSTrainer(cfg, run_dir, resume=resume, **kwargs).train()
+    return GATSTrainer(cfg, run_dir or default_run_dir(cfg), resume=resume, **kwargs).train()

@@ -26,7 +26,7 @@ from gats_rl.objectives import (
 )
 from gats_rl.value.dqn import load_dqn_policy
 from gats_rl.world_model.learner import load_world_model
-from gats_rl.world_model.plots import _plot_eval, _plt
+from gats_rl.world_model.plots import plot_eval, pyplot
 
 __all__ = ["evaluate_gdm", "plot_rollouts", "rollout_grid_size"]
 
@@ -183,7 +183,7 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
         written["q_relative_deviation"] = portable_paths(written["q_relative_deviation"], out_dir, ("dqn",))
     with open(out_dir / "eval.json", "w") as f:
         json.dump(written, f, indent=2)
-    _plot_eval(result, out_dir)
+    plot_eval(result, out_dir)
     return result
 
 
@@ -259,7 +259,7 @@ def plot_rollouts(run_dir: str | Path, data_dir: str | Path, out: str | Path, *,
     frames = frames_from_gdm(gdm_rollout(gen, stack, actions, noise=noise, past_actions=past))
     names = state["data"]["action_names"]
 
-    plt = _plt()
+    plt = pyplot()
     w, h = rollout_grid_size(sequences, length)
     fig = plt.figure(figsize=(w / 100, h / 100), dpi=100)
     for i in range(sequences):

@@ -5,7 +5,6 @@ and the GATS loop (online, :class:`~gats_rl.trainers.gats.GATSTrainer`) use."""
 from __future__ import annotations
 
 import contextlib
-import copy
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -37,6 +36,7 @@ from gats_rl.objectives import (
     make_gdm_optimizers,
     make_reward_predictor_optimizer,
 )
+from gats_rl.schema import with_defaults
 
 __all__ = ["WorldModelLearner", "build_world_model", "load_world_model", "autocast_context", "AUTOCAST_DTYPES",
            "cpu_has_native_bf16"]
@@ -44,10 +44,10 @@ __all__ = ["WorldModelLearner", "build_world_model", "load_world_model", "autoca
 
 def build_world_model(cfg: dict, num_actions: int) -> tuple[GDMGenerator, GDMCritic, RewardPredictor]:
     """The generator, critic and RP described by ``cfg["model"]`` of a ``world_model`` section."""
-    m = cfg["model"]
+    m = with_defaults("world_model", cfg)["model"]
     gen = GDMGenerator(num_actions, noise_dim=int(m["noise_dim"]), action_seq_len=int(m["action_seq_len"]),
-                       channels=tuple(m["generator_channels"]), final_skip=bool(m.get("generator_final_skip", False)),
-                       output=m.get("generator_output", "frame"))
+                       channels=tuple(m["generator_channels"]), final_skip=bool(m["generator_final_skip"]),
+                       output=m["generator_output"])
     critic = GDMCritic(num_actions, action_seq_len=int(m["action_seq_len"]), channels=tuple(m["critic_channels"]),
                        hidden=tuple(m["critic_hidden"]), n_power_iterations=int(m["critic_power_iterations"]))
     rp = RewardPredictor(num_actions, num_cells=tuple(m["rp_num_cells"]), hidden=tuple(m["rp_hidden"]))
@@ -136,10 +136,10 @@ class WorldModelLearner:
                    "opt_rp": "opt_reward_predictor"}
 
     def __init__(self, cfg: dict, num_actions: int, *, device: torch.device | str = "cpu"):
-        self.cfg = copy.deepcopy(cfg)
+        self.cfg = with_defaults("world_model", cfg)  # (a copy)
         self.num_actions = num_actions
         self.device = torch.device(device)
-        self.autocast = self.cfg.get("autocast")
+        self.autocast = self.cfg["autocast"]
         autocast_context(self.autocast, self.device)  # validates the name
         if self.autocast == "bfloat16" and self.device.type == "cpu" and not cpu_has_native_bf16():
             warnings.warn(
@@ -147,19 +147,19 @@ class WorldModelLearner:
                 f"(torch reports {torch.backends.cpu.get_cpu_capability()}): bf16 is emulated there and a GDM "
                 "step was measured 18x slower than float32; set world_model.autocast=null",
                 RuntimeWarning, stacklevel=2)
-        kind = self.cfg["sampler"].get("type", "recency")
+        kind = self.cfg["sampler"]["type"]
         if kind not in ("recency", "uniform"):
             raise ValueError(f"sampler.type must be 'recency' or 'uniform', got {kind!r}")
-        which = self.cfg.get("rp_transitions", "all")
+        which = self.cfg["rp_transitions"]
         if which not in ("all", "first"):
             raise ValueError(f"rp_transitions must be 'all' or 'first', got {which!r}")
-        shares = self.cfg.get("rp_class_shares")
+        shares = self.cfg["rp_class_shares"]
         # Validated here, by the sampler that will use them.
         self.rp_class_shares = None if shares is None else RewardClassSampler(shares).shares.tolist()
         self.generator, self.critic, self.reward_predictor = (
             m.to(device) for m in build_world_model(self.cfg, num_actions))
         lcfg, o = self.cfg["loss"], self.cfg["optim"]
-        if lcfg.get("change_mask", "target") == "either" and lcfg.get("ghost_weight") is not None:
+        if lcfg["change_mask"] == "either" and lcfg["ghost_weight"] is not None:
             # The Pong preset sets ghost_weight, so `change_mask=either` alone would meet
             # GDMLoss's library-level error; say which keys to type instead.
             raise ValueError(f"world_model.loss.change_mask=either weighs a ghost change as change_weight, and "
@@ -167,14 +167,14 @@ class WorldModelLearner:
                              "world_model.loss.ghost_weight=null (or keep change_mask=target and set ghost_weight)")
         self.gdm_loss = GDMLoss(self.generator, self.critic, rollout_steps=int(lcfg["rollout_steps"]),
                                 lambda_l1=float(lcfg["lambda_l1"]), lambda_l2=float(lcfg["lambda_l2"]),
-                                lambda_adv=float(lcfg.get("lambda_adv", 1.0)),
-                                detach_rollout=bool(lcfg.get("detach_rollout", False)),
-                                change_weight=float(lcfg.get("change_weight", 1.0)),
-                                change_threshold=float(lcfg.get("change_threshold", 0.05)),
-                                change_mask=str(lcfg.get("change_mask", "target")),
-                                ghost_weight=lcfg.get("ghost_weight"),
-                                pixel_clip=lcfg.get("pixel_clip"))
-        self.rp_loss = RewardPredictorLoss(self.reward_predictor, class_weights=lcfg.get("rp_class_weights")).to(device)
+                                lambda_adv=float(lcfg["lambda_adv"]),
+                                detach_rollout=bool(lcfg["detach_rollout"]),
+                                change_weight=float(lcfg["change_weight"]),
+                                change_threshold=float(lcfg["change_threshold"]),
+                                change_mask=str(lcfg["change_mask"]),
+                                ghost_weight=lcfg["ghost_weight"],
+                                pixel_clip=lcfg["pixel_clip"])
+        self.rp_loss = RewardPredictorLoss(self.reward_predictor, class_weights=lcfg["rp_class_weights"]).to(device)
         self.opt_generator, self.opt_critic = make_gdm_optimizers(
             self.generator, self.critic,
             generator_lr=float(o["generator"]["lr"]), generator_betas=tuple(o["generator"]["betas"]),
@@ -215,10 +215,10 @@ class WorldModelLearner:
     def _recency(self) -> dict:
         """The ``sampler`` section as :class:`~gats_rl.data.RecencySampler` weights (none for ``uniform``)."""
         s = self.cfg["sampler"]
-        if s.get("type", "recency") != "recency":
+        if s["type"] != "recency":
             return {"half_life": None, "power": None, "uniform_mix": 0.0}
-        return {"half_life": s.get("half_life"), "power": s.get("power"),
-                "uniform_mix": float(s.get("uniform_mix", 0.0))}
+        return {"half_life": s["half_life"], "power": s["power"],
+                "uniform_mix": float(s["uniform_mix"])}
 
     def sample_rp(self, buffer, generator: torch.Generator | None = None) -> TensorDictBase | None:
         """The RP's own transitions when ``rp_class_shares`` is set (as many as
@@ -226,8 +226,8 @@ class WorldModelLearner:
         recency weights within a class), else None (the RP trains on the windows)."""
         if self.rp_class_shares is None:
             return None
-        per_window = self.gdm_loss.rollout_steps if self.cfg.get("rp_transitions", "all") == "all" else 1
-        correct = self.cfg.get("rp_prior_correction", False)
+        per_window = self.gdm_loss.rollout_steps if self.cfg["rp_transitions"] == "all" else 1
+        correct = self.cfg["rp_prior_correction"]
         batch = sample_reward_classes(buffer, int(self.cfg["batch_size"]) * per_window, self.rp_class_shares,
                                       generator=generator, **self._recency(),
                                       adjustment_key=self.rp_loss.tensor_keys.logit_adjustment if correct else None)
@@ -236,7 +236,7 @@ class WorldModelLearner:
     def rp_batch(self, seqs: TensorDictBase) -> TensorDictBase:
         """The transitions of the windows the RP trains on (``rp_transitions``: all, or the first of each)."""
         tr = seqs[:, self.history:]
-        if self.cfg.get("rp_transitions", "all") == "first":
+        if self.cfg["rp_transitions"] == "first":
             tr = tr[:, :1]
         return tr.reshape(-1)
 

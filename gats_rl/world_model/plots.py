@@ -12,10 +12,10 @@ from gats_rl.models import (
     REWARD_CLASSES,
 )
 
-__all__ = ["plot_training_curves", "read_scalar_csv"]
+__all__ = ["plot_training_curves", "read_scalar_csv", "real_fake_grid", "plot_eval", "pyplot"]
 
 
-def _plt():
+def pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
@@ -49,7 +49,7 @@ def plot_training_curves(run_dir: str | Path, out: str | Path | None = None) -> 
     run = Path(run_dir)
     if not read_scalar_csv(run, "train/l2")[0]:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 5, figsize=(21, 3.6))
     for ax, metric, what in zip(axes[:3], ("l1", "l2", "l2_changed"), ("", "", " on the changed pixels")):
         for name, style, label in ((f"train/{metric}", "--", "train"), (f"test/{metric}", "-", "test"),
@@ -81,10 +81,10 @@ def plot_training_curves(run_dir: str | Path, out: str | Path | None = None) -> 
     return path
 
 
-def _real_fake_grid(real: torch.Tensor, fake: torch.Tensor, path: Path, title: str = "") -> None:
+def real_fake_grid(real: torch.Tensor, fake: torch.Tensor, path: Path, title: str = "") -> None:
     """``real``/``fake`` uint8 ``[N, k, H, W]`` -> PNG with, per sequence, the real row
     over the generated row, columns = rollout steps."""
-    plt = _plt()
+    plt = pyplot()
     n, k = real.shape[:2]
     fig, axes = plt.subplots(2 * n, k, figsize=(1.3 * k, 1.35 * 2 * n), squeeze=False)
     for i in range(n):
@@ -104,8 +104,8 @@ def _real_fake_grid(real: torch.Tensor, fake: torch.Tensor, path: Path, title: s
     plt.close(fig)
 
 
-def _plot_eval(result: dict, out_dir: Path) -> None:
-    plt = _plt()
+def plot_eval(result: dict, out_dir: Path) -> None:
+    plt = pyplot()
     steps = np.arange(1, result["steps"] + 1)
     changed = result.get("changed")
     panels = [("l1", result, "whole frame"), ("l2", result, "whole frame")]

@@ -7,7 +7,7 @@ EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "gdm_domain_transfe
 sys.path.insert(0, str(EXAMPLE))
 
 import main as transfer_main  # noqa: E402
-from utils import make_trainer  # noqa: E402
+from transfer_utils import make_trainer  # noqa: E402
 
 from gats_rl.config import load_config  # noqa: E402
 

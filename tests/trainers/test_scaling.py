@@ -13,8 +13,7 @@ import pytest
 import torch
 
 from gats_rl.config import load_config
-from gats_rl.trainers.loop import DQNTrainer, TrainingInterrupted
-from gats_rl.trainers.loop import GATSTrainer
+from gats_rl.trainers.loop import DQNTrainer, GATSTrainer, TrainingInterrupted
 from tests.helpers import SMALL_GOLDFISH
 
 HAS_RAY = importlib.util.find_spec("ray") is not None

@@ -35,9 +35,7 @@ def make_trainer(cfg: dict, phase: str, name: str, *, init_from: Path | None = N
                          resume=resume)
     if init_from is not None and not resume:
         state = load_checkpoint(init_from)  # weights_only=True; a damaged file is a clear error
-        for key in ("generator", "critic", "reward_predictor"):
-            trainer._nets_and_optims()[key].load_state_dict(state[key])
-        trainer._good = trainer._snapshot()
+        trainer.init_weights_from(state)
     return trainer
 
 

@@ -1,6 +1,6 @@
 """Builders for the Goldfish study example: the layout figure.
 
-    python examples/goldfish_study/utils.py docs/goldfish_layout.png    # redraw the docs' layout picture
+    python examples/goldfish_study/goldfish_study_utils.py docs/goldfish_layout.png    # redraw the docs' layout picture
 """
 
 from __future__ import annotations
