@@ -152,7 +152,10 @@ def _cmd_dqn(args, trainer: str = "dqn") -> int:
     if args.print_config:
         print(yaml.safe_dump(cfg, sort_keys=False))
         return 0
-    from gats_rl.trainers.loop import default_run_dir, train  # GATS, and DQN as the same loop without a planner
+    from gats_rl.trainers.loop import (  # GATS, and DQN as the same loop without a planner
+        default_run_dir,
+        train,
+    )
 
     run_dir = run_dir or default_run_dir(cfg)
     print(f"gats-rl {trainer}: {cfg['env']['name']}, writing to {run_dir}", flush=True)
