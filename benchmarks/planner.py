@@ -45,7 +45,8 @@ from _common import (
 from tensordict import TensorDict
 from torchrl.data import OneHot
 
-from gats_rl.envs import GATSWorldModelEnv, frames_to_uint8
+from gats_rl.conversions import frames_from_gdm
+from gats_rl.envs import GATSWorldModelEnv
 from gats_rl.models import (
     GDMGenerator,
     RewardPredictor,
@@ -93,7 +94,7 @@ def floor_plan(stack, gen, rp, qnet, num_actions, depth, gamma, chunk, autocast)
             rewards.append(logits.argmax(-1).float() - 1)
         frame = torch.cat(frames)
         ret = ret.repeat_interleave(num_actions) + gamma**d * torch.cat(rewards)
-        stacks = torch.cat([rep[:, 1:], frames_to_uint8(frame).unsqueeze(1)], 1)
+        stacks = torch.cat([rep[:, 1:], frames_from_gdm(frame).unsqueeze(1)], 1)
     qv = torch.cat([qnet(stacks[i:j]) for i, j in _chunks(stacks.shape[0], chunk)])
     ret = ret + gamma**depth * qv.max(-1).values
     return ret.view(num_actions, -1).max(-1).values
@@ -111,7 +112,7 @@ def node_by_node(stack, gen, rp, qnet, num_actions, depth, gamma, autocast):
             with autocast():
                 f = gen(s, eye[a : a + 1])
                 r = float(rp(s, eye[a : a + 1], f).argmax(-1)) - 1
-            nxt = torch.cat([s[:, 1:], frames_to_uint8(f).unsqueeze(1)], 1)
+            nxt = torch.cat([s[:, 1:], frames_from_gdm(f).unsqueeze(1)], 1)
             best = max(best, r + gamma * value(nxt, d + 1))
         return best
 

@@ -292,8 +292,13 @@ def _cmd_collect(args) -> int:
     from gats_rl.data.frames import collect_frames
 
     atari = {"action_set": args.action_set} if args.action_set else None
+    dqn = None
+    if args.policy not in ("random", "tracker"):  # a `gats-rl dqn` run dir
+        from gats_rl.value import load_dqn_policy
+
+        dqn = load_dqn_policy(args.policy)
     meta = collect_frames(args.game, args.frames, args.out, mode=args.mode, difficulty=args.difficulty,
-                          policy=args.policy, eps=args.eps, seed=args.seed, atari=atari)
+                          policy=args.policy, dqn=dqn, eps=args.eps, seed=args.seed, atari=atari)
     print(json.dumps({k: v for k, v in meta.items() if k != "episode_returns_raw"}, indent=2))
     print(f"buffer: {Path(args.out) / 'buffer'}")
     return 0

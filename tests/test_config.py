@@ -64,8 +64,10 @@ def test_a_run_resumes_with_other_pinning_and_from_a_checkpoint_older_than_the_p
 def test_settings_added_later_resume_old_checkpoints_at_their_old_meaning():
     """A checkpoint written before ``world_model.autocast`` existed resumes when the config
     keeps the old behaviour, and not when it asks for a new one."""
-    from gats_rl.trainers.gdm import ADDED_SETTINGS
+    from gats_rl.schema import absent_values
     from gats_rl.trainers.gdm import RESUMABLE_CHANGES as GDM_RESUMABLE
+
+    ADDED_SETTINGS = absent_values()  # the schema's entries say what an absent key meant
 
     current = load_config("gdm_pong")
     old = load_config("gdm_pong")
@@ -126,7 +128,7 @@ def test_configs_of_the_older_schema_migrate_to_the_current_one():
                "guard": gdm["guard"], "logging": {"backend": "csv", "log_interval": 25},
                "checkpoint": {"interval": 250}}
     new = migrate_config(old_gdm)
-    # rp_class_shares and rp_prior_correction came after that schema (the trainers' ADDED_SETTINGS give its old meaning).
+    # rp_class_shares and rp_prior_correction came after that schema (the schema's absent_values give its old meaning).
     later = {k: v for k, v in gdm["world_model"].items() if k not in ("rp_class_shares", "rp_prior_correction")}
     assert new["world_model"] == later and new["train"] == {"iterations": 3000}
     assert new["logger"] == {"backend": "csv", "log_interval": 25} and new["checkpoint"] == {"every_iterations": 250}

@@ -95,3 +95,29 @@ def test_every_schema_key_is_read_by_some_preset_or_named_in_the_code():
                     stack.append((key + ".", v))
     missing = [k for k in SCHEMA if k not in seen and k not in optional and not k.endswith("sampler.power")]
     assert not missing, missing
+
+
+def test_schema_defaults_fill_the_sections_a_config_has_and_no_others():
+    """One home per setting: a config that lacks a key gets the schema's default, in the
+    sections it has (sections below them, such as ``planner.uct``, are created), never in
+    a section it lacks; a value it gives is kept."""
+    import copy
+
+    cfg = load_config("gats_goldfish", ["planner.max_tree_bytes=1000"])
+    del cfg["planner"]["uct"], cfg["dyna"]["num"], cfg["collector"]["ray"]
+    out = validate_config(copy.deepcopy(cfg))
+    assert out["planner"]["uct"] == {"num_simulations": 20, "max_depth": 10, "exploration": "puct", "c": None,
+                                     "prior_temperature": 1.0, "backup": "max", "action_rule": "max_value"}
+    assert out["dyna"]["num"] == 4 and out["collector"]["ray"]["connect_timeout_s"] == 300
+    assert out["planner"]["max_tree_bytes"] == 1000  # given: kept
+    assert "world_model" not in out and "atari" not in out["env"] and "q_prime" not in load_config("dqn_goldfish")
+    assert "planner" not in load_config("dqn_goldfish")  # DQN: no planner section is invented
+
+
+def test_every_schema_default_is_a_value_its_key_allows():
+    from gats_rl.schema import Flag, Setting, absent_values, defaults
+
+    bad = {k: v.default for k, v in SCHEMA.items() if isinstance(v, Setting) and not v.ok(v.default)}
+    assert not bad, bad
+    assert len(defaults()) > 50 and defaults().keys() == absent_values().keys()
+    assert Setting(Flag(), True, absent=False).absent_value is False and Setting(Flag(), True).absent_value is True

@@ -18,7 +18,6 @@ from tqdm.auto import tqdm
 
 from gats_rl.data.persist import load_buffer, save_buffer
 from gats_rl.data.replay import make_replay_buffer
-from gats_rl.value.dqn import load_dqn_policy
 
 __all__ = ["collect_frames", "load_frame_buffer", "STORED_KEYS"]
 
@@ -46,6 +45,7 @@ def collect_frames(
     mode: int | None = None,
     difficulty: int | None = None,
     policy: str = "random",
+    dqn: tuple | None = None,
     eps: float | None = None,
     seed: int = 0,
     atari: dict | None = None,
@@ -57,9 +57,9 @@ def collect_frames(
     ``policy`` is ``"random"`` (uniform actions), ``"tracker"`` (Pong only: the scripted
     :class:`~gats_rl.envs.pong_objects.PongTracker`, which moves toward the ball read
     from the frame, with probability ``eps`` of a random action, default 0.1), or a DQN
-    run directory (its greedy Q
-    network, with probability ``eps`` of a random action; default: the run's
-    ``eval.eps``). With a DQN, the env settings (action set, frame skip, ...) come
+    run directory, whose greedy Q network and config the caller loads and passes as
+    ``dqn`` (:func:`gats_rl.value.load_dqn_policy`; ``data`` stays below ``value``),
+    with probability ``eps`` of a random action (default: the run's ``eval.eps``). With a DQN, the env settings (action set, frame skip, ...) come
     from the DQN's config so that its actions mean the same; ``mode``/``difficulty``
     still override them (the paper's domain transfer collects Mode 1 / Difficulty 1
     frames with a DQN trained on the defaults).
@@ -84,7 +84,10 @@ def collect_frames(
     if policy == "tracker" and str(game).lower() != "pong":
         raise ValueError(f"the tracker policy reads Pong's ball and paddle from the frames; it cannot play {game!r}")
     if policy not in ("random", "tracker"):
-        q, dqn_cfg = load_dqn_policy(policy)
+        if dqn is None:
+            raise ValueError(f"policy {policy!r} is neither 'random' nor 'tracker': for a DQN run directory pass its "
+                             f"(q, config) as dqn=gats_rl.value.load_dqn_policy({str(policy)!r})")
+        q, dqn_cfg = dqn
         if dqn_cfg["env"]["name"].lower() != str(game).lower():
             raise ValueError(f"the DQN in {policy!r} was trained on {dqn_cfg['env']['name']!r}, not {game!r}")
         atari = {**(dqn_cfg["env"].get("atari") or {}), **atari}

@@ -10,7 +10,7 @@ from gats_rl.envs.atari import (
     available_games,
     make_atari_env,
 )
-from gats_rl.envs.gdm_env import GATSWorldModelEnv, frames_to_uint8
+from gats_rl.envs.gdm_env import GATSWorldModelEnv
 from gats_rl.envs.goldfish import ACTION_DELTAS, ACTION_NAMES, GoldfishEnv, GoldfishLayout
 from gats_rl.envs.true_model import GoldfishTrueModel, TrueModelEnv
 
@@ -27,5 +27,4 @@ __all__ = [
     "TrueModelEnv",
     "GoldfishTrueModel",
     "GATSWorldModelEnv",
-    "frames_to_uint8",
 ]

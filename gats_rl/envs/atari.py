@@ -35,8 +35,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
-from gats_rl.actions import decode_actions
-from gats_rl.envs.goldfish import _done_spec
+from gats_rl.conversions import decode_actions
+from gats_rl.envs.specs import done_spec
 
 __all__ = ["AtariEnv", "make_atari_env", "atari_game_info", "available_games", "REDUCED_ACTION_SETS"]
 
@@ -414,7 +414,7 @@ class AtariEnv(EnvBase):
             shape=(n,),
             device=dev,
         )
-        self.full_done_spec = _done_spec((n,), dev)
+        self.full_done_spec = done_spec((n,), dev)
 
     def _set_seed(self, seed: int | None):
         self._pending_seed = seed

@@ -15,12 +15,10 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.data import Bounded, Categorical, Composite, OneHot, TensorSpec, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
-__all__ = ["GATSWorldModelEnv", "frames_to_uint8"]
+from gats_rl.conversions import frames_from_gdm
+from gats_rl.envs.specs import done_spec
 
-
-def frames_to_uint8(frame: torch.Tensor) -> torch.Tensor:
-    """A generated frame in ``[-1, 1]`` as the uint8 ``0..255`` frames the real env gives."""
-    return ((frame.clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8)
+__all__ = ["GATSWorldModelEnv"]
 
 
 class GATSWorldModelEnv(ModelBasedEnvBase):
@@ -85,11 +83,7 @@ class GATSWorldModelEnv(ModelBasedEnvBase):
             {pixels_key: Bounded(0, 255, shape=self.frame_shape, dtype=torch.uint8, device=self.device)},
             device=self.device)
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        self.full_done_spec = Composite(
-            {k: Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
-             for k in ("done", "terminated", "truncated")},
-            device=self.device,
-        )
+        self.full_done_spec = done_spec(device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         # A model has no start state of its own: planning starts from real states.
@@ -114,7 +108,7 @@ class GATSWorldModelEnv(ModelBasedEnvBase):
         if frame.dim() == td.get(self.pixels_key).dim() - 1:
             frame = frame.unsqueeze(-3)
         stack = td.get(self.pixels_key)
-        nxt = torch.cat([stack[..., 1:, :, :], frames_to_uint8(frame)], dim=-3)
+        nxt = torch.cat([stack[..., 1:, :, :], frames_from_gdm(frame)], dim=-3)
         reward = td.get("reward").to(torch.float32)
         if reward.shape == tensordict.batch_size:
             reward = reward.unsqueeze(-1)

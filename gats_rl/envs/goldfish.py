@@ -23,7 +23,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
-from gats_rl.actions import decode_actions
+from gats_rl.conversions import decode_actions
+from gats_rl.envs.specs import done_spec
 
 __all__ = ["GoldfishLayout", "GoldfishEnv", "ACTION_NAMES", "ACTION_DELTAS", "OBSERVATIONS", "REWARD_TIMINGS"]
 
@@ -231,16 +232,6 @@ class GoldfishLayout:
         return img
 
 
-def _done_spec(batch_shape, device) -> Composite:
-    """done / terminated / truncated, each bool ``[*batch_shape, 1]``."""
-    return Composite(
-        {k: Categorical(2, shape=(*batch_shape, 1), dtype=torch.bool, device=device)
-         for k in ("done", "terminated", "truncated")},
-        shape=batch_shape,
-        device=device,
-    )
-
-
 class GoldfishEnv(EnvBase):
     """Batched Goldfish-and-gold-bucket gridworld.
 
@@ -311,7 +302,7 @@ class GoldfishEnv(EnvBase):
             device=self.device,
         )
         self.reward_spec = Unbounded(shape=(*bs, 1), dtype=torch.float32, device=self.device)
-        self.full_done_spec = _done_spec(bs, self.device)
+        self.full_done_spec = done_spec(bs, self.device)
 
     # The true model, exposed for world-model envs and value iteration.
     def transition(self, position: torch.Tensor, action: torch.Tensor):

@@ -15,8 +15,9 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, OneHot, TensorSpec, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
-from gats_rl.actions import decode_actions
+from gats_rl.conversions import decode_actions
 from gats_rl.envs.goldfish import GoldfishEnv, GoldfishLayout
+from gats_rl.envs.specs import done_spec
 
 __all__ = ["TrueModelEnv", "GoldfishTrueModel"]
 
@@ -57,11 +58,7 @@ class TrueModelEnv(ModelBasedEnvBase):
         self.observation_spec = observation_spec.to(self.device)
         self.action_spec = action_spec.to(self.device)
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        self.full_done_spec = Composite(
-            {k: Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
-             for k in ("done", "terminated", "truncated")},
-            device=self.device,
-        )
+        self.full_done_spec = done_spec(device=self.device)
         # The model reads its whole observation back as state: TorchRL's state spec says
         # so, and it is what a planner carries from node to node.
         self.state_spec = self.observation_spec.clone()

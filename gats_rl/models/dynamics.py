@@ -11,7 +11,7 @@ Adversarial Tree Search", appendix "GDM Architecture and parameters"):
 The reward predictor is in :mod:`gats_rl.models.reward`.
 
 Frames: replay stores uint8 in [0, 255]; the GDM works in [-1, 1] (its tanh output
-range, and the range the paper's L1/L2 losses are defined on). :func:`frames_to_gdm`
+range, and the range the paper's L1/L2 losses are defined on). :func:`~gats_rl.conversions.frames_to_gdm`
 and :func:`frames_from_gdm` convert between the two; every module here accepts
 either (uint8 is scaled, floating point is taken to be in [-1, 1] already).
 
@@ -31,6 +31,8 @@ from torch import nn
 from torch.nn.utils import parametrize
 from torch.nn.utils.parametrizations import spectral_norm
 
+from gats_rl.conversions import action_sequence, action_to_one_hot, frames_from_gdm, frames_to_gdm
+
 __all__ = [
     "GDMGenerator",
     "GENERATOR_OUTPUTS",
@@ -48,57 +50,6 @@ DEFAULT_CRITIC_CHANNELS = (64, 128, 256, 16)
 
 
 # --------------------------------------------------------------------------- helpers
-def frames_to_gdm(frames: torch.Tensor) -> torch.Tensor:
-    """uint8 frames in [0, 255] -> float32 in [-1, 1]; floating point input is returned
-    as is (assumed to be in [-1, 1] already, e.g. the generator's own output)."""
-    if frames.dtype == torch.uint8:
-        return frames.float().div_(127.5).sub_(1.0)
-    if not frames.is_floating_point():
-        raise TypeError(f"frames must be uint8 in [0, 255] or float in [-1, 1], got {frames.dtype}")
-    return frames
-
-
-def frames_from_gdm(frames: torch.Tensor) -> torch.Tensor:
-    """float frames in [-1, 1] -> uint8 in [0, 255] (rounded, clamped), the replay/DQN
-    format; uint8 input is returned as is."""
-    if frames.dtype == torch.uint8:
-        return frames
-    return frames.detach().add(1.0).mul_(127.5).round_().clamp_(0, 255).to(torch.uint8)
-
-
-def action_to_one_hot(action: torch.Tensor, num_actions: int, encoding: str = "auto") -> torch.Tensor:
-    """Float one-hot actions ``[..., num_actions]``.
-
-    ``encoding="auto"`` reads integer tensors as categorical indices (the
-    ``Categorical`` spec's int64) and bool/float tensors as one-hot (the ``OneHot``
-    spec's bool), which cannot be told apart by shape alone (a ``[B, k]`` categorical
-    sequence has the shape of a ``[B, A]`` one-hot action when ``k == A``). Pass
-    ``"categorical"`` or ``"one_hot"`` to force either reading, e.g. for int64 one-hot.
-    """
-    if encoding == "auto":
-        encoding = "one_hot" if (action.dtype == torch.bool or action.is_floating_point()) else "categorical"
-    if encoding == "one_hot":
-        if action.shape[-1] != num_actions:
-            raise ValueError(f"one-hot action has {action.shape[-1]} entries, expected {num_actions}")
-        return action.float()
-    if encoding != "categorical":
-        raise ValueError(f"encoding must be 'auto', 'categorical' or 'one_hot', got {encoding!r}")
-    return nn.functional.one_hot(action.long(), num_actions).float()
-
-
-def _action_seq(action: torch.Tensor, num_actions: int, seq_len: int, batch_shape: torch.Size,
-                encoding: str = "auto") -> torch.Tensor:
-    """Any action layout -> flat one-hot action sequence ``[*batch, seq_len * A]``.
-
-    Accepts categorical ``[*B]``, ``[*B, 1]`` or ``[*B, L]`` and one-hot ``[*B, A]`` or
-    ``[*B, L, A]``.
-    """
-    one_hot = action_to_one_hot(action, num_actions, encoding)
-    # A categorical [*B, 1] action (TorchRL's "action" with a trailing singleton) gives
-    # [*B, 1, A]; a plain [*B] one gives [*B, A]. Both flatten the same way.
-    return one_hot.reshape(*batch_shape, seq_len * num_actions)
-
-
 def _conv_out(size: int, k: int, s: int, p: int) -> int:
     return (size + 2 * p - k) // s + 1
 
@@ -255,7 +206,7 @@ class GDMGenerator(nn.Module):
         x = x.reshape(-1, *x.shape[-3:])
         stack = x
         b = x.shape[0]
-        acts = _action_seq(action, self.num_actions, self.action_seq_len, batch_shape,
+        acts = action_sequence(action, self.num_actions, self.action_seq_len, batch_shape,
                            self.action_encoding).reshape(b, -1)
         if self.noise_dim:
             if noise is None:
@@ -419,7 +370,7 @@ class GDMCritic(nn.Module):
             nxt = nxt.unsqueeze(-3)
         batch_shape = x.shape[:-3]
         x = torch.cat([x, nxt.to(x.dtype)], -3).reshape(-1, self.frames + 1, *x.shape[-2:])
-        acts = _action_seq(action, self.num_actions, self.action_seq_len, batch_shape,
+        acts = action_sequence(action, self.num_actions, self.action_seq_len, batch_shape,
                            self.action_encoding).reshape(x.shape[0], -1).to(x.dtype)
         h = self.features(x)
         for fc in self.fc:

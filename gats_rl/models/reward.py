@@ -15,7 +15,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP, ConvNet
 
-from gats_rl.models.dynamics import _action_seq, frames_to_gdm
+from gats_rl.conversions import action_sequence, frames_to_gdm
 
 __all__ = [
     "REWARD_CLASSES",
@@ -81,7 +81,7 @@ class RewardPredictor(nn.Module):
         nxt = nxt[..., -1:, :, :]  # a whole next stack: keep its newest frame
         batch_shape = x.shape[:-3]
         x = torch.cat([x, nxt.to(x.dtype)], -3).reshape(-1, self.frames + 1, *x.shape[-2:])
-        acts = _action_seq(action, self.num_actions, 1, batch_shape, self.action_encoding)
+        acts = action_sequence(action, self.num_actions, 1, batch_shape, self.action_encoding)
         h = self.features(x)
         logits = self.head(torch.cat([h, acts.reshape(x.shape[0], -1).to(h.dtype)], -1))
         return logits.reshape(*batch_shape, len(REWARD_CLASSES))

@@ -41,7 +41,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
-from gats_rl.actions import decode_actions, encode_actions, num_actions_of
+from gats_rl.conversions import decode_actions, encode_actions, num_actions_of
 
 __all__ = ["TreeSearchResult", "tree_search", "encode_actions", "decode_actions", "planning_state_keys", "tree_size",
            "num_actions_of"]
@@ -100,7 +100,7 @@ class TreeSearchResult:
     levels: list[TensorDictBase] | None = None
 
 
-def _unique_rows(key: torch.Tensor) -> tuple[int, torch.Tensor]:
+def unique_rows(key: torch.Tensor) -> tuple[int, torch.Tensor]:
     """Number of distinct rows of ``key`` ``[N, D]`` and each row's group index.
 
     Integer rows are folded into one int64 by mixed radix first: a 1-d ``unique`` is
@@ -255,7 +255,7 @@ def tree_search(
             key = torch.cat([nxt.get(k)[live].reshape(live.numel(), -1) for k in tkeys], -1)
             if not uniform:  # nodes of different remaining depth have different values
                 key = torch.cat([key, child_limit[live].unsqueeze(-1).to(key.dtype)], -1)
-            num_unique, inverse = _unique_rows(key)
+            num_unique, inverse = unique_rows(key)
             first = torch.full((num_unique,), live.numel(), dtype=torch.long, device=device)
             first = first.scatter_reduce(0, inverse, torch.arange(live.numel(), device=device), "amin")
             keep = live[first]

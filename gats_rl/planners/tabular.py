@@ -32,8 +32,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
-from gats_rl.actions import encode_actions, num_actions_of
-from gats_rl.planners.search import _unique_rows, planning_state_keys
+from gats_rl.conversions import encode_actions, num_actions_of
+from gats_rl.planners.search import planning_state_keys, unique_rows
 
 __all__ = ["EnumeratedModel", "table_search", "tree_nodes", "draw_leaf_edges"]
 
@@ -110,7 +110,7 @@ class EnumeratedModel:
 def _lookup(table: torch.Tensor, query: torch.Tensor, check_unique: bool = False) -> torch.Tensor:
     """Row of each ``query`` row in ``table`` (``-1`` if absent), by one ``unique`` over both."""
     S = table.shape[0]
-    num, inverse = _unique_rows(torch.cat([table, query.to(table.dtype)], 0))
+    num, inverse = unique_rows(torch.cat([table, query.to(table.dtype)], 0))
     if check_unique and torch.unique(inverse[:S]).numel() != S:
         raise ValueError("two states of the set share a key value: the key must identify a state")
     row = torch.full((num,), -1, dtype=torch.long)

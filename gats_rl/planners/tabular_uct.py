@@ -232,7 +232,7 @@ def table_uct(model: EnumeratedModel, q_table: torch.Tensor, member: torch.Tenso
                   EXPLORATIONS.index(exploration), c, float(prior_temperature), BACKUPS.index(backup),
                   values, visits, calls)
     values, visits = torch.from_numpy(values), torch.from_numpy(visits)
-    from gats_rl.planners.uct import _pick as pick
+    from gats_rl.planners.uct import pick_with_tie_break as pick
 
     if action_rule == "max_value":
         action = pick(values.double(), visits.double())

@@ -49,7 +49,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 from torchrl.modules.mcts import MCTSScore, PUCTScore, UCBScore
 
-from gats_rl.actions import encode_actions, num_actions_of
+from gats_rl.conversions import encode_actions, num_actions_of
 from gats_rl.planners.policy import TreeSearchPolicy
 from gats_rl.planners.search import check_root_keys, planning_state_keys
 
@@ -150,7 +150,7 @@ def _per_root(value, batch: int, device, name: str) -> torch.Tensor:
     return out
 
 
-def _pick(score: torch.Tensor, tie_break: torch.Tensor) -> torch.Tensor:
+def pick_with_tie_break(score: torch.Tensor, tie_break: torch.Tensor) -> torch.Tensor:
     """Argmax of ``score``; ties (two unvisited UCB1 edges, equal visit counts) go to the
     higher ``tie_break``, then to the lower action index."""
     best = score.amax(-1, keepdim=True)
@@ -279,7 +279,7 @@ def uct_search(
         score = score_module(td).get("score")
         if use_solver:
             score = torch.where(solved[rows, node], -math.inf, score)
-        return _pick(score, norm)
+        return pick_with_tie_break(score, norm)
 
     max_limit = int(limit.max()) if batch else 0
     for s in range(int((sims * searching).max()) if batch else 0):
@@ -371,9 +371,9 @@ def uct_search(
     values = edge_value[:, 0].clone()
     root_visits = visits[:, 0].clone()
     if action_rule == "max_value":
-        action = _pick(values.double(), root_visits.double())
+        action = pick_with_tie_break(values.double(), root_visits.double())
     else:
-        action = _pick(root_visits.double(), values.double())
+        action = pick_with_tie_break(root_visits.double(), values.double())
     tree = None
     if return_tree:
         tree = {"child": child, "reward": reward, "terminated": terminal, "expanded": expanded,

@@ -9,7 +9,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from gats_rl.envs.gdm_env import frames_to_uint8
+from gats_rl.conversions import frames_from_gdm
 from gats_rl.objectives.q_prime import QPrimeLoss, make_q_prime_optimizer
 
 __all__ = ["QPrimeLearner"]
@@ -40,7 +40,7 @@ class QPrimeLearner:
         """One Q' step; returns the mean ``|Q'(x̂) - Q(x)|`` of the batch."""
         with torch.no_grad():
             frame = self.generator(batch["pixels"], batch["action"])
-            stack = torch.cat([batch["pixels"][:, 1:], frames_to_uint8(frame).unsqueeze(1)], 1)
+            stack = torch.cat([batch["pixels"][:, 1:], frames_from_gdm(frame).unsqueeze(1)], 1)
         out = self.loss(TensorDict({"pixels": batch["next", "pixels"], "generated_pixels": stack}, batch.batch_size))
         self.optim.zero_grad(set_to_none=True)
         out["loss_q_prime"].backward()

@@ -5,7 +5,8 @@ from tensordict.nn import TensorDictModule
 from torchrl.data import Categorical, OneHot
 from torchrl.envs.utils import check_env_specs
 
-from gats_rl.envs import GATSWorldModelEnv, frames_to_uint8
+from gats_rl.conversions import frames_from_gdm
+from gats_rl.envs import GATSWorldModelEnv
 from gats_rl.models import make_nature_q_network
 from gats_rl.planners import TreeSearchPolicy
 
@@ -67,7 +68,7 @@ def test_world_model_env_specs_and_any_batch_shape(one_hot):
 
 def test_frames_to_uint8_round_trips():
     frames = torch.randint(0, 256, (10, 84, 84), dtype=torch.uint8)
-    assert torch.equal(frames_to_uint8(frames.float() / 127.5 - 1), frames)
+    assert torch.equal(frames_from_gdm(frames.float() / 127.5 - 1), frames)
 
 
 def test_planner_on_the_world_model_env_matches_a_hand_computed_depth_one_value():

@@ -22,7 +22,7 @@ def test_dqn_checkpoint_loads_as_policy_and_collects(dqn_run, tmp_path):
         ref = trainer.q(TensorDict({"pixels": x}, [5]))["action_value"]
         got = q(TensorDict({"pixels": x}, [5]))["action_value"]
     assert torch.allclose(ref, got)
-    meta = collect_frames("Pong", 40, tmp_path / "dqn_data", policy=str(run), eps=0.0, progress=False)
+    meta = collect_frames("Pong", 40, tmp_path / "dqn_data", policy=str(run), dqn=(q, _), eps=0.0, progress=False)
     assert meta["policy"] == str(run) and meta["frames"] == 40
     rb, _ = load_frame_buffer(tmp_path / "dqn_data")
     td = rb[torch.arange(40)]
