@@ -63,6 +63,7 @@ from gats_rl.trainers.goldfish_report import (
     write_episodes,
     write_table,
 )
+from gats_rl.trainers.run import RunFolder
 from gats_rl.value.ensemble import EnsembleDQN
 
 __all__ = ["StudyAgent", "run_agent", "run_agents", "run_study", "report_study", "parse_agents", "ENGINES"]
@@ -516,12 +517,10 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
     ``returns.csv`` (every episode), ``errors.csv``, and :func:`report_study`'s table,
     figures and summary under ``out_dir``."""
     validate_config(cfg)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    run = RunFolder(out_dir, cfg)  # (a study writes no checkpoint, so it cannot resume yet)
+    out = run.path
     # First, so that a study can be re-reported (`gats-rl goldfish --report`) from its files alone.
-    import yaml
-
-    (out / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    run.write_config()
     scfg = cfg["study"]
     agents = parse_agents(scfg["agents"])
     seeds = list(range(int(cfg.get("seed", 0)), int(cfg.get("seed", 0)) + int(scfg["seeds"])))
