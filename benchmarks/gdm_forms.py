@@ -1,6 +1,6 @@
 """GDM forms on the synthetic ball game: a quick look before the Pong ablation.
 
-The test suite's ball-and-paddle game (``tests/helpers.py``: a 6x6 ball moving 3 px a
+The test suite's ball-and-paddle game (``gats_rl/testing.py``: a 6x6 ball moving 3 px a
 step diagonally, a paddle, walls) at test widths (generator channels 8..32), each form
 trained the same number of iterations from the same seed and batches (batch 8, 3-step
 loss, generator Adam lr 5e-3), then scored on held-out windows, rolled out 8 steps on
@@ -21,19 +21,15 @@ Writes ``benchmarks/results/gdm_forms.json``.
 
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
 
 import torch
 from _common import Column, default_out, make_parser, print_table, write_results
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the synthetic game lives with the tests
-
 from gats_rl.data import gdm_batch_from_sequences, make_replay_buffer, sample_sequences  # noqa: E402
 from gats_rl.models import GDMCritic, GDMGenerator, frames_to_gdm  # noqa: E402
 from gats_rl.objectives import GDMLoss  # noqa: E402
-from tests.helpers import NA, SMALL_C, SMALL_G, ball_centres, collect, train_gdm_on  # noqa: E402
+from gats_rl.testing import NA, SMALL_C, SMALL_G, ball_centres, collect, train_gdm_on  # noqa: E402
 
 FORMS = {
     "paper (frame)": dict(output="frame"),

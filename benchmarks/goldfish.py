@@ -210,7 +210,7 @@ def bench_planner(batch, depths, repeats, py_budget_s, min_sample_s=0.2):
 def bench_study_step(agent_names, seeds, repeats, tree_steps, table_steps):
     """Seconds per study step of each engine, for each agent alone (its seeds as one ensemble)."""
     from gats_rl.config import load_config
-    from gats_rl.trainers.goldfish_study import parse_agents, run_agents
+    from gats_rl.study import parse_agents, run_agents
 
     rows = []
     table = Table(STUDY_COLUMNS, title=f"study step, {seeds} seeds per agent (median (min-max) of {repeats} "
@@ -317,7 +317,7 @@ def main():
         import tempfile
 
         from gats_rl.config import load_config
-        from gats_rl.trainers.goldfish_study import run_study
+        from gats_rl.study import run_study
 
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()

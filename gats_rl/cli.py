@@ -178,21 +178,21 @@ def _cmd_goldfish(args) -> int:
 
     from gats_rl.config import load_config
     from gats_rl.schema import validate_config
-    from gats_rl.trainers.goldfish_study import parse_agents
+    from gats_rl.study import parse_agents
 
     if args.report:
         return _report_goldfish(Path(args.report))
     preset = args.preset or ("goldfish_study" if args.full else "goldfish_study_quick")
     cfg = load_config(preset, args.overrides)
     scfg = cfg["study"]
-    agents = [str(a).lower() for a in scfg["agents"]]
+    agents = [a if isinstance(a, dict) else str(a).lower() for a in scfg["agents"]]
     for depths, dyna in ((args.depths, False), (args.dyna_depths, True)):
         if depths is None:
             continue
         bad = [d for d in depths if d < 0 or (dyna and d == 0)]
         if bad:
             raise ValueError(f"depths must be >= 0 (>= 1 with Dyna-Q), got {bad}")
-        agents = [a for a in agents if a.endswith("+dyna") != dyna]
+        agents = [a for a, parsed in zip(agents, parse_agents(agents)) if parsed.dyna != dyna]
         agents += [("dqn" if d == 0 else f"gats-{d}") + ("+dyna" if dyna else "") for d in depths]
     parse_agents(agents)  # fail before running
     scfg["agents"] = agents
@@ -206,7 +206,7 @@ def _cmd_goldfish(args) -> int:
         return 0
     import torch
 
-    from gats_rl.trainers.goldfish_study import run_study
+    from gats_rl.study import run_study
 
     # Small networks: intra-op threads only add synchronisation (and thrash on a shared machine).
     torch.set_num_threads(1)
@@ -230,8 +230,8 @@ def _report_goldfish(out: Path) -> int:
 
     import yaml
 
-    from gats_rl.trainers.goldfish_report import load_results
-    from gats_rl.trainers.goldfish_study import report_study
+    from gats_rl.study import report_study
+    from gats_rl.study.report import load_results
 
     if (out / "config.yaml").exists():
         cfg = yaml.safe_load((out / "config.yaml").read_text())

@@ -242,6 +242,7 @@ _RENAMED = {
         ("update_every", "updates.update_every"), ("learning_starts", "updates.learning_starts"),
         ("target_update_steps", "updates.target_update_steps"), ("eps", "exploration.eps"),
     ],
+    "study": [("study.uct", "planner.uct")],  # the study's UCT settings are gats-rl gats's
 }
 
 

@@ -113,6 +113,17 @@ class Items:
 
 
 @dataclass(frozen=True)
+class Mapping:
+    """A non-empty mapping with string keys (a study agent's ``name`` and settings)."""
+
+    def describe(self) -> str:
+        return "a mapping"
+
+    def ok(self, v: Any) -> bool:
+        return isinstance(v, dict) and len(v) > 0 and all(isinstance(k, str) for k in v)
+
+
+@dataclass(frozen=True)
 class Keys:
     """A tensordict key, a list of them, or null."""
 
@@ -249,12 +260,9 @@ SCHEMA: dict[str, Any] = {
     "guard.max_abs_wasserstein": Number(0, open_low=True, nullable=True),
     "guard.max_abs_critic_loss": Number(0, open_low=True, nullable=True), "guard.max_rollbacks": NONNEG_INT,
     "guard.lr_factor": POS,
-    "study.agents": Items(Text()), "study.seeds": POS_INT, "study.steps": POS_INT, "study.eval_every": NONNEG_INT,
+    "study.agents": Items(AnyOf((Text(), Mapping()))), "study.seeds": POS_INT, "study.steps": POS_INT, "study.eval_every": NONNEG_INT,
     "study.smooth": POS_INT, "study.workers": POS_INT, "study.engine": Choice(("table", "tree")),
     "study.early_steps": Number(1, integer=True, nullable=True),
-    "study.uct.exploration": Choice(("puct", "ucb", "ucb1")), "study.uct.c": Number(0, nullable=True),
-    "study.uct.prior_temperature": Number(0, open_low=True), "study.uct.backup": Choice(("max", "mean")),
-    "study.uct.action_rule": Choice(("max_value", "most_visited")),
     **{f"world_model.{k}": v for k, v in _WORLD_MODEL.items()},
 }
 

@@ -3,7 +3,7 @@ without Dyna-Q, several seeds each, trained side by side (see config.yaml).
 
     python examples/goldfish_study/main.py [key=value ...]    # e.g. study.agents=[dqn,gats-2] study.steps=50000
 
-The library does the work: :func:`gats_rl.trainers.goldfish_study.run_study` batches
+The library does the work: :func:`gats_rl.study.run_study` batches
 every agent x seed as one ensemble (one search per step plans for all of them, each to
 its own depth, on the exact model; ``study.engine=tree`` runs the reference
 ``TreeSearchPolicy`` instead of the table) and writes the curves, table and CSVs; this
@@ -27,7 +27,7 @@ from goldfish_study_utils import plot_layout  # noqa: E402
 
 from gats_rl.config import load_config  # noqa: E402
 from gats_rl.envs.factory import goldfish_layout  # noqa: E402
-from gats_rl.trainers.goldfish_study import run_study  # noqa: E402
+from gats_rl.study import run_study  # noqa: E402
 
 
 def main(argv=None):

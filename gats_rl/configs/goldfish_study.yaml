@@ -6,7 +6,8 @@
 # The notebook's tree-depth argument also clamps the grid's height (a bug): not copied here.
 seed: 0
 study:
-  agents: [dqn, gats-1, gats-2, gats-4, gats-10, gats-1+dyna, gats-2+dyna]   # paper's agents + GATS-10 (panel c)
+  # paper's agents + GATS-10 (panel c); shorthands of gats-rl gats keys: gats-2+dyna = {planner.depth: 2, dyna.enabled: true}
+  agents: [dqn, gats-1, gats-2, gats-4, gats-10, gats-1+dyna, gats-2+dyna]
   seeds: 5                   # issue: at least 5 seeds per agent
   steps: 2100000             # notebook: 2,100,000 steps per run
   eval_every: 10000          # e_Q and planner error vs Q* (value iteration)
@@ -14,6 +15,9 @@ study:
   smooth: 50                 # (unused by the binned figures; kept for old configs)
   workers: 2                 # processes (1 thread each); agents are split so each step costs about the same
   engine: table              # table (fast) | tree (the reference on TrueModelEnv; same results, ~20x slower)
+planner:                     # the keys of `gats-rl gats`; each agent sets its own depth or UCT budget (planner.depth,
+                             # planner.type, planner.uct.num_simulations / max_depth) and dyna.enabled
+  model: exact               # paper: the study gives GATS the true model
   uct:                       # agents 'uct-<simulations>-d<max depth>' (beyond the paper; docs/goldfish.md)
     exploration: puct        # puct (TorchRL PUCTScore, prior softmax(Q / prior_temperature)) | ucb | ucb1
     c: null                  # null: 1.25 for puct, sqrt(2) otherwise

@@ -1,9 +1,8 @@
 """Data: replay buffers with compact frame storage (:mod:`replay`), recency-weighted and
 sequence sampling (:mod:`samplers`), Atari frames collected to disk for the world
-model (:mod:`frames`), and per-member memories for ensembles (:mod:`ensemble_replay`)."""
+model (:mod:`frames`). (The Goldfish study's per-member memories are :mod:`gats_rl.study.replay`.)"""
 
 from gats_rl import _tensordict_compat  # noqa: F401  (installs from_any's tensor fast path)
-from gats_rl.data.ensemble_replay import EnsembleReplay
 from gats_rl.data.frames import collect_frames, load_frame_buffer
 from gats_rl.data.replay import CompactNextFrames, make_replay_buffer
 from gats_rl.data.samplers import (
@@ -16,7 +15,6 @@ from gats_rl.data.samplers import (
 
 __all__ = [
     "CompactNextFrames",
-    "EnsembleReplay",
     "RecencySampler",
     "RewardClassSampler",
     "collect_frames",

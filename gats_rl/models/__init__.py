@@ -1,6 +1,6 @@
-"""Networks: Q networks (:mod:`q_networks`), stacked ensembles of small ones
-(:mod:`ensemble`), the GDM generator and critic (:mod:`dynamics`) and the reward
-predictor (:mod:`reward`)."""
+"""Networks: Q networks (:mod:`q_networks`), the GDM generator and critic
+(:mod:`dynamics`) and the reward predictor (:mod:`reward`). (The Goldfish study's stacked
+ensembles are :mod:`gats_rl.study.ensemble`.)"""
 
 from gats_rl import _tensordict_compat  # noqa: F401  (installs from_any's tensor fast path)
 from gats_rl.models.dynamics import (
@@ -13,7 +13,6 @@ from gats_rl.models.dynamics import (
     make_gdm_critic_module,
     make_gdm_generator_module,
 )
-from gats_rl.models.ensemble import EnsembleQValues, StackedEnsemble
 from gats_rl.models.q_networks import NatureCNN, make_mlp_q_network, make_nature_q_network, q_actor
 from gats_rl.models.reward import (
     REWARD_CLASSES,
@@ -28,8 +27,6 @@ __all__ = [
     "make_mlp_q_network",
     "make_nature_q_network",
     "q_actor",
-    "StackedEnsemble",
-    "EnsembleQValues",
     "GDMCritic",
     "GDMGenerator",
     "action_to_one_hot",

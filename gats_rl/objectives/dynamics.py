@@ -21,7 +21,7 @@ from gats_rl.models import (
     action_to_one_hot,
     frames_to_gdm,
 )
-from gats_rl.objectives._utils import _unwrap
+from gats_rl.objectives.common import unwrap_network
 
 __all__ = ["GDMLoss", "make_gdm_optimizers", "CHANGE_MASKS"]
 
@@ -184,8 +184,8 @@ class GDMLoss(LossModule):
         # Not converted to functional parameters (``convert_to_functional``): there is
         # no target network, and both nets carry BatchNorm/spectral-norm buffers that
         # must be updated in place on the modules themselves.
-        self.generator = _unwrap(generator)
-        self.critic = _unwrap(critic)
+        self.generator = unwrap_network(generator)
+        self.critic = unwrap_network(critic)
         if rollout_steps < 1:
             raise ValueError(f"rollout_steps must be >= 1, got {rollout_steps}")
         self.rollout_steps = rollout_steps
@@ -332,9 +332,9 @@ def make_gdm_optimizers(
         generator, critic = generator.generator, generator.critic
     if critic is None:
         raise TypeError("pass a GDMLoss, or both the generator and the critic")
-    opt_g = torch.optim.Adam(_unwrap(generator).parameters(), lr=generator_lr, betas=generator_betas,
+    opt_g = torch.optim.Adam(unwrap_network(generator).parameters(), lr=generator_lr, betas=generator_betas,
                              weight_decay=generator_weight_decay)
-    opt_c = torch.optim.SGD(_unwrap(critic).parameters(), lr=critic_lr, momentum=critic_momentum,
+    opt_c = torch.optim.SGD(unwrap_network(critic).parameters(), lr=critic_lr, momentum=critic_momentum,
                             weight_decay=critic_weight_decay)
     return opt_g, opt_c
 

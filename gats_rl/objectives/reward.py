@@ -17,7 +17,7 @@ from gats_rl.models import (
     RewardPredictor,
     reward_to_class,
 )
-from gats_rl.objectives._utils import _unwrap
+from gats_rl.objectives.common import unwrap_network
 
 __all__ = ["RewardPredictorLoss", "make_reward_predictor_optimizer", "reward_metrics"]
 
@@ -97,7 +97,7 @@ class RewardPredictorLoss(LossModule):
     def __init__(self, reward_predictor: RewardPredictor | TensorDictModule, *,
                  class_weights: torch.Tensor | None = None):
         super().__init__()
-        self.reward_predictor = _unwrap(reward_predictor)
+        self.reward_predictor = unwrap_network(reward_predictor)
         if class_weights is not None:
             class_weights = torch.as_tensor(class_weights, dtype=torch.float32)
         self.register_buffer("class_weights", class_weights)
@@ -131,6 +131,6 @@ def make_reward_predictor_optimizer(reward_predictor: nn.Module | RewardPredicto
     Adam settings without weight decay."""
     if isinstance(reward_predictor, RewardPredictorLoss):
         reward_predictor = reward_predictor.reward_predictor
-    return torch.optim.Adam(_unwrap(reward_predictor).parameters(), lr=lr, betas=betas, weight_decay=weight_decay)
+    return torch.optim.Adam(unwrap_network(reward_predictor).parameters(), lr=lr, betas=betas, weight_decay=weight_decay)
 
 

@@ -1,7 +1,8 @@
 """Planning on a TorchRL model env: the batched full-tree search (:mod:`search`), the
 policy that wraps it (:mod:`policy`), batched UCT at a fixed budget of model calls
-(:mod:`uct`), the table form of the full tree for small discrete models (:mod:`tabular`),
-and the stages that read a plan: Dyna-Q (:mod:`dyna`) and Wasserstein optimism (:mod:`optimism`)."""
+(:mod:`uct`), and the stages that read a plan: Dyna-Q (:mod:`dyna`) and Wasserstein optimism (:mod:`optimism`).
+The table forms of the full tree and of UCT, which only the Goldfish study uses, are in
+:mod:`gats_rl.study`."""
 
 from gats_rl import _tensordict_compat  # noqa: F401  (installs from_any's tensor fast path)
 from gats_rl.planners.policy import PlanningSwitch, TreeSearchPolicy

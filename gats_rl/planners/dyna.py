@@ -27,6 +27,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 __all__ = [
+    "pick_per_group",
     "DYNA_STRATEGIES",
     "LeafNodes",
     "RandomNodes",
@@ -57,7 +58,7 @@ def _cat(parts: list[TensorDictBase]) -> TensorDictBase:
     return torch.cat(parts, 0) if parts else None
 
 
-def _pick(n: int, num: int | None, generator=None, group: torch.Tensor | None = None) -> torch.Tensor:
+def pick_per_group(n: int, num: int | None, generator=None, group: torch.Tensor | None = None) -> torch.Tensor:
     """Indices of ``num`` of ``n`` rows drawn uniformly without replacement (all if ``num``
     is None or larger), or, with ``group`` (``[n]``), ``num`` per distinct group value."""
     if group is None:
@@ -102,7 +103,7 @@ class LeafNodes:
         leaves = _cat(parts)
         if leaves is None:
             return None
-        index = _pick(leaves.shape[0], self.num, self.generator, _group(leaves, self.group_key))
+        index = pick_per_group(leaves.shape[0], self.num, self.generator, _group(leaves, self.group_key))
         return _select(leaves, index, self.keys)
 
 
@@ -118,7 +119,7 @@ class RandomNodes:
             tree = _cat([lvl for lvl in levels])
             if tree is None:
                 return None
-            return _select(tree, _pick(tree.shape[0], self.num, self.generator, _group(tree, self.group_key)),
+            return _select(tree, pick_per_group(tree.shape[0], self.num, self.generator, _group(tree, self.group_key)),
                            self.keys)
         sizes = torch.tensor([lvl.shape[0] for lvl in levels])
         total = int(sizes.sum())

@@ -12,7 +12,13 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 
-from gats_rl.planners.search import encode_actions, num_actions_of, planning_state_keys, tree_search
+from gats_rl.planners.search import (
+    TreeSearchSettings,
+    encode_actions,
+    num_actions_of,
+    planning_state_keys,
+    tree_search,
+)
 
 __all__ = ["TreeSearchPolicy", "PlanningSwitch"]
 
@@ -134,6 +140,11 @@ class TreeSearchPolicy(TensorDictModuleBase):
 
     def _sync_keys(self) -> None:
         k = self.tensor_keys
+        # The search's settings, bound once (again after set_keys renames the value key).
+        self.settings = TreeSearchSettings(
+            self.gamma, state_keys=self.state_keys, value_key=k.action_value, transposition_key=self.transposition_key,
+            chunk_size=self.chunk_size, max_tree_bytes=self.max_tree_bytes, return_levels=self.return_tree,
+            model_dtype=self.model_dtype)
         self.in_keys = list(self.state_keys)
         self.out_keys = [k.action, k.plan_value, k.chosen_plan_value] + ([k.tree] if self.return_tree else [])
 
@@ -148,12 +159,7 @@ class TreeSearchPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys
         root = self._roots(tensordict)
-        result = tree_search(
-            root, self.model_env, self.value_module, depth=self.depth, gamma=self.gamma,
-            state_keys=self.state_keys, value_key=k.action_value, transposition_key=self.transposition_key,
-            chunk_size=self.chunk_size, max_tree_bytes=self.max_tree_bytes, return_levels=self.return_tree,
-            model_dtype=self.model_dtype,
-        )
+        result = tree_search(root, self.model_env, self.value_module, depth=self.depth, settings=self.settings)
         shape = tensordict.batch_size
         values = result.values.reshape(*shape, self.num_actions)
         action = encode_actions(result.action, self.action_spec).reshape(*shape, *self.action_spec.shape)

@@ -26,15 +26,17 @@ How it is computed (the design the planner issue asks for):
   depth-10 tree over 4 actions has at most ``|S|`` nodes per level instead of 4^10.
 
 The functional core is :func:`tree_search` (``mctx``-style: root, model, value
-function in; a result out); :class:`TreeSearchPolicy` is the ``TensorDictModule``
-wrapper used as a TorchRL policy.
+function and settings in; a result out), in phases: per level :func:`bootstrap_leaves`
+and :func:`expand_level` (which merges transpositions with :func:`merge_transpositions`),
+then :func:`back_up`. Its settings are one :class:`TreeSearchSettings`, bound once;
+:class:`TreeSearchPolicy` is the ``TensorDictModule`` wrapper used as a TorchRL policy.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
@@ -43,8 +45,9 @@ from torchrl.envs import EnvBase
 
 from gats_rl.conversions import decode_actions, encode_actions, num_actions_of
 
-__all__ = ["TreeSearchResult", "tree_search", "encode_actions", "decode_actions", "planning_state_keys", "tree_size",
-           "num_actions_of"]
+__all__ = ["TreeSearchResult", "TreeSearchSettings", "tree_search", "bootstrap_leaves", "expand_level",
+           "merge_transpositions", "back_up", "encode_actions", "decode_actions", "planning_state_keys", "tree_size",
+           "num_actions_of", "unique_rows"]
 
 
 def planning_state_keys(model_env: EnvBase, value_module: TensorDictModuleBase | None = None) -> list:
@@ -126,32 +129,17 @@ def _chunked(fn, td: TensorDictBase, chunk_size: int | None) -> TensorDictBase:
     return torch.cat([fn(td[i : i + chunk_size]) for i in range(0, n, chunk_size)], 0)
 
 
-def tree_search(
-    root: TensorDictBase,
-    model_env: EnvBase,
-    value_module: TensorDictModuleBase,
-    *,
-    depth: int | torch.Tensor,
-    gamma: float,
-    state_keys: Sequence | None = None,
-    value_key="action_value",
-    transposition_key=None,
-    chunk_size: int | None = None,
-    max_tree_bytes: int = 4 * 2**30,
-    return_levels: bool = False,
-    model_dtype: torch.dtype | None = None,
-) -> TreeSearchResult:
-    """Expands the full depth-``depth`` tree below each root and returns ``Xi``.
+@dataclass(frozen=True)
+class TreeSearchSettings:
+    """The full tree's settings, bound once (``mctx``'s style): :func:`tree_search` takes
+    them, :class:`~gats_rl.planners.policy.TreeSearchPolicy` builds them once and passes
+    them at every call.
 
     Args:
-        root: tensordict of batch ``[B]`` holding the model env's state keys.
-        model_env: a batch-unlocked env (e.g. ``TrueModelEnv``, a GDM world-model env).
-        value_module: writes ``value_key`` (``[N, A]``) from the state keys.
-        depth: the tree depth, or one depth per root (int64 ``[B]``): roots of
-            different depths share the levels they have in common, so agents of several
-            depths can plan in one search.
+        gamma: discount.
         state_keys: the keys that make a node's state (default:
             :func:`planning_state_keys` of the model env and the value module).
+        value_key: what the value module writes (``[N, A]``).
         transposition_key: merge the nodes of a level that share this key's value (a
             list of keys of one dtype: their concatenation).
         chunk_size: step at most this many nodes per ``model_env.step`` call.
@@ -161,6 +149,78 @@ def tree_search(
         model_dtype: run the model env's networks under ``torch.autocast`` with this
             dtype (e.g. ``torch.bfloat16``: 2-3x faster GDM on recent CPUs and GPUs).
     """
+
+    gamma: float
+    state_keys: tuple | None = None
+    value_key: object = "action_value"
+    transposition_key: object = None
+    chunk_size: int | None = None
+    max_tree_bytes: int = 4 * 2**30
+    return_levels: bool = False
+    model_dtype: torch.dtype | None = None
+
+    def __post_init__(self):
+        if self.state_keys is not None:
+            object.__setattr__(self, "state_keys", tuple(self.state_keys))
+
+
+@dataclass
+class _Tree:
+    """One search in progress: what the phases share (the model, the value module, the
+    settings, and per level what the back-up needs)."""
+
+    model_env: EnvBase
+    value_module: TensorDictModuleBase
+    settings: TreeSearchSettings
+    state_keys: list
+    device: torch.device
+    action_spec: object
+    num_actions: int
+    uniform: bool  # every root has the same depth
+    levels: list = field(default_factory=list)  # per depth: leaves, expanded nodes, rewards, terminals, children
+    transitions: list = field(default_factory=list)  # per depth, with return_levels
+    counts: list = field(default_factory=list)  # nodes stepped per depth
+
+
+def tree_search(
+    root: TensorDictBase,
+    model_env: EnvBase,
+    value_module: TensorDictModuleBase,
+    *,
+    depth: int | torch.Tensor,
+    settings: TreeSearchSettings | None = None,
+    **kwargs,
+) -> TreeSearchResult:
+    """Expands the full depth-``depth`` tree below each root and returns ``Xi``: for each
+    level, :func:`bootstrap_leaves` then :func:`expand_level` (with
+    :func:`merge_transpositions`); then :func:`back_up` from the deepest level.
+
+    Args:
+        root: tensordict of batch ``[B]`` holding the model env's state keys.
+        model_env: a batch-unlocked env (e.g. ``TrueModelEnv``, a GDM world-model env).
+        value_module: writes ``settings.value_key`` (``[N, A]``) from the state keys.
+        depth: the tree depth, or one depth per root (int64 ``[B]``): roots of
+            different depths share the levels they have in common, so agents of several
+            depths can plan in one search.
+        settings: a :class:`TreeSearchSettings`; or its fields as keywords
+            (``gamma=0.9, transposition_key="position"``).
+    """
+    if settings is not None and kwargs:
+        raise TypeError(f"tree_search takes settings= or its fields as keywords, not both (got {sorted(kwargs)})")
+    settings = settings if settings is not None else TreeSearchSettings(**kwargs)
+    tree, nodes, limit = _start(root, model_env, value_module, depth, settings)
+    max_depth = int(limit.max()) if limit.numel() else 0
+    for d in range(max_depth + 1):
+        info = bootstrap_leaves(tree, nodes, limit, d)
+        if d == max_depth:
+            break
+        nodes, limit = expand_level(tree, info, nodes, limit)
+    return back_up(tree)
+
+
+def _start(root, model_env, value_module, depth, settings):
+    """The search's shared state, the roots' nodes and their depth limits; checks the
+    roots and the node budget."""
     if root.batch_dims != 1:
         raise ValueError(f"the planner takes roots of batch [B], got batch_size {tuple(root.batch_size)}")
     batch = root.shape[0]
@@ -179,103 +239,118 @@ def tree_search(
     uniform = batch == 0 or int(limit.min()) == max_depth
     action_spec = model_env.full_action_spec[model_env.action_key]
     num_actions = num_actions_of(action_spec)
-    if state_keys is None:
-        state_keys = planning_state_keys(model_env, value_module)
+    state_keys = list(settings.state_keys) if settings.state_keys is not None else planning_state_keys(
+        model_env, value_module)
     check_root_keys(root, state_keys)
     nodes = root.select(*state_keys)
-
-    if transposition_key is None and max_depth > 0:
+    if settings.transposition_key is None and max_depth > 0:
         per_node = sum(nodes.get(k).element_size() * nodes.get(k)[0].numel() for k in state_keys) if batch else 0
         leaves = int((num_actions ** limit.double()).sum()) if not uniform else batch * num_actions**max_depth
         need = leaves * per_node
-        if need > max_tree_bytes:
+        if need > settings.max_tree_bytes:
             raise MemoryError(
                 f"a depth-{max_depth} tree over {num_actions} actions for {batch} roots has {leaves:,} leaves: "
-                f"{need / 2**30:.2f} GiB of node state (> max_tree_bytes = {max_tree_bytes / 2**30:.2f} GiB). "
+                f"{need / 2**30:.2f} GiB of node state (> max_tree_bytes = {settings.max_tree_bytes / 2**30:.2f} GiB). "
                 f"Lower the depth, plan fewer roots at once, raise max_tree_bytes, or merge transpositions."
             )
+    tree = _Tree(model_env, value_module, settings, state_keys, device, action_spec, num_actions, uniform)
+    return tree, nodes, limit
 
-    reward_key = model_env.reward_key
-    term_key = "terminated" if "terminated" in model_env.full_done_spec.keys() else model_env.done_key
-    all_actions = torch.arange(num_actions, device=device)
-    tkeys = None
-    if transposition_key is not None:
-        tkeys = transposition_key if isinstance(transposition_key, list) else [transposition_key]
 
-    def leaf_q(td):
-        q = _chunked(lambda x: value_module(x.copy()), td, chunk_size).get(value_key)
-        if q.shape[-1] != num_actions:
-            raise ValueError(
-                f"the value module writes {value_key!r} with {q.shape[-1]} action values, but the model env "
-                f"has {num_actions} actions"
-            )
-        return q.to(torch.float32)
+def bootstrap_leaves(tree: _Tree, nodes: TensorDictBase, limit: torch.Tensor, d: int) -> dict:
+    """Level ``d``: its nodes whose depth limit is ``d`` are leaves, valued by the value
+    module (``max_a Q`` in the back-up); the others are to be expanded. Returns the
+    level's record."""
+    is_leaf = limit == d
+    leaf_idx = is_leaf.nonzero().squeeze(-1)
+    info = {"n": nodes.shape[0], "leaf_idx": leaf_idx, "exp_idx": (~is_leaf).nonzero().squeeze(-1)}
+    if leaf_idx.numel():
+        info["leaf_q"] = _leaf_q(tree, nodes if tree.uniform else nodes[leaf_idx])
+    tree.levels.append(info)
+    return info
 
-    # Per level d: the nodes that are leaves (bootstrapped) and those expanded; for the
-    # expanded ones rewards/terminal flags [n_exp, A] and the child index in level d+1.
-    levels, transitions, counts = [], [], []
-    for d in range(max_depth + 1):
-        n = nodes.shape[0]
-        is_leaf = limit == d
-        leaf_idx = is_leaf.nonzero().squeeze(-1)
-        exp_idx = (~is_leaf).nonzero().squeeze(-1)
-        info = {"n": n, "leaf_idx": leaf_idx, "exp_idx": exp_idx}
-        if leaf_idx.numel():
-            info["leaf_q"] = leaf_q(nodes if uniform else nodes[leaf_idx])
-        levels.append(info)
-        if d == max_depth:
-            break
-        n_exp = exp_idx.numel()
-        if n_exp == 0:
-            counts.append(0)
-            nodes, limit = nodes[:0], limit[:0]
-            info["r"] = torch.zeros(0, num_actions, device=device)
-            info["t"] = torch.ones(0, num_actions, dtype=torch.bool, device=device)
-            info["child"] = torch.zeros(0, num_actions, dtype=torch.long, device=device)
-            continue
-        parent = exp_idx.repeat_interleave(num_actions)
-        batch_td = nodes[parent]
-        batch_td.set(model_env.action_key, encode_actions(all_actions.repeat(n_exp), action_spec))
-        if model_dtype is not None:
-            with torch.autocast(device.type, dtype=model_dtype):
-                stepped = _chunked(model_env.step, batch_td, chunk_size)
-        else:
-            stepped = _chunked(model_env.step, batch_td, chunk_size)
-        counts.append(n_exp * num_actions)
-        nxt = stepped.get("next")
-        r = nxt.get(reward_key).reshape(n_exp, num_actions).to(torch.float32)
-        t = nxt.get(term_key).reshape(n_exp, num_actions).to(torch.bool)
-        child_limit = limit[parent]
-        live = (~t).reshape(-1).nonzero().squeeze(-1)
-        child = torch.full((n_exp * num_actions,), -1, dtype=torch.long, device=device)
-        if tkeys is None:
-            keep = live
-            child[live] = torch.arange(live.numel(), device=device)
-        else:
-            key = torch.cat([nxt.get(k)[live].reshape(live.numel(), -1) for k in tkeys], -1)
-            if not uniform:  # nodes of different remaining depth have different values
-                key = torch.cat([key, child_limit[live].unsqueeze(-1).to(key.dtype)], -1)
-            num_unique, inverse = unique_rows(key)
-            first = torch.full((num_unique,), live.numel(), dtype=torch.long, device=device)
-            first = first.scatter_reduce(0, inverse, torch.arange(live.numel(), device=device), "amin")
-            keep = live[first]
-            child[live] = inverse
-        info.update(r=r, t=t, child=child.reshape(n_exp, num_actions))
-        if return_levels:
-            stepped.set("parent", parent)
-            stepped.set("child", child)
-            stepped.set("depth_limit", child_limit)
-            transitions.append(stepped)
-        nodes = nxt.select(*state_keys)[keep]
-        limit = child_limit[keep]
 
-    # Back up from the deepest level: V(leaf) = max_a Q, V(node) = max_a [r + gamma (1 - t) V(child)].
-    value = None
-    values = None
-    for d in reversed(range(len(levels))):
-        info = levels[d]
+def _leaf_q(tree: _Tree, td: TensorDictBase) -> torch.Tensor:
+    s = tree.settings
+    q = _chunked(lambda x: tree.value_module(x.copy()), td, s.chunk_size).get(s.value_key)
+    if q.shape[-1] != tree.num_actions:
+        raise ValueError(
+            f"the value module writes {s.value_key!r} with {q.shape[-1]} action values, but the model env "
+            f"has {tree.num_actions} actions"
+        )
+    return q.to(torch.float32)
+
+
+def expand_level(tree: _Tree, info: dict, nodes: TensorDictBase, limit: torch.Tensor):
+    """Steps every node of the level to expand by every action in one batched
+    ``model_env.step`` (in chunks of ``chunk_size``); terminated children are pruned, and
+    the live ones become the next level (merged by :func:`merge_transpositions` when
+    ``transposition_key`` is set). Records the rewards, terminal flags and child indices
+    ``[n_exp, A]`` in ``info``; returns the next level's nodes and depth limits."""
+    env, s, device, n_act = tree.model_env, tree.settings, tree.device, tree.num_actions
+    exp_idx = info["exp_idx"]
+    n_exp = exp_idx.numel()
+    if n_exp == 0:
+        tree.counts.append(0)
+        info["r"] = torch.zeros(0, n_act, device=device)
+        info["t"] = torch.ones(0, n_act, dtype=torch.bool, device=device)
+        info["child"] = torch.zeros(0, n_act, dtype=torch.long, device=device)
+        return nodes[:0], limit[:0]
+    parent = exp_idx.repeat_interleave(n_act)
+    batch_td = nodes[parent]
+    batch_td.set(env.action_key, encode_actions(torch.arange(n_act, device=device).repeat(n_exp), tree.action_spec))
+    if s.model_dtype is not None:
+        with torch.autocast(device.type, dtype=s.model_dtype):
+            stepped = _chunked(env.step, batch_td, s.chunk_size)
+    else:
+        stepped = _chunked(env.step, batch_td, s.chunk_size)
+    tree.counts.append(n_exp * n_act)
+    nxt = stepped.get("next")
+    term_key = "terminated" if "terminated" in env.full_done_spec.keys() else env.done_key
+    r = nxt.get(env.reward_key).reshape(n_exp, n_act).to(torch.float32)
+    t = nxt.get(term_key).reshape(n_exp, n_act).to(torch.bool)
+    child_limit = limit[parent]
+    live = (~t).reshape(-1).nonzero().squeeze(-1)
+    child = torch.full((n_exp * n_act,), -1, dtype=torch.long, device=device)
+    if s.transposition_key is None:
+        keep = live
+        child[live] = torch.arange(live.numel(), device=device)
+    else:
+        keep, child[live] = merge_transpositions(tree, nxt, live, child_limit)
+    info.update(r=r, t=t, child=child.reshape(n_exp, n_act))
+    if s.return_levels:
+        stepped.set("parent", parent)
+        stepped.set("child", child)
+        stepped.set("depth_limit", child_limit)
+        tree.transitions.append(stepped)
+    return nxt.select(*tree.state_keys)[keep], child_limit[keep]
+
+
+def merge_transpositions(tree: _Tree, nxt: TensorDictBase, live: torch.Tensor, child_limit: torch.Tensor):
+    """The live children that share their ``transposition_key`` value (and, with roots of
+    several depths, their depth limit) are one node: exact, since a node's value depends
+    only on its state and remaining depth. Returns ``(kept, index)``: the child kept for
+    each merged node (the first), and each live child's merged node."""
+    key_names = tree.settings.transposition_key
+    key_names = key_names if isinstance(key_names, list) else [key_names]
+    key = torch.cat([nxt.get(k)[live].reshape(live.numel(), -1) for k in key_names], -1)
+    if not tree.uniform:  # nodes of different remaining depth have different values
+        key = torch.cat([key, child_limit[live].unsqueeze(-1).to(key.dtype)], -1)
+    num_unique, inverse = unique_rows(key)
+    first = torch.full((num_unique,), live.numel(), dtype=torch.long, device=tree.device)
+    first = first.scatter_reduce(0, inverse, torch.arange(live.numel(), device=tree.device), "amin")
+    return live[first], inverse
+
+
+def back_up(tree: _Tree) -> TreeSearchResult:
+    """From the deepest level to the roots: ``V(leaf) = max_a Q`` and
+    ``V(node) = max_a [r + gamma (1 - t) V(child)]``; ``Xi`` is the bracket at the roots."""
+    gamma, return_levels, device = tree.settings.gamma, tree.settings.return_levels, tree.device
+    value = values = None
+    for d in reversed(range(len(tree.levels))):
+        info = tree.levels[d]
         v = torch.zeros(info["n"], device=device)
-        q_root = torch.zeros(info["n"], num_actions, device=device) if d == 0 else None
+        q_root = torch.zeros(info["n"], tree.num_actions, device=device) if d == 0 else None
         if info["leaf_idx"].numel():
             v[info["leaf_idx"]] = info["leaf_q"].max(-1).values
             if d == 0:
@@ -286,16 +361,12 @@ def tree_search(
                 cont = torch.where(info["t"], 0.0, value[info["child"].clamp(min=0)])
             q_d = info["r"] + gamma * cont
             if return_levels:
-                transitions[d].set("node_value", cont.reshape(-1))
+                tree.transitions[d].set("node_value", cont.reshape(-1))
             v[info["exp_idx"]] = q_d.max(-1).values
             if d == 0:
                 q_root[info["exp_idx"]] = q_d
         if d == 0:
             values = q_root
         value = v
-    return TreeSearchResult(
-        values=values, action=values.argmax(-1), nodes_per_level=counts,
-        levels=transitions if return_levels else None,
-    )
-
-
+    return TreeSearchResult(values=values, action=values.argmax(-1), nodes_per_level=tree.counts,
+                            levels=tree.transitions if return_levels else None)

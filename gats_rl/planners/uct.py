@@ -32,8 +32,11 @@ Roots, budgets and depths are batched: ``num_simulations`` and ``max_depth`` may
 per root (int64 ``[B]``), so agents of several budgets plan in one search.
 
 :func:`uct_search` is the functional core (``mctx``-style: roots, model, value function
-in, a result out); :class:`UCTSearchPolicy` is the ``TensorDictModule`` policy, with the
-contract of :class:`~gats_rl.planners.TreeSearchPolicy`.
+and settings in, a result out), each simulation its three phases :func:`select`,
+:func:`expand` and :func:`back_up` on one batched tree state; its settings are one
+:class:`UCTSettings`, bound once and shared with the policy and the table kernel.
+:class:`UCTSearchPolicy` is the ``TensorDictModule`` policy, with the contract of
+:class:`~gats_rl.planners.TreeSearchPolicy`.
 """
 
 from __future__ import annotations
@@ -53,8 +56,8 @@ from gats_rl.conversions import encode_actions, num_actions_of
 from gats_rl.planners.policy import TreeSearchPolicy
 from gats_rl.planners.search import check_root_keys, planning_state_keys
 
-__all__ = ["UCTSearchResult", "uct_search", "UCTSearchPolicy", "UCB1Score", "make_score_module", "EXPLORATIONS",
-           "BACKUPS", "ACTION_RULES"]
+__all__ = ["UCTSearchResult", "UCTSettings", "uct_search", "select", "expand", "back_up", "UCTSearchPolicy",
+           "UCB1Score", "make_score_module", "pick_with_tie_break", "EXPLORATIONS", "BACKUPS", "ACTION_RULES"]
 
 EXPLORATIONS = ("puct", "ucb", "ucb1")
 BACKUPS = ("max", "mean")
@@ -157,6 +160,139 @@ def pick_with_tie_break(score: torch.Tensor, tie_break: torch.Tensor) -> torch.T
     return torch.where(score >= best, tie_break, torch.full_like(tie_break, -math.inf)).argmax(-1)
 
 
+@dataclass(frozen=True)
+class UCTSettings:
+    """UCT's settings, bound once (``mctx``'s style): :func:`uct_search` takes them,
+    :class:`UCTSearchPolicy` builds them once, and the table kernel
+    (:func:`~gats_rl.study.tabular_uct.table_uct`) takes the same object.
+
+    Args:
+        gamma: discount.
+        exploration: ``"puct"`` (TorchRL's ``PUCTScore``, prior ``softmax(Q / prior_temperature)``
+            of the node's state), ``"ucb"`` (TorchRL's ``UCBScore``) or ``"ucb1"`` (:class:`UCB1Score`).
+        c: the exploration constant (default: 1.25 for PUCT, sqrt(2) otherwise).
+        prior_temperature: of the PUCT prior.
+        backup: ``"max"`` (``Xi`` of the expanded sub-tree) or ``"mean"`` (classic UCT).
+        action_rule: ``"max_value"`` (argmax of the root values) or ``"most_visited"``.
+        state_keys: the keys that make a node's state (default: :func:`planning_state_keys`).
+        value_key: what the value module writes (``[N, A]``).
+        model_dtype: run the model env under ``torch.autocast`` with this dtype.
+        max_tree_bytes: raise before allocating trees whose node states exceed this.
+        return_tree: keep the tree's tensors in the result.
+    """
+
+    gamma: float
+    exploration: str = "puct"
+    c: float | None = None
+    prior_temperature: float = 1.0
+    backup: str = "max"
+    action_rule: str = "max_value"
+    state_keys: tuple | None = None
+    value_key: object = "action_value"
+    model_dtype: torch.dtype | None = None
+    max_tree_bytes: int = 4 * 2**30
+    return_tree: bool = False
+
+    def __post_init__(self):
+        check_settings(self.backup, self.action_rule, self.prior_temperature, self.exploration)
+        if self.state_keys is not None:
+            object.__setattr__(self, "state_keys", tuple(self.state_keys))
+
+    @property
+    def exploration_constant(self) -> float:
+        return float(DEFAULT_C[self.exploration] if self.c is None else self.c)
+
+
+class _UCTTree:
+    """The trees of one batched search: every root's nodes, edges and counters as
+    ``[B, capacity(, A)]`` tensors, shared by the phases."""
+
+    def __init__(self, root, model_env, value_module, sims, limit, settings: UCTSettings, score_module):
+        self.model_env, self.value_module, self.settings, self.score_module = model_env, value_module, settings, score_module
+        batch = self.batch = root.shape[0]
+        self.action_spec = model_env.full_action_spec[model_env.action_key]
+        self.num_actions = num_actions = num_actions_of(self.action_spec)
+        state_keys = self.state_keys = (list(settings.state_keys) if settings.state_keys is not None
+                                        else planning_state_keys(model_env, value_module))
+        check_root_keys(root, state_keys)
+        # A tensordict built without a device holds its tensors wherever they are: follow them.
+        self.td_device = root.device
+        device = self.device = root.device if root.device is not None else root.get(state_keys[0]).device
+        self.sims, self.limit = _per_root(sims, batch, device, "num_simulations"), _per_root(limit, batch, device,
+                                                                                             "max_depth")
+        self.reward_key = model_env.reward_key
+        self.term_key = "terminated" if "terminated" in model_env.full_done_spec.keys() else model_env.done_key
+        self.searching = self.sims.clamp(max=1) * self.limit.clamp(max=1)  # roots with a budget and a depth
+        capacity = self.capacity = 1 + (int((self.sims * self.searching).max()) if batch else 0)  # a node a simulation
+        per_node = sum(root.get(k).element_size() * root.get(k)[0].numel() for k in state_keys) if batch else 0
+        per_node += 31 * num_actions + 12  # edge values, counts, flags, children; node value and depth
+        if batch * capacity * per_node > settings.max_tree_bytes:
+            raise MemoryError(
+                f"UCT trees of {capacity:,} nodes for {batch} roots hold {batch * capacity * per_node / 2**30:.2f} GiB "
+                f"of node state (> max_tree_bytes = {settings.max_tree_bytes / 2**30:.2f} GiB). Use fewer simulations, "
+                f"plan fewer roots at once, or raise max_tree_bytes."
+            )
+        self.rows = torch.arange(batch, device=device)
+        self.nodes = {k: root.get(k).new_zeros((batch, capacity, *root.get(k).shape[1:])) for k in state_keys}
+        for k in state_keys:
+            self.nodes[k][:, 0] = root.get(k)
+        q_root = self.leaf_q(root.select(*state_keys))
+        edge_shape = (batch, capacity, num_actions)
+        self.prior_q = torch.zeros(edge_shape, device=device)
+        self.prior_q[:, 0] = q_root
+        self.edge_value = self.prior_q.clone()
+        self.node_value = torch.zeros(batch, capacity, device=device)
+        self.node_value[:, 0] = q_root.amax(-1)
+        self.value_sum = torch.zeros(edge_shape, device=device)
+        self.visits = torch.zeros(edge_shape, device=device)
+        self.reward = torch.zeros(edge_shape, device=device)
+        self.terminal = torch.zeros(edge_shape, dtype=torch.bool, device=device)
+        self.expanded = torch.zeros(edge_shape, dtype=torch.bool, device=device)
+        # Max backups only: an edge is solved when its value is final (it terminates, its
+        # child is at the depth limit, or its child's edges are all solved). Selection skips
+        # solved edges, since a simulation through one cannot change any value, and a root
+        # whose edges are all solved stops early: the whole tree is expanded.
+        self.solved = torch.zeros(edge_shape, dtype=torch.bool, device=device)
+        self.root_solved = torch.zeros(batch, dtype=torch.bool, device=device)
+        self.use_solver = settings.backup == "max"
+        self.child = torch.zeros(edge_shape, dtype=torch.long, device=device)
+        self.node_depth = torch.zeros(batch, capacity, dtype=torch.long, device=device)
+        self.num_nodes = torch.ones(batch, dtype=torch.long, device=device)
+        self.model_calls = torch.zeros(batch, dtype=torch.long, device=device)
+        self.q_min, self.q_max = q_root.amin(-1), q_root.amax(-1)
+        self.all_actions = torch.arange(num_actions, device=device)
+
+    def leaf_q(self, td: TensorDictBase) -> torch.Tensor:
+        key = self.settings.value_key
+        q = self.value_module(td.copy()).get(key)
+        if q.shape[-1] != self.num_actions:
+            raise ValueError(
+                f"the value module writes {key!r} with {q.shape[-1]} action values, but the model env "
+                f"has {self.num_actions} actions"
+            )
+        return q.to(torch.float32).reshape(td.shape[0], self.num_actions)
+
+    def scores(self, node: torch.Tensor) -> torch.Tensor:
+        """The selected edge at ``node`` of every root: the score module's argmax."""
+        rows = self.rows
+        value = self.edge_value[rows, node].double()
+        norm = (value - self.q_min.double().unsqueeze(-1)) / (self.q_max - self.q_min).double().clamp(
+            min=1e-8).unsqueeze(-1)
+        n = self.visits[rows, node].double()
+        # The score modules divide win_count by visits: an unvisited edge would be 0/0.
+        # Counts clamped at 1e-200 keep win_count / visits = the value, and leave the
+        # (1 + visits) of the exploration terms exact in float64.
+        safe = n.clamp(min=1e-200)
+        td = TensorDict({"win_count": norm * safe, "visits": torch.where(n >= 1, n, safe), "total_visits": n.sum(-1),
+                         "prior_prob": torch.softmax(self.prior_q[rows, node].double() / self.settings.prior_temperature,
+                                                     -1)},
+                        batch_size=[self.batch])
+        score = self.score_module(td).get("score")
+        if self.use_solver:
+            score = torch.where(self.solved[rows, node], -math.inf, score)
+        return pick_with_tie_break(score, norm)
+
+
 def uct_search(
     root: TensorDictBase,
     model_env: EnvBase,
@@ -164,223 +300,160 @@ def uct_search(
     *,
     num_simulations: int | torch.Tensor,
     max_depth: int | torch.Tensor,
-    gamma: float,
-    exploration: str = "puct",
-    c: float | None = None,
-    prior_temperature: float = 1.0,
-    backup: str = "max",
-    action_rule: str = "max_value",
+    settings: UCTSettings | None = None,
     score_module: MCTSScore | None = None,
-    state_keys: Sequence | None = None,
-    value_key="action_value",
-    model_dtype: torch.dtype | None = None,
-    max_tree_bytes: int = 4 * 2**30,
-    return_tree: bool = False,
+    **kwargs,
 ) -> UCTSearchResult:
-    """Runs ``num_simulations`` UCT simulations below each root and returns the root values.
+    """Runs ``num_simulations`` UCT simulations below each root and returns the root values:
+    each simulation is :func:`select`, :func:`expand`, :func:`back_up`, for every root at once.
 
     Args:
         root: tensordict of batch ``[B]`` holding the model env's state keys.
         model_env: a batch-unlocked env (``TrueModelEnv``, ``GATSWorldModelEnv``, a user's
             ``ModelBasedEnvBase``).
-        value_module: writes ``value_key`` (``[N, A]``) from the state keys; it bootstraps
-            the leaves and gives each new node's edges their first values.
+        value_module: writes ``settings.value_key`` (``[N, A]``) from the state keys; it
+            bootstraps the leaves and gives each new node's edges their first values.
         num_simulations: simulations per root (int, or int64 ``[B]``). Each expands at
             most one edge, so it is also the most model calls a root can use.
         max_depth: the deepest node a simulation may create (int, or int64 ``[B]``); 0 is greedy Q.
-        exploration: ``"puct"`` (TorchRL's ``PUCTScore``, prior ``softmax(Q / prior_temperature)``
-            of the node's state), ``"ucb"`` (TorchRL's ``UCBScore``) or ``"ucb1"`` (:class:`UCB1Score`).
-        c: the exploration constant (default: 1.25 for PUCT, sqrt(2) otherwise).
-        backup: ``"max"`` (``Xi`` of the expanded sub-tree) or ``"mean"`` (classic UCT).
-        action_rule: ``"max_value"`` (argmax of the root values) or ``"most_visited"``.
+        settings: a :class:`UCTSettings`; or its fields as keywords (``gamma=0.9, backup="mean"``).
         score_module: any TorchRL ``MCTSScore`` reading ``win_count``, ``visits``,
-            ``total_visits`` and ``prior_prob`` and writing ``score``, instead of ``exploration``.
-        model_dtype: run the model env under ``torch.autocast`` with this dtype.
-        max_tree_bytes: raise before allocating trees whose node states exceed this.
-        return_tree: keep the tree's tensors in the result.
+            ``total_visits`` and ``prior_prob`` and writing ``score``, instead of ``settings.exploration``.
     """
+    if settings is not None and kwargs:
+        raise TypeError(f"uct_search takes settings= or its fields as keywords, not both (got {sorted(kwargs)})")
+    settings = settings if settings is not None else UCTSettings(**kwargs)
     if root.batch_dims != 1:
         raise ValueError(f"the planner takes roots of batch [B], got batch_size {tuple(root.batch_size)}")
-    check_settings(backup, action_rule, prior_temperature)
-    score_module = score_module if score_module is not None else make_score_module(exploration, c)
-    batch = root.shape[0]
-    action_spec = model_env.full_action_spec[model_env.action_key]
-    num_actions = num_actions_of(action_spec)
-    if state_keys is None:
-        state_keys = planning_state_keys(model_env, value_module)
-    check_root_keys(root, state_keys)
-    # A tensordict built without a device holds its tensors wherever they are: follow them.
-    device = root.device if root.device is not None else root.get(state_keys[0]).device
-    sims = _per_root(num_simulations, batch, device, "num_simulations")
-    limit = _per_root(max_depth, batch, device, "max_depth")
-    reward_key = model_env.reward_key
-    term_key = "terminated" if "terminated" in model_env.full_done_spec.keys() else model_env.done_key
-    searching = sims.clamp(max=1) * limit.clamp(max=1)  # roots with a budget and a depth
-    capacity = 1 + (int((sims * searching).max()) if batch else 0)  # each simulation adds at most one node
-    per_node = sum(root.get(k).element_size() * root.get(k)[0].numel() for k in state_keys) if batch else 0
-    per_node += 31 * num_actions + 12  # edge values, counts, flags, children; node value and depth
-    if batch * capacity * per_node > max_tree_bytes:
-        raise MemoryError(
-            f"UCT trees of {capacity:,} nodes for {batch} roots hold {batch * capacity * per_node / 2**30:.2f} GiB of "
-            f"node state (> max_tree_bytes = {max_tree_bytes / 2**30:.2f} GiB). Use fewer simulations, plan "
-            f"fewer roots at once, or raise max_tree_bytes."
-        )
-
-    def leaf_q(td: TensorDictBase) -> torch.Tensor:
-        q = value_module(td.copy()).get(value_key)
-        if q.shape[-1] != num_actions:
-            raise ValueError(
-                f"the value module writes {value_key!r} with {q.shape[-1]} action values, but the model env "
-                f"has {num_actions} actions"
-            )
-        return q.to(torch.float32).reshape(td.shape[0], num_actions)
-
-    rows = torch.arange(batch, device=device)
-    nodes = {k: root.get(k).new_zeros((batch, capacity, *root.get(k).shape[1:])) for k in state_keys}
-    for k in state_keys:
-        nodes[k][:, 0] = root.get(k)
-    q_root = leaf_q(root.select(*state_keys))
-    edge_shape = (batch, capacity, num_actions)
-    prior_q = torch.zeros(edge_shape, device=device)
-    prior_q[:, 0] = q_root
-    edge_value = prior_q.clone()
-    node_value = torch.zeros(batch, capacity, device=device)
-    node_value[:, 0] = q_root.amax(-1)
-    value_sum = torch.zeros(edge_shape, device=device)
-    visits = torch.zeros(edge_shape, device=device)
-    reward = torch.zeros(edge_shape, device=device)
-    terminal = torch.zeros(edge_shape, dtype=torch.bool, device=device)
-    expanded = torch.zeros(edge_shape, dtype=torch.bool, device=device)
-    # Max backups only: an edge is solved when its value is final (it terminates, its
-    # child is at the depth limit, or its child's edges are all solved). Selection skips
-    # solved edges, since a simulation through one cannot change any value, and a root
-    # whose edges are all solved stops early: the whole tree is expanded.
-    solved = torch.zeros(edge_shape, dtype=torch.bool, device=device)
-    root_solved = torch.zeros(batch, dtype=torch.bool, device=device)
-    use_solver = backup == "max"
-    child = torch.zeros(edge_shape, dtype=torch.long, device=device)
-    node_depth = torch.zeros(batch, capacity, dtype=torch.long, device=device)
-    num_nodes = torch.ones(batch, dtype=torch.long, device=device)
-    model_calls = torch.zeros(batch, dtype=torch.long, device=device)
-    q_min, q_max = q_root.amin(-1), q_root.amax(-1)
-    all_actions = torch.arange(num_actions, device=device)
-
-    def scores(node: torch.Tensor) -> torch.Tensor:
-        value = edge_value[rows, node].double()
-        norm = (value - q_min.double().unsqueeze(-1)) / (q_max - q_min).double().clamp(min=1e-8).unsqueeze(-1)
-        n = visits[rows, node].double()
-        # The score modules divide win_count by visits: an unvisited edge would be 0/0.
-        # Counts clamped at 1e-200 keep win_count / visits = the value, and leave the
-        # (1 + visits) of the exploration terms exact in float64.
-        safe = n.clamp(min=1e-200)
-        td = TensorDict({"win_count": norm * safe, "visits": torch.where(n >= 1, n, safe), "total_visits": n.sum(-1),
-                         "prior_prob": torch.softmax(prior_q[rows, node].double() / prior_temperature, -1)},
-                        batch_size=[batch])
-        score = score_module(td).get("score")
-        if use_solver:
-            score = torch.where(solved[rows, node], -math.inf, score)
-        return pick_with_tie_break(score, norm)
-
-    max_limit = int(limit.max()) if batch else 0
-    for s in range(int((sims * searching).max()) if batch else 0):
-        active = (sims > s) & (searching > 0) & ~root_solved
+    if score_module is None:
+        score_module = make_score_module(settings.exploration, settings.c)
+    tree = _UCTTree(root, model_env, value_module, num_simulations, max_depth, settings, score_module)
+    for s in range(int((tree.sims * tree.searching).max()) if tree.batch else 0):
+        active = (tree.sims > s) & (tree.searching > 0) & ~tree.root_solved
         if not bool(active.any()):
             break
-        cur = torch.zeros(batch, dtype=torch.long, device=device)
-        stopped = ~active
-        leaf_node, leaf_action = cur.clone(), cur.clone()
-        leaf_level = torch.zeros(batch, dtype=torch.long, device=device)
-        path = []
-        for level in range(max_limit):
-            a = scores(cur)
-            live = ~stopped
-            path.append((cur, a, live))
-            leaf_node = torch.where(live, cur, leaf_node)
-            leaf_action = torch.where(live, a, leaf_action)
-            leaf_level = torch.where(live, level, leaf_level)
-            ch = child[rows, cur, a]
-            go = live & expanded[rows, cur, a] & ~terminal[rows, cur, a] & (node_depth[rows, ch] < limit)
-            stopped = ~go
-            cur = torch.where(go, ch, cur)
-            if not bool(go.any()):
-                break
+        path, leaf_node, leaf_action, leaf_level = select(tree, active)
+        expand(tree, active, leaf_node, leaf_action)
+        back_up(tree, path, leaf_level)
+    return _result(tree)
 
-        # Expand: the new edges of this simulation, one model call for all roots.
-        need = active & ~expanded[rows, leaf_node, leaf_action]
-        idx = need.nonzero().squeeze(-1)
-        if idx.numel():
-            at, act = leaf_node[idx], leaf_action[idx]
-            td = TensorDict({k: nodes[k][idx, at] for k in state_keys}, batch_size=[idx.numel()], device=root.device)
-            td.set(model_env.action_key, encode_actions(all_actions[act], action_spec))
-            if model_dtype is not None:
-                with torch.autocast(device.type, dtype=model_dtype):
-                    nxt = model_env.step(td).get("next")
-            else:
-                nxt = model_env.step(td).get("next")
-            r = nxt.get(reward_key).reshape(-1).to(torch.float32)
-            t = nxt.get(term_key).reshape(-1).to(torch.bool)
-            if r.numel() != idx.numel() or t.numel() != idx.numel():
-                raise ValueError(
-                    f"the model env stepped {idx.numel()} edges but wrote {r.numel()} rewards ({reward_key!r}) and "
-                    f"{t.numel()} {term_key!r} flags: it must write one of each per row, shape [N, 1]")
-            reward[idx, at, act] = r
-            terminal[idx, at, act] = t
-            expanded[idx, at, act] = True
-            solved[idx, at, act] = t | (node_depth[idx, at] + 1 >= limit[idx])
-            model_calls[idx] += 1
-            alive = (~t).nonzero().squeeze(-1)
-            if alive.numel():
-                owner, slot = idx[alive], num_nodes[idx[alive]]
-                states = nxt.select(*state_keys)[alive]
-                for k in state_keys:
-                    nodes[k][owner, slot] = states.get(k).to(nodes[k].dtype)
-                q = leaf_q(states)
-                prior_q[owner, slot] = q
-                edge_value[owner, slot] = q
-                node_value[owner, slot] = q.amax(-1)
-                node_depth[owner, slot] = node_depth[owner, at[alive]] + 1
-                child[owner, at[alive], act[alive]] = slot
-                num_nodes[owner] += 1
-                q_min[owner] = torch.minimum(q_min[owner], q.amin(-1))
-                q_max[owner] = torch.maximum(q_max[owner], q.amax(-1))
 
-        # Back up along the path, deepest level first.
-        ret = torch.zeros(batch, device=device)
-        for level in reversed(range(len(path))):
-            node, a, live = path[level]
-            r, t, ch = reward[rows, node, a], terminal[rows, node, a], child[rows, node, a]
-            if backup == "max":
-                new = r + gamma * torch.where(t, 0.0, node_value[rows, ch])
-            else:
-                below = torch.where(level == leaf_level, node_value[rows, ch], ret)
-                ret = r + gamma * torch.where(t, 0.0, below)
-                value_sum[rows, node, a] += torch.where(live, ret, 0.0)
-                new = value_sum[rows, node, a] / (visits[rows, node, a] + 1)
-            visits[rows, node, a] += live.to(visits.dtype)
-            new = torch.where(live, new, edge_value[rows, node, a])
-            edge_value[rows, node, a] = new
-            if backup == "max":  # V(node) = max over its edges stays true on the path
-                node_value[rows, node] = edge_value[rows, node].amax(-1)
-                done = t | (node_depth[rows, ch] >= limit) | solved[rows, ch].all(-1)
-                solved[rows, node, a] = torch.where(live & expanded[rows, node, a], done, solved[rows, node, a])
-            q_min, q_max = torch.minimum(q_min, new), torch.maximum(q_max, new)
+def select(tree: _UCTTree, active: torch.Tensor):
+    """From each active root, the edge of highest score while the edge is expanded, does
+    not terminate and its child is above the depth limit (one batched gather per level).
+    Returns the path (``(node, action, live)`` per level) and each root's last edge and level."""
+    batch, device, rows = tree.batch, tree.device, tree.rows
+    cur = torch.zeros(batch, dtype=torch.long, device=device)
+    stopped = ~active
+    leaf_node, leaf_action = cur.clone(), cur.clone()
+    leaf_level = torch.zeros(batch, dtype=torch.long, device=device)
+    path = []
+    for level in range(int(tree.limit.max()) if batch else 0):
+        a = tree.scores(cur)
+        live = ~stopped
+        path.append((cur, a, live))
+        leaf_node = torch.where(live, cur, leaf_node)
+        leaf_action = torch.where(live, a, leaf_action)
+        leaf_level = torch.where(live, level, leaf_level)
+        ch = tree.child[rows, cur, a]
+        go = live & tree.expanded[rows, cur, a] & ~tree.terminal[rows, cur, a] & (tree.node_depth[rows, ch] < tree.limit)
+        stopped = ~go
+        cur = torch.where(go, ch, cur)
+        if not bool(go.any()):
+            break
+    return path, leaf_node, leaf_action, leaf_level
 
-        if use_solver:
-            root_solved = solved[:, 0].all(-1)
 
-    values = edge_value[:, 0].clone()
-    root_visits = visits[:, 0].clone()
-    if action_rule == "max_value":
+def expand(tree: _UCTTree, active: torch.Tensor, leaf_node: torch.Tensor, leaf_action: torch.Tensor) -> None:
+    """The roots whose selected edge is new step it: ONE ``model_env.step`` over those
+    roots' nodes and ONE value-module call on the new non-terminal children (an edge is
+    stepped once: the model is treated as deterministic)."""
+    t_ = tree
+    need = active & ~t_.expanded[t_.rows, leaf_node, leaf_action]
+    idx = need.nonzero().squeeze(-1)
+    if not idx.numel():
+        return
+    env, s = t_.model_env, t_.settings
+    at, act = leaf_node[idx], leaf_action[idx]
+    td = TensorDict({k: t_.nodes[k][idx, at] for k in t_.state_keys}, batch_size=[idx.numel()], device=t_.td_device)
+    td.set(env.action_key, encode_actions(t_.all_actions[act], t_.action_spec))
+    if s.model_dtype is not None:
+        with torch.autocast(t_.device.type, dtype=s.model_dtype):
+            nxt = env.step(td).get("next")
+    else:
+        nxt = env.step(td).get("next")
+    r = nxt.get(t_.reward_key).reshape(-1).to(torch.float32)
+    t = nxt.get(t_.term_key).reshape(-1).to(torch.bool)
+    if r.numel() != idx.numel() or t.numel() != idx.numel():
+        raise ValueError(
+            f"the model env stepped {idx.numel()} edges but wrote {r.numel()} rewards ({t_.reward_key!r}) and "
+            f"{t.numel()} {t_.term_key!r} flags: it must write one of each per row, shape [N, 1]")
+    t_.reward[idx, at, act] = r
+    t_.terminal[idx, at, act] = t
+    t_.expanded[idx, at, act] = True
+    t_.solved[idx, at, act] = t | (t_.node_depth[idx, at] + 1 >= t_.limit[idx])
+    t_.model_calls[idx] += 1
+    alive = (~t).nonzero().squeeze(-1)
+    if alive.numel():
+        owner, slot = idx[alive], t_.num_nodes[idx[alive]]
+        states = nxt.select(*t_.state_keys)[alive]
+        for k in t_.state_keys:
+            t_.nodes[k][owner, slot] = states.get(k).to(t_.nodes[k].dtype)
+        q = t_.leaf_q(states)
+        t_.prior_q[owner, slot] = q
+        t_.edge_value[owner, slot] = q
+        t_.node_value[owner, slot] = q.amax(-1)
+        t_.node_depth[owner, slot] = t_.node_depth[owner, at[alive]] + 1
+        t_.child[owner, at[alive], act[alive]] = slot
+        t_.num_nodes[owner] += 1
+        t_.q_min[owner] = torch.minimum(t_.q_min[owner], q.amin(-1))
+        t_.q_max[owner] = torch.maximum(t_.q_max[owner], q.amax(-1))
+
+
+def back_up(tree: _UCTTree, path: list, leaf_level: torch.Tensor) -> None:
+    """Along each root's path, deepest level first: ``max`` sets an edge to
+    ``r + gamma (1 - t) V(child)`` and ``V(node)`` to the max of its edges (and marks
+    solved edges); ``mean`` averages the simulations' returns."""
+    rows, gamma, backup = tree.rows, tree.settings.gamma, tree.settings.backup
+    ret = torch.zeros(tree.batch, device=tree.device)
+    for level in reversed(range(len(path))):
+        node, a, live = path[level]
+        r, t, ch = tree.reward[rows, node, a], tree.terminal[rows, node, a], tree.child[rows, node, a]
+        if backup == "max":
+            new = r + gamma * torch.where(t, 0.0, tree.node_value[rows, ch])
+        else:
+            below = torch.where(level == leaf_level, tree.node_value[rows, ch], ret)
+            ret = r + gamma * torch.where(t, 0.0, below)
+            tree.value_sum[rows, node, a] += torch.where(live, ret, 0.0)
+            new = tree.value_sum[rows, node, a] / (tree.visits[rows, node, a] + 1)
+        tree.visits[rows, node, a] += live.to(tree.visits.dtype)
+        new = torch.where(live, new, tree.edge_value[rows, node, a])
+        tree.edge_value[rows, node, a] = new
+        if backup == "max":  # V(node) = max over its edges stays true on the path
+            tree.node_value[rows, node] = tree.edge_value[rows, node].amax(-1)
+            done = t | (tree.node_depth[rows, ch] >= tree.limit) | tree.solved[rows, ch].all(-1)
+            tree.solved[rows, node, a] = torch.where(live & tree.expanded[rows, node, a], done,
+                                                     tree.solved[rows, node, a])
+        tree.q_min, tree.q_max = torch.minimum(tree.q_min, new), torch.maximum(tree.q_max, new)
+    if tree.use_solver:
+        tree.root_solved = tree.solved[:, 0].all(-1)
+
+
+def _result(tree: _UCTTree) -> UCTSearchResult:
+    values = tree.edge_value[:, 0].clone()
+    root_visits = tree.visits[:, 0].clone()
+    if tree.settings.action_rule == "max_value":
         action = pick_with_tie_break(values.double(), root_visits.double())
     else:
         action = pick_with_tie_break(root_visits.double(), values.double())
-    tree = None
-    if return_tree:
-        tree = {"child": child, "reward": reward, "terminated": terminal, "expanded": expanded,
-                "edge_value": edge_value, "visits": visits, "node_depth": node_depth}
-    depth = torch.where(torch.arange(capacity, device=device) < num_nodes.unsqueeze(-1), node_depth, 0).amax(-1)
-    return UCTSearchResult(values=values, visits=root_visits, action=action, model_calls=model_calls,
-                           num_nodes=num_nodes, depth=depth, tree=tree)
+    out = None
+    if tree.settings.return_tree:
+        out = {"child": tree.child, "reward": tree.reward, "terminated": tree.terminal, "expanded": tree.expanded,
+               "edge_value": tree.edge_value, "visits": tree.visits, "node_depth": tree.node_depth}
+    depth = torch.where(torch.arange(tree.capacity, device=tree.device) < tree.num_nodes.unsqueeze(-1),
+                        tree.node_depth, 0).amax(-1)
+    return UCTSearchResult(values=values, visits=root_visits, action=action, model_calls=tree.model_calls,
+                           num_nodes=tree.num_nodes, depth=depth, tree=out)
 
 
 class UCTSearchPolicy(TreeSearchPolicy):
@@ -435,16 +508,21 @@ class UCTSearchPolicy(TreeSearchPolicy):
     ):
         check_settings(backup, action_rule, prior_temperature)
         score = score_module if score_module is not None else make_score_module(exploration, c)
+        self.exploration, self.c, self.prior_temperature = exploration, c, float(prior_temperature)
+        self.backup, self.action_rule = backup, action_rule
         super().__init__(model_env, value_module, depth=max_depth, gamma=gamma, state_keys=state_keys,
                          max_tree_bytes=max_tree_bytes, model_dtype=model_dtype)
         self.score_module = score
         self.num_simulations = num_simulations if isinstance(num_simulations, torch.Tensor) else int(num_simulations)
         self.max_depth = self.depth
-        self.exploration, self.prior_temperature = exploration, float(prior_temperature)
-        self.backup, self.action_rule = backup, action_rule
 
     def _sync_keys(self) -> None:
         k = self.tensor_keys
+        # The search's settings, bound once (again after set_keys renames the value key).
+        self.settings = UCTSettings(
+            self.gamma, exploration=self.exploration, c=self.c, prior_temperature=self.prior_temperature,
+            backup=self.backup, action_rule=self.action_rule, state_keys=self.state_keys, value_key=k.action_value,
+            model_dtype=self.model_dtype, max_tree_bytes=self.max_tree_bytes)
         self.in_keys = list(self.state_keys)
         self.out_keys = [k.action, k.plan_value, k.chosen_plan_value, k.visit_count, k.model_calls]
 
@@ -452,12 +530,8 @@ class UCTSearchPolicy(TreeSearchPolicy):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys
         root = self._roots(tensordict)
-        result = uct_search(
-            root, self.model_env, self.value_module, num_simulations=self.num_simulations, max_depth=self.max_depth,
-            gamma=self.gamma, score_module=self.score_module, prior_temperature=self.prior_temperature,
-            backup=self.backup, action_rule=self.action_rule, state_keys=self.state_keys,
-            value_key=k.action_value, model_dtype=self.model_dtype, max_tree_bytes=self.max_tree_bytes,
-        )
+        result = uct_search(root, self.model_env, self.value_module, num_simulations=self.num_simulations,
+                            max_depth=self.max_depth, settings=self.settings, score_module=self.score_module)
         shape = tensordict.batch_size
         values = result.values.reshape(*shape, self.num_actions)
         action = encode_actions(result.action, self.action_spec).reshape(*shape, *self.action_spec.shape)

@@ -156,9 +156,9 @@ def build_parts(cfg: dict, *, seed: int, scratch_dir: Path | None = None) -> GAT
         # to the DQN's values on generated frames, bootstraps the leaves (which are generated).
         parts["q_prime"] = q_prime = make_q_prime(cfg, env, q, world_model)
         parts["planner"] = planner = make_planner(cfg, model_env, q_prime.network if q_prime else q)
-        parts["dyna"], parts["generated"] = dyna, _ = make_dyna(cfg, planner)
-        bonus, parts["c_learner"], optimistic = make_optimism(cfg, env, planner, world_model)
-        parts["bonus"] = bonus
+        dyna, generated = make_dyna(cfg, planner)
+        bonus, c_learner, optimistic = make_optimism(cfg, env, planner, world_model)
+        parts.update(dyna=dyna, generated=generated, bonus=bonus, c_learner=c_learner)
         if bonus is not None:
             parts["c_net"] = optimistic.bonus_module  # the network C the learner trains
             # The paper explores by optimism, not epsilon-greedy.

@@ -79,21 +79,21 @@ def test_unknown_strategy_lists_the_known_ones():
 
 
 def test_pick_draws_num_per_group_uniformly_without_replacement():
-    from gats_rl.planners.dyna import _pick
+    from gats_rl.planners.dyna import pick_per_group
 
     g = torch.Generator().manual_seed(0)
     group = torch.tensor([0] * 5 + [1] * 2 + [2] * 9 + [3])
     hits = torch.zeros(group.numel())
     for _ in range(3000):
-        idx = _pick(group.numel(), 3, g, group)
+        idx = pick_per_group(group.numel(), 3, g, group)
         assert idx.unique().numel() == idx.numel()  # without replacement
         counts = torch.bincount(group[idx], minlength=4)
         assert counts.tolist() == [3, 2, 3, 1]  # num per group, all of a smaller group
         hits[idx] += 1
     expected = torch.tensor([3 / 5] * 5 + [1.0] * 2 + [3 / 9] * 9 + [1.0])
     torch.testing.assert_close(hits / 3000, expected, atol=0.04, rtol=0)  # uniform within each group
-    assert torch.equal(_pick(6, None, g, group[:6]), torch.arange(6))
-    assert torch.equal(_pick(6, 10, g), torch.arange(6)) and _pick(6, 4, g).unique().numel() == 4
+    assert torch.equal(pick_per_group(6, None, g, group[:6]), torch.arange(6))
+    assert torch.equal(pick_per_group(6, 10, g), torch.arange(6)) and pick_per_group(6, 4, g).unique().numel() == 4
 
 
 def test_leaf_and_random_nodes_with_a_group_key_pick_per_group():

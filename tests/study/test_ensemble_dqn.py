@@ -9,8 +9,8 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from gats_rl.models.ensemble import StackedEnsemble
-from gats_rl.value import EnsembleDQN
+from gats_rl.study.ensemble import StackedEnsemble
+from gats_rl.study.ensemble_dqn import EnsembleDQN
 from tests.helpers import make_member
 
 

@@ -9,9 +9,9 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from gats_rl.envs import GoldfishLayout, TrueModelEnv
-from gats_rl.planners import tabular_uct
-from gats_rl.planners.tabular import EnumeratedModel
 from gats_rl.planners.uct import uct_search
+from gats_rl.study import tabular_uct
+from gats_rl.study.tabular import EnumeratedModel
 from tests.helpers import TableModelEnv, random_mdp
 
 CASES = [(e, b, r) for e in ("puct", "ucb", "ucb1") for b in ("max", "mean") for r in ("max_value", "most_visited")]

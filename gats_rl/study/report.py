@@ -13,14 +13,18 @@ reach: a mean return can never pass the best return.
 
 from __future__ import annotations
 
+import copy
 import csv
+import json
 import math
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["bootstrap_ci", "summarize", "binned", "plot_curves", "plot_outcomes", "plot_errors", "write_table",
+from gats_rl.envs.factory import goldfish_env
+
+__all__ = ["report_study", "bootstrap_ci", "summarize", "binned", "plot_curves", "plot_outcomes", "plot_errors", "write_table",
            "write_episodes", "load_results", "OUTCOMES"]
 
 #: Outcome code -> name.
@@ -350,3 +354,39 @@ def load_results(returns_csv: Path, errors_csv: Path | None = None) -> list[dict
             res = agents[name]
             res["errors"].append((step, [per_seed[s][0] for s in res["seeds"]], [per_seed[s][1] for s in res["seeds"]]))
     return list(agents.values())
+
+
+def report_study(results: list[dict], cfg: dict, out_dir: str | Path, wall: float | None = None) -> dict:
+    """The table (``table.md``), figures (``returns.png``, ``outcomes.png``, ``errors.png``),
+    binned curves (``curves.csv``: per agent, seed and step bin, the mean return, the
+    outcome shares and the episode count) and ``summary.json`` of a study's ``results``
+    (from :func:`run_agents`, or read back with
+    :func:`~gats_rl.study.report.load_results`)."""
+    out = Path(out_dir)
+    gamma = float(cfg["loss"]["gamma"])
+    steps = int(cfg["study"]["steps"])
+    best, worst = goldfish_env(cfg["env"]["goldfish"], gamma).layout.best_and_worst_return()
+    early = cfg["study"].get("early_steps")
+    rows = summarize(results, best=best, worst=worst, gamma=gamma, early_steps=int(early) if early else None)
+    for row, res in zip(rows, results):  # UCT agents: their budget, depth and the model calls they used
+        if res.get("simulations"):
+            calls = res.get("model_calls_per_decision")
+            row.update(simulations=res["simulations"], max_depth=res["max_depth"],
+                       model_calls_per_decision=None if calls is None else float(np.mean(calls)))
+    plot_curves(results, out / "returns.png", steps=steps, best=best, worst=worst)
+    plot_outcomes(results, out / "outcomes.png", steps=steps)
+    plot_errors(results, gamma, out / "errors.png")
+    edges = np.linspace(0, steps, 101)
+    with open(out / "curves.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["agent", "seed", "bin_end_step", "episodes", "mean_return", "bucket", "shark", "timeout"])
+        for res in results:
+            for seed, eps in zip(res["seeds"], res["episodes"]):
+                b = binned(eps, edges)
+                for j in range(len(edges) - 1):
+                    w.writerow([res["agent"], seed, int(edges[j + 1]), int(b["count"][j]),
+                                *(f"{b[k][j]:.4g}" for k in ("return", "bucket", "shark", "timeout"))])
+    table = write_table(rows, out / "table.md", gamma=gamma, best=best)
+    summary = {"wall_s": wall, "best_return": best, "worst_return": worst, "agents": rows, "config": copy.deepcopy(cfg)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return {"summary": summary, "table": table}

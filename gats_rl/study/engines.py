@@ -2,7 +2,7 @@
 without Dyna-Q, several seeds each, trained side by side.
 
 Each agent (a depth, Dyna-Q or not) runs all its seeds as one batched ensemble: the
-``K`` seeds' Q networks are a :class:`~gats_rl.models.ensemble.StackedEnsemble`,
+``K`` seeds' Q networks are a :class:`~gats_rl.study.ensemble.StackedEnsemble`,
 their fish are one batch, one search plans for all of them, and one SGD step updates
 all members, each on its own batch from its own replay memory.
 
@@ -10,8 +10,8 @@ Two engines compute the same run (``study.engine``; a test checks that they give
 same episodes and weights):
 
 * ``table`` (default): the true model stepped once over every cell
-  (:class:`~gats_rl.planners.tabular.EnumeratedModel`), the depth-H full tree of every
-  cell and member as one table of Xi (:func:`~gats_rl.planners.tabular.table_search`),
+  (:class:`~gats_rl.study.tabular.EnumeratedModel`), the depth-H full tree of every
+  cell and member as one table of Xi (:func:`~gats_rl.study.tabular.table_search`),
   recomputed only after an update, the real fish stepped through the same table, and a
   compact replay memory. About 20x faster per step than ``tree``, which makes the
   paper-length study (2.1M steps per seed) an hour's run on 2 cores.
@@ -30,14 +30,8 @@ with the true model).
 
 from __future__ import annotations
 
-import copy
-import csv
-import json
 import time
-from dataclasses import dataclass
-from pathlib import Path
 
-import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
@@ -45,77 +39,19 @@ from torch import nn
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
-from gats_rl.data.ensemble_replay import EnsembleReplay, IndexedEnsembleReplay
 from gats_rl.envs import GoldfishEnv, TrueModelEnv
 from gats_rl.envs.factory import goldfish_env
-from gats_rl.models.ensemble import EnsembleQValues, StackedEnsemble
 from gats_rl.planners import TreeSearchPolicy, UCTSearchPolicy, tree_search, uct_search
 from gats_rl.planners.dyna import DynaQStage, make_dyna_strategy
-from gats_rl.planners.tabular import EnumeratedModel, draw_leaf_edges, table_search
-from gats_rl.planners.tabular_uct import table_uct
-from gats_rl.schema import validate_config
-from gats_rl.trainers.goldfish_report import (
-    binned,
-    plot_curves,
-    plot_errors,
-    plot_outcomes,
-    summarize,
-    write_episodes,
-    write_table,
-)
-from gats_rl.trainers.run import RunFolder
-from gats_rl.value.ensemble import EnsembleDQN
+from gats_rl.planners.uct import UCTSettings
+from gats_rl.study.agents import StudyAgent
+from gats_rl.study.ensemble import EnsembleQValues, StackedEnsemble
+from gats_rl.study.ensemble_dqn import EnsembleDQN
+from gats_rl.study.replay import EnsembleReplay, IndexedEnsembleReplay
+from gats_rl.study.tabular import EnumeratedModel, draw_leaf_edges, table_search
+from gats_rl.study.tabular_uct import table_uct
 
-__all__ = ["StudyAgent", "run_agent", "run_agents", "run_study", "report_study", "parse_agents", "ENGINES"]
-
-
-@dataclass(frozen=True)
-class StudyAgent:
-    """A study agent: the full tree of ``depth`` (0: DQN), with Dyna-Q or not; or, with
-    ``simulations > 0``, UCT with that budget of model calls per decision and max depth ``depth``."""
-
-    name: str
-    depth: int
-    dyna: bool = False
-    simulations: int = 0
-
-    @property
-    def full_depth(self) -> int:
-        """The depth of the full tree this agent plans with (0 for UCT: its search is
-        separate, and only its root is sure to be a full tree, of depth 0)."""
-        return 0 if self.simulations else self.depth
-
-
-def parse_agents(specs) -> list[StudyAgent]:
-    """``["dqn", "gats-1", "gats-2+dyna", "uct-20-d10", ...]`` or dicts ``{name, depth, dyna, simulations}``."""
-    out = []
-    for spec in specs:
-        if isinstance(spec, dict):
-            out.append(StudyAgent(spec["name"], int(spec["depth"]), bool(spec.get("dyna", False)),
-                                  int(spec.get("simulations", 0))))
-            continue
-        text = str(spec).lower()
-        parts = text.split("-")
-        if len(parts) == 3 and parts[0] == "uct" and parts[1].isdigit() and parts[2][:1] == "d" and parts[2][1:].isdigit():
-            sims, depth = int(parts[1]), int(parts[2][1:])
-            if sims < 1 or depth < 1:
-                raise ValueError(f"agent {spec!r}: UCT needs at least 1 simulation and a max depth >= 1")
-            out.append(StudyAgent(f"UCT-{sims}-d{depth}", depth, False, sims))
-            continue
-        dyna = text.endswith("+dyna")
-        core = text.removesuffix("+dyna")
-        if core == "dqn":
-            depth = 0
-        elif core.startswith("gats-") and core[5:].isdigit():
-            depth = int(core[5:])
-        else:
-            raise ValueError(f"unknown agent {spec!r}: use 'dqn', 'gats-<depth>', 'gats-<depth>+dyna' or "
-                             f"'uct-<simulations>-d<max depth>'")
-        if dyna and depth == 0:
-            raise ValueError(f"agent {spec!r}: Dyna-Q needs a tree (depth >= 1)")
-        name = "DQN" if depth == 0 else f"GATS-{depth}" + ("+Dyna" if dyna else "")
-        out.append(StudyAgent(name, depth, dyna))
-    return out
+__all__ = ["run_agent", "run_agents", "ENGINES"]
 
 
 def _make_env(cfg: dict, batch: int) -> GoldfishEnv:
@@ -163,7 +99,7 @@ class _Setup:
         self.uct_sims = torch.tensor([agents[m // K].simulations for m in range(M)])
         self.uct_depth = torch.tensor([agents[m // K].depth if agents[m // K].simulations else 0 for m in range(M)])
         self.uct_ids = (self.uct_sims > 0).nonzero().squeeze(-1)
-        self.uct_cfg = dict(cfg["study"].get("uct") or {})
+        self.uct_cfg = cfg["planner"]["uct"]
         self.model_calls = torch.zeros(M, dtype=torch.float64)  # summed over decisions, UCT members
         self.decisions = 0
         self.dyna_member = torch.tensor([agents[m // K].dyna for m in range(M)])
@@ -182,12 +118,13 @@ class _Setup:
         # Episodes, appended as tensors when any ends: member, end step, return, outcome.
         self.ends = []
 
-    def uct_settings(self) -> dict:
-        """``study.uct``: the UCT agents' exploration, c, prior temperature, backup and action rule."""
+    def uct_settings(self) -> UCTSettings:
+        """The UCT agents' settings, bound once: ``planner.uct``'s exploration, c, prior
+        temperature, backup and action rule (their budget and depth are each agent's own)."""
         u = self.uct_cfg
-        return {"exploration": u.get("exploration", "puct"), "c": u.get("c"),
-                "prior_temperature": float(u.get("prior_temperature", 1.0)), "backup": u.get("backup", "max"),
-                "action_rule": u.get("action_rule", "max_value")}
+        return UCTSettings(self.gamma, exploration=u["exploration"], c=u["c"],
+                           prior_temperature=float(u["prior_temperature"]), backup=u["backup"],
+                           action_rule=u["action_rule"], max_tree_bytes=2**30)
 
     def capacities(self, per_step_generated: int) -> list[int]:
         """Each member's replay capacity: ``buffer.size``, or with ``"all"`` every
@@ -251,7 +188,7 @@ def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = T
     each to its own agent's depth; members never share data or parameters.
 
     ``engine`` (default ``cfg["study"]["engine"]``, else ``"table"``): ``"table"`` plans
-    by :func:`~gats_rl.planners.tabular.table_search` over the true model's transition
+    by :func:`~gats_rl.study.tabular.table_search` over the true model's transition
     table, recomputed only when Q changes; ``"tree"`` is the reference, a
     :class:`TreeSearchPolicy` on ``TrueModelEnv`` and ``GoldfishEnv.step`` at every step."""
     engine = engine or cfg["study"].get("engine") or "table"
@@ -313,7 +250,7 @@ def _run_table(setup: _Setup, progress, progress_queue):
 
     def uct_plan(members, rows):
         values, _, act, calls = table_uct(model, q_table, members, rows, setup.uct_sims[members],
-                                          setup.uct_depth[members], gamma, **uct)
+                                          setup.uct_depth[members], settings=uct)
         return values, act, calls
 
     def measure(step):
@@ -380,9 +317,11 @@ def _run_tree(setup: _Setup, progress, progress_queue):
     uct_ids = setup.uct_ids
     uct = None
     if uct_ids.numel():
+        u = setup.uct_settings()
         uct = UCTSearchPolicy(model_env, EnsembleQValues(setup.ensemble), num_simulations=setup.uct_sims[uct_ids],
-                              max_depth=setup.uct_depth[uct_ids], gamma=gamma, max_tree_bytes=2**30,
-                              **setup.uct_settings())
+                              max_depth=setup.uct_depth[uct_ids], gamma=u.gamma, max_tree_bytes=u.max_tree_bytes,
+                              exploration=u.exploration, c=u.c, prior_temperature=u.prior_temperature,
+                              backup=u.backup, action_rule=u.action_rule)
     example = TensorDict({
         "observation": torch.zeros(1, 2), "action": torch.zeros(1, dtype=torch.long),
         ("next", "observation"): torch.zeros(1, 2), ("next", "reward"): torch.zeros(1, 1),
@@ -436,8 +375,7 @@ def _run_tree(setup: _Setup, progress, progress_queue):
                 sub = roots.reshape(M, n)[uct_ids].reshape(-1)
                 res = uct_search(sub, model_env, EnsembleQValues(setup.ensemble),
                                  num_simulations=setup.uct_sims[uct_ids].repeat_interleave(n),
-                                 max_depth=setup.uct_depth[uct_ids].repeat_interleave(n), gamma=gamma,
-                                 state_keys=uct.state_keys, max_tree_bytes=2**30, **setup.uct_settings())
+                                 max_depth=setup.uct_depth[uct_ids].repeat_interleave(n), settings=uct.settings)
                 xi[uct_ids] = res.values.reshape(uct_ids.numel(), n, 4)
             e_plan = (xi - setup.q_star_cells).abs().amax((-1, -2))
         setup.errors.append((step, e_q.tolist(), e_plan.tolist()))
@@ -482,120 +420,3 @@ def _run_tree(setup: _Setup, progress, progress_queue):
             measure(step)
         _tick(step, bar, progress_queue)
     bar.close()
-
-
-def _split_agents(agents: list[StudyAgent], workers: int, engine: str = "table") -> list[list[StudyAgent]]:
-    """Groups for ``workers`` processes, each as costly per step as can be. With the
-    tree engine the deepest agent alone sets a group's levels per step, so agents go,
-    deepest first, to the group with the fewest levels so far; with the table engine a
-    step costs about the same per agent, twice that for a Dyna-Q agent (its draws)."""
-    workers = max(1, min(workers, len(agents)))
-    groups = [[] for _ in range(workers)]
-    cost = [0.0] * workers
-    if engine == "table":
-        order = sorted(agents, key=lambda a: (-a.simulations, not a.dyna, -a.depth))
-    else:
-        order = sorted(agents, key=lambda a: (-a.simulations, -a.full_depth))
-    for agent in order:
-        i = min(range(workers), key=lambda j: cost[j])
-        groups[i].append(agent)
-        if engine == "table":  # a UCT decision costs about 1/120 of a table step per simulation
-            cost[i] += (2.0 if agent.dyna else 1.0) + agent.simulations / 120
-        else:  # levels dominate a step; every member adds a little; UCT pays per simulation
-            cost[i] = max(cost[i], agent.full_depth + 1) + 0.5 + agent.simulations
-    return [g for g in groups if g]
-
-
-def _run_group(agents, cfg, seeds, progress_queue=None):
-    # Spawned workers: one thread each, so that two groups share 2 cores without contention.
-    torch.set_num_threads(1)
-    return run_agents(agents, cfg, seeds, progress=False, progress_queue=progress_queue)
-
-
-def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
-    """Runs every agent of ``cfg["study"]["agents"]`` over ``cfg["study"]["seeds"]`` seeds and writes
-    ``returns.csv`` (every episode), ``errors.csv``, and :func:`report_study`'s table,
-    figures and summary under ``out_dir``."""
-    validate_config(cfg)
-    run = RunFolder(out_dir, cfg)  # (a study writes no checkpoint, so it cannot resume yet)
-    out = run.path
-    # First, so that a study can be re-reported (`gats-rl goldfish --report`) from its files alone.
-    run.write_config()
-    scfg = cfg["study"]
-    agents = parse_agents(scfg["agents"])
-    seeds = list(range(int(cfg.get("seed", 0)), int(cfg.get("seed", 0)) + int(scfg["seeds"])))
-    t0 = time.perf_counter()
-    groups = _split_agents(agents, int(scfg.get("workers", 1)), scfg.get("engine") or "table")
-    if len(groups) == 1:
-        # All agents in one batch: one search per step serves every depth.
-        results = run_agents(agents, cfg, seeds, progress=progress)
-    else:
-        # One process per group (each a batch of its agents), one thread each: the
-        # machine's cores run groups side by side.
-        import multiprocessing as mp
-        import queue
-
-        ctx = mp.get_context("spawn")
-        with ctx.Manager() as manager, ctx.Pool(len(groups)) as pool:
-            updates = manager.Queue()
-            jobs = [pool.apply_async(_run_group, (g, cfg, seeds, updates)) for g in groups]
-            # Steps per seed, averaged over the groups running side by side.
-            bar = tqdm(total=int(scfg["steps"]), desc=f"{len(agents)} agents x {len(seeds)} seeds",
-                       unit="step", disable=not progress, mininterval=1.0,
-                       bar_format="{l_bar}{bar}| {n:.0f}/{total} [{elapsed}<{remaining}]")
-            while not all(j.ready() for j in jobs):
-                try:
-                    bar.update(updates.get(timeout=0.5) / len(groups))
-                except queue.Empty:
-                    pass
-            bar.close()
-            parts = [j.get() for j in jobs]
-        by_name = {r["agent"]: r for part in parts for r in part}
-        results = [by_name[a.name] for a in agents]
-    wall = time.perf_counter() - t0
-    write_episodes(results, out / "returns.csv")
-    with open(out / "errors.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["agent", "seed", "step", "e_q", "planner_error", "bound"])
-        for res in results:
-            for step, e_q, e_plan in res["errors"]:
-                for seed, a, b in zip(res["seeds"], e_q, e_plan):
-                    w.writerow([res["agent"], seed, step, f"{a:.6g}", f"{b:.6g}", f"{cfg['loss']['gamma'] ** res['depth'] * a:.6g}"])
-    report = report_study(results, cfg, out, wall)
-    return {"summary": report["summary"], "results": results, "table": report["table"], "out_dir": str(out)}
-
-
-def report_study(results: list[dict], cfg: dict, out_dir: str | Path, wall: float | None = None) -> dict:
-    """The table (``table.md``), figures (``returns.png``, ``outcomes.png``, ``errors.png``),
-    binned curves (``curves.csv``: per agent, seed and step bin, the mean return, the
-    outcome shares and the episode count) and ``summary.json`` of a study's ``results``
-    (from :func:`run_agents`, or read back with
-    :func:`~gats_rl.trainers.goldfish_report.load_results`)."""
-    out = Path(out_dir)
-    gamma = float(cfg["loss"]["gamma"])
-    steps = int(cfg["study"]["steps"])
-    best, worst = goldfish_env(cfg["env"]["goldfish"], gamma).layout.best_and_worst_return()
-    early = cfg["study"].get("early_steps")
-    rows = summarize(results, best=best, worst=worst, gamma=gamma, early_steps=int(early) if early else None)
-    for row, res in zip(rows, results):  # UCT agents: their budget, depth and the model calls they used
-        if res.get("simulations"):
-            calls = res.get("model_calls_per_decision")
-            row.update(simulations=res["simulations"], max_depth=res["max_depth"],
-                       model_calls_per_decision=None if calls is None else float(np.mean(calls)))
-    plot_curves(results, out / "returns.png", steps=steps, best=best, worst=worst)
-    plot_outcomes(results, out / "outcomes.png", steps=steps)
-    plot_errors(results, gamma, out / "errors.png")
-    edges = np.linspace(0, steps, 101)
-    with open(out / "curves.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["agent", "seed", "bin_end_step", "episodes", "mean_return", "bucket", "shark", "timeout"])
-        for res in results:
-            for seed, eps in zip(res["seeds"], res["episodes"]):
-                b = binned(eps, edges)
-                for j in range(len(edges) - 1):
-                    w.writerow([res["agent"], seed, int(edges[j + 1]), int(b["count"][j]),
-                                *(f"{b[k][j]:.4g}" for k in ("return", "bucket", "shark", "timeout"))])
-    table = write_table(rows, out / "table.md", gamma=gamma, best=best)
-    summary = {"wall_s": wall, "best_return": best, "worst_return": worst, "agents": rows, "config": copy.deepcopy(cfg)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return {"summary": summary, "table": table}

@@ -6,7 +6,7 @@ import pytest
 
 from gats_rl.cli import main
 from gats_rl.config import load_config
-from gats_rl.trainers.goldfish_study import parse_agents, run_study
+from gats_rl.study import parse_agents, run_study
 
 
 def test_parse_agents():
@@ -50,7 +50,7 @@ def test_the_table_engine_runs_the_same_study_as_the_tree_engine_on_trueModelEnv
     """Same seeds: the same episodes (steps, returns, outcomes), e_Q and final weights."""
     import torch
 
-    import gats_rl.trainers.goldfish_study as study
+    import gats_rl.study.engines as study
 
     cfg = load_config("goldfish_study_quick", ["study.steps=2000", "updates.learning_starts=300", "study.eval_every=1000",
                                                "updates.target_update_steps=500"])
@@ -73,8 +73,8 @@ def test_raw_observations_reach_the_q_network_unchanged(monkeypatch):
     reads, acting, learning and measuring, is an integer (x, y) inside the grid."""
     import torch
 
-    import gats_rl.trainers.goldfish_study as study
-    from gats_rl.models.ensemble import StackedEnsemble
+    import gats_rl.study.engines as study
+    from gats_rl.study.ensemble import StackedEnsemble
 
     seen = []
     for name in ("forward", "all_members"):
@@ -110,7 +110,7 @@ def test_the_table_engine_feeds_each_dyna_member_its_own_generated_transitions_o
     transition of the Goldfish model; the plain GATS members get none."""
     import torch
 
-    import gats_rl.trainers.goldfish_study as study
+    import gats_rl.study.engines as study
     from gats_rl.envs.factory import goldfish_layout
 
     calls = []
@@ -140,7 +140,7 @@ def test_the_tree_engine_feeds_each_dyna_member_its_own_generated_transitions_of
     """The same check on the reference engine (``DynaQStage`` over the tree)."""
     import torch
 
-    import gats_rl.trainers.goldfish_study as study
+    import gats_rl.study.engines as study
     from gats_rl.envs.factory import goldfish_env, goldfish_layout
 
     calls = []
@@ -195,6 +195,29 @@ def test_a_custom_layout_runs_end_to_end_through_overrides(tmp_path, capsys):
     assert "GATS-6" in capsys.readouterr().out
 
 
+def test_an_agent_is_the_keys_of_gats_rl_gats_and_its_shorthand_means_the_same():
+    """``study.agents`` takes mappings of a name and gats-rl gats keys; each shorthand is
+    exactly such a mapping. The UCT settings all agents share are planner.uct, and a
+    config of the older study.uct form moves there."""
+    from gats_rl.config import migrate_config
+    from gats_rl.study import agent_settings
+
+    long = parse_agents([{"name": "GATS-2+Dyna", "planner.depth": 2, "dyna.enabled": True},
+                         {"name": "UCT-20-d10", "planner.type": "uct", "planner.uct.num_simulations": 20,
+                          "planner.uct.max_depth": 10}, {"name": "DQN", "planner.depth": 0}])
+    assert long == parse_agents(["gats-2+dyna", "uct-20-d10", "dqn"])
+    assert agent_settings("gats-4") == ("GATS-4", {"planner.depth": 4})
+    with pytest.raises(ValueError, match=r"a study agent sets .*got \['planner.gamma'\]"):
+        parse_agents([{"name": "x", "planner.gamma": 0.5}])
+    with pytest.raises(ValueError, match="dyna.enabled needs planner.type=full"):
+        parse_agents([{"name": "x", "planner.type": "uct", "planner.uct.num_simulations": 2,
+                       "planner.uct.max_depth": 2, "dyna.enabled": True}])
+    cfg = load_config("goldfish_study_quick", ["planner.uct.backup=mean", "+study.agents=[{name: G, planner.depth: 3}]"])
+    assert parse_agents(cfg["study"]["agents"])[0].depth == 3 and cfg["planner"]["uct"]["backup"] == "mean"
+    old = migrate_config({"study": {"agents": ["dqn"], "uct": {"backup": "mean"}}, "planner": {}})
+    assert old["planner"]["uct"] == {"backup": "mean"} and "uct" not in old["study"]
+
+
 def test_parse_uct_agents():
     agents = parse_agents(["uct-20-d10", "UCT-340-d50"])
     assert [(a.name, a.depth, a.simulations, a.full_depth) for a in agents] == [
@@ -211,7 +234,7 @@ def test_uct_agents_run_the_same_study_on_both_engines(tmp_path):
     next to a full-tree agent in the same batch."""
     import torch
 
-    import gats_rl.trainers.goldfish_study as study
+    import gats_rl.study.engines as study
 
     cfg = load_config("goldfish_study_quick", ["study.steps=600", "updates.learning_starts=200", "study.eval_every=300",
                                                "updates.target_update_steps=300", "env.goldfish.width=5",

@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from gats_rl.models.ensemble import StackedEnsemble
+from gats_rl.study.ensemble import StackedEnsemble
 
 __all__ = ["EnsembleDQN"]
 

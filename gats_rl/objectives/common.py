@@ -4,7 +4,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 
-def _unwrap(module: nn.Module) -> nn.Module:
+def unwrap_network(module: nn.Module) -> nn.Module:
     """The plain network inside a ``TensorDictModule`` (the losses call networks on
     tensors because they feed them reshaped, concatenated batches)."""
     return module.module if isinstance(module, TensorDictModule) else module

@@ -1,5 +1,5 @@
 """UCT by table: :func:`~gats_rl.planners.uct.uct_search` on an
-:class:`~gats_rl.planners.tabular.EnumeratedModel`, one root at a time in compiled loops.
+:class:`~gats_rl.study.tabular.EnumeratedModel`, one root at a time in compiled loops.
 
 A simulation of UCT depends on the one before it, so the batched search pays its
 Python and tensor-op overhead once per simulation and level (about 2 ms per
@@ -25,8 +25,8 @@ import math
 import numpy as np
 import torch
 
-from gats_rl.planners.tabular import EnumeratedModel
-from gats_rl.planners.uct import BACKUPS, DEFAULT_C, EXPLORATIONS, check_settings
+from gats_rl.planners.uct import BACKUPS, DEFAULT_C, EXPLORATIONS, UCTSettings, check_settings
+from gats_rl.study.tabular import EnumeratedModel
 
 __all__ = ["table_uct", "HAS_NUMBA"]
 
@@ -195,12 +195,21 @@ def _search_roots(next_index, reward, terminated, q_table, member, state, sims, 
 
 
 def table_uct(model: EnumeratedModel, q_table: torch.Tensor, member: torch.Tensor, state: torch.Tensor,
-              num_simulations: torch.Tensor | int, max_depth: torch.Tensor | int, gamma: float, *,
-              exploration: str = "puct", c: float | None = None, prior_temperature: float = 1.0,
-              backup: str = "max", action_rule: str = "max_value"):
+              num_simulations: torch.Tensor | int, max_depth: torch.Tensor | int, gamma: float | None = None, *,
+              settings: UCTSettings | None = None, exploration: str = "puct", c: float | None = None,
+              prior_temperature: float = 1.0, backup: str = "max", action_rule: str = "max_value"):
     """UCT from ``state[i]`` (rows of ``model``) with Q ``q_table[member[i]]`` (``[M, S, A]``),
     for every root ``i``. Returns ``(values [R, A], visits [R, A], action [R], model_calls [R])``,
-    what :func:`~gats_rl.planners.uct.uct_search` returns on the same model and Q."""
+    what :func:`~gats_rl.planners.uct.uct_search` returns on the same model and Q.
+
+    ``settings``: the :class:`~gats_rl.planners.uct.UCTSettings` of :func:`uct_search`
+    (its gamma, exploration, c, prior temperature, backup and action rule), instead of
+    ``gamma`` and the keywords."""
+    if settings is not None:
+        gamma, exploration, c = settings.gamma, settings.exploration, settings.c
+        prior_temperature, backup, action_rule = settings.prior_temperature, settings.backup, settings.action_rule
+    if gamma is None:
+        raise TypeError("table_uct needs gamma, or settings=UCTSettings(gamma, ...)")
     check_settings(backup, action_rule, prior_temperature, exploration)
     if bool((~model.terminated).logical_and(model.next_index < 0).any()):
         raise ValueError("the enumerated model has live transitions to states outside its table")

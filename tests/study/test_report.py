@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gats_rl.trainers.goldfish_report import bootstrap_ci, load_results, summarize, write_episodes
+from gats_rl.study.report import bootstrap_ci, load_results, summarize, write_episodes
 
 
 def _agent(name, per_seed, depth=0):

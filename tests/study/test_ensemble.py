@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
-from gats_rl.models.ensemble import EnsembleQValues, StackedEnsemble
+from gats_rl.study.ensemble import EnsembleQValues, StackedEnsemble
 from tests.helpers import make_member
 
 

@@ -11,7 +11,7 @@ from gats_rl.envs import GoldfishEnv, GoldfishLayout, TrueModelEnv
 from gats_rl.models import make_mlp_q_network
 from gats_rl.planners import tree_search
 from gats_rl.planners.dyna import LeafNodes
-from gats_rl.planners.tabular import EnumeratedModel, draw_leaf_edges, table_search, tree_nodes
+from gats_rl.study.tabular import EnumeratedModel, draw_leaf_edges, table_search, tree_nodes
 
 
 def random_layout(gen: torch.Generator, reward_on: str = "arrival") -> GoldfishLayout:

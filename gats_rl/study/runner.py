@@ -1,0 +1,101 @@
+"""The Goldfish study's run: agents split over worker processes (one thread each), every
+agent's seeds as one batched ensemble (:mod:`gats_rl.study.engines`), then the CSVs and
+the report (:mod:`gats_rl.study.report`)."""
+
+from __future__ import annotations
+
+import csv
+import time
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from gats_rl.schema import validate_config
+from gats_rl.study.agents import StudyAgent, parse_agents
+from gats_rl.study.engines import run_agents
+from gats_rl.study.report import report_study, write_episodes
+from gats_rl.trainers.run import RunFolder
+
+__all__ = ["run_study", "split_agents"]
+
+
+def split_agents(agents: list[StudyAgent], workers: int, engine: str = "table") -> list[list[StudyAgent]]:
+    """Groups for ``workers`` processes, each as costly per step as can be. With the
+    tree engine the deepest agent alone sets a group's levels per step, so agents go,
+    deepest first, to the group with the fewest levels so far; with the table engine a
+    step costs about the same per agent, twice that for a Dyna-Q agent (its draws)."""
+    workers = max(1, min(workers, len(agents)))
+    groups = [[] for _ in range(workers)]
+    cost = [0.0] * workers
+    if engine == "table":
+        order = sorted(agents, key=lambda a: (-a.simulations, not a.dyna, -a.depth))
+    else:
+        order = sorted(agents, key=lambda a: (-a.simulations, -a.full_depth))
+    for agent in order:
+        i = min(range(workers), key=lambda j: cost[j])
+        groups[i].append(agent)
+        if engine == "table":  # a UCT decision costs about 1/120 of a table step per simulation
+            cost[i] += (2.0 if agent.dyna else 1.0) + agent.simulations / 120
+        else:  # levels dominate a step; every member adds a little; UCT pays per simulation
+            cost[i] = max(cost[i], agent.full_depth + 1) + 0.5 + agent.simulations
+    return [g for g in groups if g]
+
+
+def _run_group(agents, cfg, seeds, progress_queue=None):
+    # Spawned workers: one thread each, so that two groups share 2 cores without contention.
+    torch.set_num_threads(1)
+    return run_agents(agents, cfg, seeds, progress=False, progress_queue=progress_queue)
+
+
+def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
+    """Runs every agent of ``cfg["study"]["agents"]`` over ``cfg["study"]["seeds"]`` seeds and writes
+    ``returns.csv`` (every episode), ``errors.csv``, and :func:`report_study`'s table,
+    figures and summary under ``out_dir``."""
+    validate_config(cfg)
+    run = RunFolder(out_dir, cfg)  # (a study writes no checkpoint, so it cannot resume yet)
+    out = run.path
+    # First, so that a study can be re-reported (`gats-rl goldfish --report`) from its files alone.
+    run.write_config()
+    scfg = cfg["study"]
+    agents = parse_agents(scfg["agents"])
+    seeds = list(range(int(cfg.get("seed", 0)), int(cfg.get("seed", 0)) + int(scfg["seeds"])))
+    t0 = time.perf_counter()
+    groups = split_agents(agents, int(scfg.get("workers", 1)), scfg.get("engine") or "table")
+    if len(groups) == 1:
+        # All agents in one batch: one search per step serves every depth.
+        results = run_agents(agents, cfg, seeds, progress=progress)
+    else:
+        # One process per group (each a batch of its agents), one thread each: the
+        # machine's cores run groups side by side.
+        import multiprocessing as mp
+        import queue
+
+        ctx = mp.get_context("spawn")
+        with ctx.Manager() as manager, ctx.Pool(len(groups)) as pool:
+            updates = manager.Queue()
+            jobs = [pool.apply_async(_run_group, (g, cfg, seeds, updates)) for g in groups]
+            # Steps per seed, averaged over the groups running side by side.
+            bar = tqdm(total=int(scfg["steps"]), desc=f"{len(agents)} agents x {len(seeds)} seeds",
+                       unit="step", disable=not progress, mininterval=1.0,
+                       bar_format="{l_bar}{bar}| {n:.0f}/{total} [{elapsed}<{remaining}]")
+            while not all(j.ready() for j in jobs):
+                try:
+                    bar.update(updates.get(timeout=0.5) / len(groups))
+                except queue.Empty:
+                    pass
+            bar.close()
+            parts = [j.get() for j in jobs]
+        by_name = {r["agent"]: r for part in parts for r in part}
+        results = [by_name[a.name] for a in agents]
+    wall = time.perf_counter() - t0
+    write_episodes(results, out / "returns.csv")
+    with open(out / "errors.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["agent", "seed", "step", "e_q", "planner_error", "bound"])
+        for res in results:
+            for step, e_q, e_plan in res["errors"]:
+                for seed, a, b in zip(res["seeds"], e_q, e_plan):
+                    w.writerow([res["agent"], seed, step, f"{a:.6g}", f"{b:.6g}", f"{cfg['loss']['gamma'] ** res['depth'] * a:.6g}"])
+    report = report_study(results, cfg, out, wall)
+    return {"summary": report["summary"], "results": results, "table": report["table"], "out_dir": str(out)}
