@@ -222,6 +222,7 @@ class _UCTTree:
                                                                                              "max_depth")
         self.reward_key = model_env.reward_key
         self.term_key = "terminated" if "terminated" in model_env.full_done_spec.keys() else model_env.done_key
+        self.max_limit = int(self.limit.max()) if batch else 0
         self.searching = self.sims.clamp(max=1) * self.limit.clamp(max=1)  # roots with a budget and a depth
         capacity = self.capacity = 1 + (int((self.sims * self.searching).max()) if batch else 0)  # a node a simulation
         per_node = sum(root.get(k).element_size() * root.get(k)[0].numel() for k in state_keys) if batch else 0
@@ -348,7 +349,7 @@ def select(tree: _UCTTree, active: torch.Tensor):
     leaf_node, leaf_action = cur.clone(), cur.clone()
     leaf_level = torch.zeros(batch, dtype=torch.long, device=device)
     path = []
-    for level in range(int(tree.limit.max()) if batch else 0):
+    for level in range(tree.max_limit):
         a = tree.scores(cur)
         live = ~stopped
         path.append((cur, a, live))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
-from gats_rl.data import EnsembleReplay
+from gats_rl.study.replay import EnsembleReplay
 
 
 def test_ensemble_replay_keeps_members_apart():

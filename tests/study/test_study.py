@@ -6,7 +6,7 @@ import pytest
 
 from gats_rl.cli import main
 from gats_rl.config import load_config
-from gats_rl.study import parse_agents, run_study
+from gats_rl.study import parse_agents, report_study, run_study
 
 
 def test_parse_agents():
@@ -254,7 +254,7 @@ def test_uct_agents_run_the_same_study_on_both_engines(tmp_path):
     calls = {res["agent"]: res["model_calls_per_decision"] for res in fast}
     assert calls["GATS-2"] is None and all(0 < c <= 6 for c in calls["UCT-6-d5"])
     assert all(0 < c <= 20 for c in calls["UCT-20-d3"])
-    rows = study.report_study(fast, cfg, tmp_path)["summary"]["agents"]  # the summary keeps the budgets used
+    rows = report_study(fast, cfg, tmp_path)["summary"]["agents"]  # the summary keeps the budgets used
     assert [r.get("model_calls_per_decision") for r in rows] == [None] + [pytest.approx(sum(c) / len(c)) for c in
                                                                           (calls["UCT-6-d5"], calls["UCT-20-d3"])]
     assert [r.get("simulations") for r in rows] == [None, 6, 20]
