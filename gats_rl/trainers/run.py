@@ -52,7 +52,7 @@ class RunFolder:
     """One run's folder: its resume guard, checkpoint, config, logs and outputs.
 
     Args:
-        path: the folder (created if need be).
+        path: the folder (created by the first file written in it).
         cfg: the run's validated config.
         resume: continue from ``checkpoint.pt`` in ``path``.
         mutable: dotted settings that may differ between the checkpoint and ``cfg``
@@ -87,7 +87,8 @@ class RunFolder:
             # what it logged before goes (and what a killed save left behind).
             clean_run_dir(self.path, keep={})
             truncate_scalar_logs(self.path / "logs", -1)
-        self.path.mkdir(parents=True, exist_ok=True)
+        # (the folder itself is made by the first file written: a job that fails its own
+        # checks before then leaves nothing behind)
 
     @property
     def checkpoint_path(self) -> Path:

@@ -269,3 +269,12 @@ def test_rp_class_shares_give_the_reward_predictor_its_own_class_balanced_transi
     assert (seen[0] == 0).float().mean() > 0.5  # the windows: mostly no event
     with pytest.raises(ValueError, match=r"3 non-negative numbers .*\[1.0, -1.0, 1.0\]"):
         WorldModelLearner({**wm, "rp_class_shares": [1.0, -1.0, 1.0]}, NA)
+
+
+def test_a_run_that_fails_its_own_checks_leaves_no_run_folder(tmp_path):
+    """The run folder is made by the first file a run writes: ``gdm train`` without data
+    refuses before that, and leaves nothing behind (no empty folder to trip a later run)."""
+    run = tmp_path / "run"
+    with pytest.raises(ValueError, match="no training data"):
+        GDMTrainer(gdm_train_cfg(), run)
+    assert not run.exists()
