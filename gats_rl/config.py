@@ -29,6 +29,7 @@ otherwise be silently ignored) unless it is prefixed with ``+``, as in Hydra.
 from __future__ import annotations
 
 import copy
+import difflib
 import re
 from collections.abc import Iterable
 from pathlib import Path
@@ -36,11 +37,72 @@ from typing import Any
 
 import yaml
 
-__all__ = ["CONFIG_DIR", "available_presets", "load_config", "apply_overrides", "migrate_config", "is_group_choice"]
+__all__ = ["CONFIG_DIR", "available_presets", "load_config", "apply_overrides", "migrate_config", "is_group_choice",
+           "check_keys"]
+
+
+#: Bounds on a YAML document (a preset, a config.yaml, an override's value). Presets nest
+#: 5 levels and hold a few hundred nodes: an alias bomb or thousands of nested brackets
+#: fail at once with a message, not after minutes in a MemoryError or a RecursionError.
+MAX_YAML_DEPTH = 32
+MAX_YAML_NODES = 100_000
 
 
 class _Loader(yaml.SafeLoader):
-    """SafeLoader that reads ``1e-4`` as a float (YAML 1.1, PyYAML's default, needs ``1.0e-4``)."""
+    """SafeLoader that reads ``1e-4`` as a float (YAML 1.1, PyYAML's default, needs
+    ``1.0e-4``), refuses a key given twice in one mapping (YAML would keep the last one
+    silently), and bounds a document's nesting (:data:`MAX_YAML_DEPTH`) and its size with
+    its aliases expanded (:data:`MAX_YAML_NODES`)."""
+
+    _depth = 0
+
+    def compose_node(self, parent, index):
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                raise yaml.composer.ComposerError(None, None, f"nested deeper than {MAX_YAML_DEPTH} levels",
+                                                  self.peek_event().start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def compose_document(self):
+        node = super().compose_document()
+        if node is not None and _expanded_size(node, {}) > MAX_YAML_NODES:
+            raise yaml.composer.ComposerError(None, None, f"holds more than {MAX_YAML_NODES:,} values with its "
+                                              "aliases expanded (an alias bomb?)", node.start_mark)
+        return node
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            first = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge" or not isinstance(key_node, yaml.ScalarNode):
+                    continue
+                if key_node.value in first:
+                    raise yaml.constructor.ConstructorError(
+                        "while reading a mapping", node.start_mark,
+                        f"the key {key_node.value!r} is given twice (first on line {first[key_node.value]})",
+                        key_node.start_mark)
+                first[key_node.value] = key_node.start_mark.line + 1
+        return super().construct_mapping(node, deep)
+
+
+def _expanded_size(node, memo: dict) -> float:
+    """Values in ``node`` with every alias expanded (aliases share the anchored node, so
+    the count is memoised per node; a recursive alias counts as infinite)."""
+    key = id(node)
+    if key in memo:
+        return memo[key]
+    memo[key] = float("inf")  # while counting: a recursive alias reaches itself
+    if isinstance(node, yaml.MappingNode):
+        size = 1 + sum(_expanded_size(k, memo) + _expanded_size(v, memo) for k, v in node.value)
+    elif isinstance(node, yaml.SequenceNode):
+        size = 1 + sum(_expanded_size(v, memo) for v in node.value)
+    else:
+        size = 1
+    memo[key] = size
+    return size
 
 
 _Loader.add_implicit_resolver(
@@ -136,10 +198,11 @@ def _load_group(group: str, option: str, seen: tuple = ()) -> dict:
     merged: dict = {}
     for entry in defaults:
         merged = _merge(merged, _load_group(group, entry, (*seen, option)))
+    check_keys({group: part}, {group: merged}, f"{group} config {_group_path(group, option)}")
     return _merge(merged, part)
 
 
-def _load_preset(preset: str | Path, seen: tuple = (), choices: dict | None = None) -> dict:
+def _load_preset(preset: str | Path, seen: tuple = (), choices: dict | None = None, extra_keys=()) -> dict:
     path = _preset_path(preset)
     if path in seen:
         raise ValueError(f"preset {path} includes itself through 'defaults:'")
@@ -149,6 +212,7 @@ def _load_preset(preset: str | Path, seen: tuple = (), choices: dict | None = No
     if base is not None:  # the older form of a one-entry defaults list
         defaults = [base, *(defaults or [])]
     if defaults is None:
+        check_keys(migrate_config(cfg), {}, f"preset {path}", extra_keys)
         return cfg
     choices = choices if choices is not None else {}
     if not isinstance(defaults, list):
@@ -166,7 +230,43 @@ def _load_preset(preset: str | Path, seen: tuple = (), choices: dict | None = No
             merged = _merge(merged, {group: _load_group(group, str(option))})
         else:
             raise ValueError(f"preset {path}: a 'defaults' entry is a preset name or 'group: option', got {entry!r}")
+    check_keys(migrate_config(cfg), merged, f"preset {path}", extra_keys)
     return _merge(merged, cfg)
+
+
+def _dotted(cfg: dict, prefix: str = ""):
+    for k, v in cfg.items():
+        yield f"{prefix}{k}"
+        if isinstance(v, dict):
+            yield from _dotted(v, f"{prefix}{k}.")
+
+
+def check_keys(own: dict, base: dict, where: str, extra_keys=()) -> None:
+    """Raises a ``ValueError`` for the first key of a preset file (``own``) that neither the
+    presets it builds on (``base``, its ``defaults:``) nor the schema know, naming the
+    nearest known key: a typo (``optim.lrr``) would otherwise be ignored, as an override's
+    would without this check. ``extra_keys``: top-level keys the caller reads itself (an
+    example's ``out_dir``)."""
+    from gats_rl.schema import SCHEMA
+
+    prefixes = {".".join(k.split(".")[:i]) for k in SCHEMA for i in range(1, k.count(".") + 1)}
+
+    def walk(node, base_node, prefix):
+        for k, v in node.items():
+            key = f"{prefix}{k}"
+            in_base = isinstance(base_node, dict) and k in base_node
+            if key in SCHEMA or (not prefix and k in extra_keys):
+                continue
+            if isinstance(v, dict) and (in_base or key in prefixes):
+                walk(v, base_node.get(k) if in_base else None, key + ".")
+            elif not in_base:
+                known = sorted(set(SCHEMA) | prefixes | set(_dotted(base)))
+                near = difflib.get_close_matches(key, known, n=1, cutoff=0.6)
+                hint = f" (did you mean {near[0]!r}?)" if near else ""
+                raise ValueError(f"{where}: unknown key {key!r}{hint}. A preset sets keys that its defaults or the "
+                                 f"schema (gats_rl/schema.py) know.")
+
+    walk(own, base, "")
 
 
 def apply_overrides(cfg: dict, overrides: Iterable[str]) -> dict:
@@ -201,7 +301,7 @@ def apply_overrides(cfg: dict, overrides: Iterable[str]) -> dict:
     return cfg
 
 
-def load_config(preset: str | Path, overrides: Iterable[str] = ()) -> dict:
+def load_config(preset: str | Path, overrides: Iterable[str] = (), *, extra_keys: Iterable[str] = ()) -> dict:
     """Loads a preset (name or path), resolves ``defaults:``, brings a config of an older
     schema up to date (:func:`migrate_config`), applies overrides and checks the result
     against the schema (:func:`gats_rl.schema.validate_config`)."""
@@ -215,7 +315,7 @@ def load_config(preset: str | Path, overrides: Iterable[str] = ()) -> dict:
             raise ValueError(f"override {item!r}: unknown {group} config {option!r}; the {group} configs are "
                              f"{_group_options(group)}")
         choices[group] = {"option": option, "used": False}
-    cfg = _load_preset(preset, choices=choices)
+    cfg = _load_preset(preset, choices=choices, extra_keys=tuple(extra_keys))
     unused = [g for g, c in choices.items() if not c["used"]]
     if unused:
         raise ValueError(f"override {unused[0]}={choices[unused[0]]['option']!r}: preset {str(preset)!r} does not "

@@ -138,3 +138,34 @@ def test_configs_of_the_older_schema_migrate_to_the_current_one():
     assert study["study"] == {"agents": ["dqn"], "seeds": 2, "steps": 10} and study["loss"] == {"gamma": 0.9}
     assert study["buffer"] == {"size": 5, "batch_size": 4} and study["updates"] == {"target_update_steps": 3}
     assert migrate_config(load_config("goldfish_study")) == load_config("goldfish_study")  # current: unchanged
+
+
+def test_a_preset_file_gets_the_checks_of_an_override(tmp_path, capsys):
+    """Unknown keys (with the nearest known one), a key given twice, an alias bomb and deep
+    nesting are clear errors, fast; a key the schema knows but the base preset lacks is fine."""
+    import time
+
+    from gats_rl.cli import main
+
+    user = tmp_path / "mine.yaml"
+    for text, message in [
+        ("defaults: [dqn_goldfish]\noptim: {lrr: 0.5}\n", r"unknown key 'optim.lrr' \(did you mean 'optim.lr'\?\)"),
+        ("defaults: [gats_goldfish]\nplanner: {uct: {backupp: max}}\n", r"unknown key 'planner.uct.backupp'"),
+        ("seed: 0\nsede: 1\n", r"unknown key 'sede' \(did you mean 'seed'\?\)"),  # no defaults: the schema
+        ("defaults: [dqn_goldfish]\noptim:\n  lr: 0.1\noptim:\n  name: sgd\n", r"the key 'optim' is given twice"),
+        ("a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + "".join(
+            f"{c}: &{c} [{', '.join([f'*{p}'] * 10)}]\n" for p, c in zip("abcdefgh", "bcdefghi")),
+         "aliases expanded"),
+        ("x: " + "[" * 2000 + "]" * 2000 + "\n", "nested deeper than 32 levels"),
+    ]:
+        user.write_text(text)
+        t0 = time.perf_counter()
+        with pytest.raises(ValueError, match=message):
+            load_config(user)
+        assert time.perf_counter() - t0 < 2.0
+    user.write_text("defaults: [gats_goldfish]\nq_prime: {enabled: false}\n")  # in the schema, not in the base
+    assert load_config(user)["q_prime"]["enabled"] is False
+    user.write_text("defaults: [dqn_goldfish]\noptim: {lrr: 0.5}\n")
+    assert main(["dqn", "--preset", str(user), "--print-config"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key 'optim.lrr'" in err and "Traceback" not in err

@@ -16,13 +16,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from transfer_utils import make_trainer, plot_curves  # noqa: E402
+from transfer_utils import EXAMPLE_KEYS, make_trainer, plot_curves  # noqa: E402
 
 from gats_rl.config import load_config  # noqa: E402
 
 
 def main(argv=None):
-    cfg = load_config(Path(__file__).parent / "config.yaml", argv if argv is not None else sys.argv[1:])
+    cfg = load_config(Path(__file__).parent / "config.yaml", argv if argv is not None else sys.argv[1:],
+                      extra_keys=EXAMPLE_KEYS)
     out = Path(cfg["out_dir"])
     source = make_trainer(cfg, "source", "source")
     source.train()

@@ -10,6 +10,9 @@ from gats_rl.data.frames import collect_frames
 from gats_rl.trainers.gdm import GDMTrainer
 from gats_rl.world_model import read_scalar_csv
 
+#: The study's own keys in config.yaml (the GDM's settings come from ``gdm_preset``).
+EXAMPLE_KEYS = ("game", "out_dir", "autocast", "source", "target", "gdm_preset", "gdm_overrides")
+
 
 def ensure_data(cfg: dict, phase: str, split: str) -> Path:
     """The frames of ``phase`` (source / target), ``split`` (train / test), collected once."""

@@ -31,7 +31,8 @@ from gats_rl.study import run_study  # noqa: E402
 
 
 def main(argv=None):
-    cfg = load_config(Path(__file__).parent / "config.yaml", argv if argv is not None else sys.argv[1:])
+    cfg = load_config(Path(__file__).parent / "config.yaml", argv if argv is not None else sys.argv[1:],
+                      extra_keys=("out_dir",))  # the example's own key
     out = Path(cfg.pop("out_dir"))
     torch.set_num_threads(1)  # small networks: intra-op threads only add synchronisation
     out.mkdir(parents=True, exist_ok=True)

@@ -7,7 +7,7 @@ EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "gdm_domain_transfe
 sys.path.insert(0, str(EXAMPLE))
 
 import main as transfer_main  # noqa: E402
-from transfer_utils import make_trainer  # noqa: E402
+from transfer_utils import EXAMPLE_KEYS, make_trainer  # noqa: E402
 
 from gats_rl.config import load_config  # noqa: E402
 
@@ -25,7 +25,7 @@ def test_domain_transfer_example_runs_and_transfers_the_weights(tmp_path):
         assert (tmp_path / name).exists(), name
     source = torch.load(tmp_path / "source" / "checkpoint.pt", weights_only=True)
     # A fresh transferred trainer starts from the source's final weights; a scratch one does not.
-    cfg = load_config(EXAMPLE / "config.yaml", [f"out_dir={tmp_path / 'again'}", *TINY])
+    cfg = load_config(EXAMPLE / "config.yaml", [f"out_dir={tmp_path / 'again'}", *TINY], extra_keys=EXAMPLE_KEYS)
     (tmp_path / "again").mkdir()
     (tmp_path / "again" / "data").symlink_to(tmp_path / "data")
     t = make_trainer(cfg, "target", "t2", init_from=tmp_path / "source" / "checkpoint.pt")
