@@ -53,7 +53,8 @@ def test_a_run_resumes_with_other_pinning_and_from_a_checkpoint_older_than_the_p
     saved = load_config("dqn_pong")
     del saved["collector"]["pin_workers"], saved["env"]["atari"]["pin_threads"]
     pinned = load_config("dqn_pong", ["collector.backend=process", "collector.num_workers=2",
-                                      "collector.pin_workers=true", "env.atari.pin_threads=true"])
+                                      "collector.pin_workers=true", "env.atari.pin_threads=true",
+                                      "env.atari.num_threads=2"])  # nor how many emulator threads
     for current in (load_config("dqn_pong"), pinned):
         check_config_compatible(saved, current, mutable=RESUMABLE_CHANGES)
         check_config_compatible(current, saved, mutable=RESUMABLE_CHANGES)

@@ -101,8 +101,8 @@ RESUMABLE_CHANGES = ("collector.total_frames", "logger", "checkpoint", "eval", "
                      "collector.backend", "collector.num_workers", "collector.sync_every",
                      "collector.worker_threads", "collector.pin_workers", "collector.log_checksum",
                      "collector.ray",
-                     # Nor which cores the emulator threads run on.
-                     "env.atari.pin_threads")
+                     # Nor how many emulator threads there are, or which cores they run on.
+                     "env.atari.num_threads", "env.atari.pin_threads")
 
 
 class TrainingInterrupted(RuntimeError):
