@@ -213,7 +213,7 @@ def _cmd_goldfish(args) -> int:
     out = Path(args.out or Path("runs") / f"{Path(preset).stem}-{time.strftime('%Y%m%d-%H%M%S')}")
     print(f"gats-rl goldfish: {len(agents)} agents x {scfg['seeds']} seeds x {scfg['steps']} steps -> {out}", flush=True)
     result = run_study(cfg, out)
-    print(result["table"])
+    print(result["console_table"])
     print(f"wall time: {result['summary']['wall_s']:.0f} s")
     _print_goldfish_files(out)
     return 0
@@ -221,7 +221,7 @@ def _cmd_goldfish(args) -> int:
 
 def _print_goldfish_files(out: Path) -> None:
     print(f"figure: {out / 'returns.png'}\noutcomes: {out / 'outcomes.png'}\nerrors vs Proposition 1: "
-          f"{out / 'errors.png'}\ntable: {out / 'table.md'}\nevery episode: {out / 'returns.csv'}")
+          f"{out / 'errors.png'}\ntable (every column): {out / 'table.md'}\nevery episode: {out / 'returns.csv'}")
 
 
 def _report_goldfish(out: Path) -> int:
@@ -249,7 +249,7 @@ def _report_goldfish(out: Path) -> int:
         wall = json.loads((out / "summary.json").read_text()).get("wall_s")
         for res in results:
             res["wall_s"] = walls.get(res["agent"], float("nan"))
-    print(report_study(results, cfg, out, wall)["table"])
+    print(report_study(results, cfg, out, wall)["console_table"])
     _print_goldfish_files(out)
     return 0
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from gats_rl.envs.factory import goldfish_env
 
-__all__ = ["report_study", "bootstrap_ci", "summarize", "binned", "plot_curves", "plot_outcomes", "plot_errors", "write_table",
+__all__ = ["report_study", "console_table", "bootstrap_ci", "summarize", "binned", "plot_curves", "plot_outcomes", "plot_errors", "write_table",
            "write_episodes", "load_results", "OUTCOMES"]
 
 #: Outcome code -> name.
@@ -316,6 +316,21 @@ def write_table(rows: list[dict], path: Path, *, gamma: float, best: float) -> s
     return text
 
 
+def console_table(rows: list[dict], width: int = 100) -> str:
+    """The study's table for a terminal: agent, last-10% return with its interval, the
+    paired difference to DQN, the outcome shares and the final ``e_Q``, each line at most
+    ``width`` characters (the full table is :func:`write_table`'s ``table.md``)."""
+    header = f"{'agent':<14} {'last 10% [95% CI]':<26} {'- DQN':>7} {'bucket/shark/timeout':>21} {'final e_Q':>9}"
+    lines = [header, "-" * len(header)]
+    for r in rows:
+        ci = _ci(r["last_10pct_ci95"])
+        diff = f"{r['last_10pct_minus_reference']:+.2f}" if "last_10pct_minus_reference" in r else "—"
+        shares = f"{r['last_10pct_bucket']:.0%}/{r['last_10pct_shark']:.0%}/{r['last_10pct_timeout']:.0%}"
+        last = f"{r['last_10pct']:.3f} {ci}"
+        lines.append(f"{str(r['agent'])[:14]:<14} {last:<26} {diff:>7} {shares:>21} {r['final_e_q']:>9.3f}")
+    return "\n".join(line[:width] for line in lines)
+
+
 def write_episodes(results: list[dict], path: Path) -> None:
     """Every episode as CSV: ``agent, depth, dyna, seed, episode, step, return, outcome``."""
     with open(path, "w", newline="") as f:
@@ -389,4 +404,4 @@ def report_study(results: list[dict], cfg: dict, out_dir: str | Path, wall: floa
     table = write_table(rows, out / "table.md", gamma=gamma, best=best)
     summary = {"wall_s": wall, "best_return": best, "worst_return": worst, "agents": rows, "config": copy.deepcopy(cfg)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return {"summary": summary, "table": table}
+    return {"summary": summary, "table": table, "console_table": console_table(rows)}

@@ -98,4 +98,5 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
                 for seed, a, b in zip(res["seeds"], e_q, e_plan):
                     w.writerow([res["agent"], seed, step, f"{a:.6g}", f"{b:.6g}", f"{cfg['loss']['gamma'] ** res['depth'] * a:.6g}"])
     report = report_study(results, cfg, out, wall)
-    return {"summary": report["summary"], "results": results, "table": report["table"], "out_dir": str(out)}
+    return {"summary": report["summary"], "results": results, "table": report["table"],
+            "console_table": report["console_table"], "out_dir": str(out)}

@@ -100,6 +100,11 @@ def test_cli_goldfish_quick(tmp_path, capsys):
                  "--depths", "0", "1"]) == 0
     printed = capsys.readouterr().out
     assert "returns.png" in printed and (out / "table.md").exists()
+    # the printed table fits a 100-column terminal and names every agent; table.md has every column
+    table = printed[printed.index("agent "):printed.index("wall time")].strip().splitlines()
+    assert max(len(line) for line in table) <= 100
+    assert [line.split()[0] for line in table[2:]] == ["GATS-1+Dyna", "GATS-2+Dyna", "DQN", "GATS-1"]
+    assert max(len(line) for line in (out / "table.md").read_text().splitlines()) > 100
     assert main(["goldfish", "--depths", "-1"]) == 2
     assert "depths must be >= 0 (>= 1 with Dyna-Q), got [-1]" in capsys.readouterr().err
 
