@@ -24,7 +24,7 @@ import numpy as np
 
 from gats_rl.envs.factory import goldfish_env
 
-__all__ = ["report_study", "console_table", "bootstrap_ci", "summarize", "binned", "plot_curves", "plot_outcomes", "plot_errors", "write_table",
+__all__ = ["report_study", "console_table", "step_axis", "step_xlabels", "bootstrap_ci", "summarize", "binned", "plot_curves", "plot_outcomes", "plot_errors", "write_table",
            "write_episodes", "load_results", "OUTCOMES"]
 
 #: Outcome code -> name.
@@ -165,6 +165,29 @@ def _band(per_seed: np.ndarray, low: float, high: float):
     return mean, lo, hi
 
 
+def step_xlabels(values) -> list[str]:
+    """Step counts as short tick labels: ``0``, ``50k``, ``1.5M``."""
+    out = []
+    for v in values:
+        if abs(v) >= 1e6:
+            out.append(f"{v / 1e6:g}M")
+        elif abs(v) >= 1e3:
+            out.append(f"{v / 1e3:g}k")
+        else:
+            out.append(f"{v:g}")
+    return out
+
+
+def step_axis(ax) -> None:
+    """An env-steps x axis whose tick labels never run together: at most 6 ticks, labelled
+    ``50k`` / ``1.5M`` (matplotlib's default wrote ``20000400006000080000`` on the quick study)."""
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(nbins=6, steps=[1, 2, 2.5, 5, 10]))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: step_xlabels([v])[0]))
+    ax.set_xlabel("env steps (per seed)")
+
+
 def plot_curves(results: list[dict], path: Path, *, steps: int, best: float, worst: float, bins: int = 100,
                 title: str = "") -> None:
     """Mean return per bin of env steps, per agent: each seed as a thin line, the mean over
@@ -206,7 +229,7 @@ def plot_curves(results: list[dict], path: Path, *, steps: int, best: float, wor
     for ax in spare:
         ax.axis("off")
     for ax in axes[-1]:
-        ax.set_xlabel("env steps (per seed)")
+        step_axis(ax)
     for ax in axes[:, 0]:
         ax.set_ylabel("mean episode return")
     fig.suptitle(title or "Goldfish: return per step bin (thin: seeds; bold: mean; band: 95% bootstrap over seeds; "
@@ -235,7 +258,7 @@ def plot_outcomes(results: list[dict], path: Path, *, steps: int, bins: int = 50
             ax.plot(mid, share, style, color=f"C{i}", lw=1.4, label=res["agent"])
     for ax, name in zip(axes, ("reach the bucket", "hit a shark", "time out (100 steps)")):
         ax.set_title(f"share of episodes that {name}", fontsize=9)
-        ax.set_xlabel("env steps (per seed)")
+        step_axis(ax)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("share (mean over seeds)")
     axes[0].set_ylim(-0.02, 1.02)
@@ -263,7 +286,7 @@ def plot_errors(results: list[dict], gamma: float, path: Path) -> None:
         (line,) = ax.plot(steps, e_plan, "-", lw=1.6, label=f"{res['agent']}: measured max|Xi - Q*|")
         ax.plot(steps, gamma ** res["depth"] * e_q, ":", color=line.get_color(), lw=1.6,
                 label=f"{res['agent']}: bound gamma^H e_Q")
-    ax.set_xlabel("env steps (per seed)")
+    step_axis(ax)
     ax.set_ylabel("worst-case error (mean over seeds)")
     ax.set_yscale("log")
     ax.set_title("Proposition 1 with the true model (e_T = e_R = 0): bound vs measured planner error")

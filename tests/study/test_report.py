@@ -50,3 +50,24 @@ def test_episodes_written_and_read_back_are_the_same(tmp_path):
         for ea, eb in zip(a["episodes"], b["episodes"]):
             assert [(s, o) for s, _, o in ea] == [(s, o) for s, _, o in eb]
             assert [r for _, r, _ in ea] == pytest.approx([r for _, r, _ in eb])
+
+
+def test_the_study_figures_label_steps_briefly():
+    """At most 6 step ticks, labelled 50k / 1.5M: matplotlib's default ran the quick study's
+    labels together (20000400006000080000)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from gats_rl.study.report import step_axis, step_xlabels
+
+    assert step_xlabels([0, 50_000, 1_500_000, 250]) == ["0", "50k", "1.5M", "250"]
+    for top in (150_000, 2_100_000):
+        fig, ax = plt.subplots(figsize=(4, 3))
+        ax.plot([0, top], [0, 1])
+        step_axis(ax)
+        fig.canvas.draw()
+        labels = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
+        plt.close(fig)
+        assert 2 <= len(labels) <= 8 and max(len(label) for label in labels) <= 5, labels
