@@ -210,6 +210,7 @@ SCHEMA: dict[str, Any] = {
     "env.goldfish.start": Items(NONNEG_INT, min_len=2), "env.goldfish.bucket": Items(NONNEG_INT, min_len=2),
     "env.goldfish.sharks": Items(Items(NONNEG_INT, min_len=2), nullable=True),
     "env.goldfish.observation": Choice(("unit", "raw")), "env.goldfish.reward_on": Choice(("arrival", "departure")),
+    "env.goldfish.action_order": _d(Items(Choice(("up", "down", "left", "right")), min_len=4), ["up", "down", "left", "right"]),
     "env.atari.frame_skip": POS_INT, "env.atari.noop_max": NONNEG_INT, "env.atari.sticky_actions": PROB,
     "env.atari.action_set": Choice(("minimal", "reduced", "full")), "env.atari.fire_reset": Flag(),
     "env.atari.clip_rewards": Flag(), "env.atari.max_episode_frames": Number(1, integer=True, nullable=True),
@@ -263,6 +264,16 @@ SCHEMA: dict[str, Any] = {
     "study.agents": Items(AnyOf((Text(), Mapping()))), "study.seeds": POS_INT, "study.steps": POS_INT, "study.eval_every": NONNEG_INT,
     "study.smooth": POS_INT, "study.workers": POS_INT, "study.engine": Choice(("table", "tree")),
     "study.early_steps": Number(1, integer=True, nullable=True),
+    # The authors' notebook's differences from the study's form, one key each (docs/goldfish.md,
+    # "The notebook's form"); the first value is the study's, the second the notebook's.
+    "study.dtype": _d(Choice(("float32", "float64")), "float32"),
+    "study.form.loss_reduction": _d(Choice(("mean", "sum")), "mean"),
+    "study.form.replay": _d(Choice(("aligned", "notebook")), "aligned"),
+    "study.form.target_init": _d(Choice(("copy", "independent")), "copy"),
+    "study.form.planner_reward": _d(Choice(("model", "after_move")), "model"),
+    "study.form.planner_terminal_stop": _d(Flag(), True),
+    "study.form.planner_y_clamp": _d(Choice(("grid", "remaining_depth")), "grid"),
+    "study.form.tie_break": _d(Choice(("first", "random")), "first"),
     **{f"world_model.{k}": v for k, v in _WORLD_MODEL.items()},
 }
 

@@ -15,6 +15,15 @@ study:
   smooth: 50                 # (unused by the binned figures; kept for old configs)
   workers: 2                 # processes (1 thread each); agents are split so each step costs about the same
   engine: table              # table (fast) | tree (the reference on TrueModelEnv; same results, ~20x slower)
+  dtype: float32             # notebook: float32; float64 rules rounding out (beyond the paper)
+  form:                      # the study's form | the authors' notebook's (preset goldfish_study_notebook; docs/goldfish.md)
+    loss_reduction: mean     # mean over the batch | sum: the notebook's backward of the clamped TD errors
+    replay: aligned          # aligned (true transitions) | notebook: its misaligned states/actions rows (needs buffer.size: all)
+    target_init: copy        # copy of Q | independent: its own random init until the first sync (notebook)
+    planner_reward: model    # model: the true model's reward | after_move: the imagined cell after the move (notebook)
+    planner_terminal_stop: true   # true | false: expand below the bucket and the sharks (notebook)
+    planner_y_clamp: grid    # grid | remaining_depth: y clamped to [0, h - 1], h the remaining depth (notebook's bug)
+    tie_break: first         # first best in the env's action order (notebook) | random among exact ties
 planner:                     # the keys of `gats-rl gats`; each agent sets its own depth or UCT budget (planner.depth,
                              # planner.type, planner.uct.num_simulations / max_depth) and dyna.enabled
   model: exact               # paper: the study gives GATS the true model
@@ -36,6 +45,7 @@ env:
     max_steps: 100           # paper; notebook: t < 100
     observation: raw         # notebook: the Q network reads the integer (x, y) as floats, unscaled
     reward_on: arrival       # paper's text; notebook pays on departure (option `departure`, docs/goldfish.md)
+    action_order: [up, down, left, right]  # notebook: [up, left, down, right] (which Q output is which move; tie order)
 network:
   type: mlp
   num_cells: [50]            # notebook: 2 -> 50 -> 4 on the (x, y) position, PyTorch's default init

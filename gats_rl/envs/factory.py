@@ -15,7 +15,7 @@ def goldfish_layout(gcfg: dict, gamma: float) -> GoldfishLayout:
     ``observation`` belongs to the env, see :func:`goldfish_env`)."""
     g = dict(gcfg or {})
     g.pop("observation", None)
-    for key in ("start", "bucket"):
+    for key in ("start", "bucket", "action_order"):
         if g.get(key) is not None:
             g[key] = tuple(g[key])
     if g.get("sharks") is not None:

@@ -26,7 +26,8 @@ from torchrl.envs import EnvBase
 from gats_rl.conversions import decode_actions
 from gats_rl.envs.specs import done_spec
 
-__all__ = ["GoldfishLayout", "GoldfishEnv", "ACTION_NAMES", "ACTION_DELTAS", "OBSERVATIONS", "REWARD_TIMINGS"]
+__all__ = ["GoldfishLayout", "GoldfishEnv", "ACTION_NAMES", "ACTION_DELTAS", "MOVES", "NOTEBOOK_ACTION_ORDER",
+           "OBSERVATIONS", "REWARD_TIMINGS"]
 
 #: ``GoldfishEnv(observation=...)``: ``"unit"`` scales the position to [0, 1]; ``"raw"``
 #: feeds the integer coordinates as floats (the authors' notebook).
@@ -37,10 +38,16 @@ OBSERVATIONS = ("unit", "raw")
 #: shark (the authors' notebook).
 REWARD_TIMINGS = ("arrival", "departure")
 
-#: Action index -> name. ``down`` moves towards the default shark row.
+#: Action index -> name in the default order (``GoldfishLayout.action_order``). ``down``
+#: moves towards the default shark row.
 ACTION_NAMES = ("up", "down", "left", "right")
-#: Action index -> (dx, dy).
+#: Action index -> (dx, dy), in the default order.
 ACTION_DELTAS = ((0, -1), (0, 1), (-1, 0), (1, 0))
+#: Move name -> (dx, dy).
+MOVES = dict(zip(ACTION_NAMES, ACTION_DELTAS))
+#: The authors' notebook's action order: 0 y-1, 1 x-1, 2 y+1, 3 x+1
+#: (``synthetic/Grid.ipynb``; ``../shared/notes/goldfish-notebook.md``).
+NOTEBOOK_ACTION_ORDER = ("up", "left", "down", "right")
 
 
 @dataclass(frozen=True)
@@ -63,6 +70,10 @@ class GoldfishLayout:
     max_steps: int = 100
     gamma: float = 0.99
     reward_on: str = "arrival"
+    #: Which move each action index is (a permutation of ``ACTION_NAMES``): the Q
+    #: network's output ``i`` is move ``action_order[i]``, and a first-best tie-break
+    #: prefers the earlier index.
+    action_order: tuple[str, ...] = ACTION_NAMES
     _shark_cells: tuple[tuple[int, int], ...] = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -86,7 +97,16 @@ class GoldfishLayout:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.reward_on not in REWARD_TIMINGS:
             raise ValueError(f"reward_on must be one of {REWARD_TIMINGS}, got {self.reward_on!r}")
+        order = tuple(str(a) for a in self.action_order)
+        if sorted(order) != sorted(ACTION_NAMES):
+            raise ValueError(f"action_order must be a permutation of {list(ACTION_NAMES)}, got {list(order)}")
+        object.__setattr__(self, "action_order", order)
         object.__setattr__(self, "_shark_cells", sharks)
+
+    @property
+    def action_deltas(self) -> tuple[tuple[int, int], ...]:
+        """Action index -> (dx, dy) in this layout's ``action_order``."""
+        return tuple(MOVES[a] for a in self.action_order)
 
     @property
     def shark_cells(self) -> tuple[tuple[int, int], ...]:
@@ -159,7 +179,7 @@ class GoldfishLayout:
         ``(next row [C, A] int64, reward [C, A] float64, 1 - terminated [C, A] float64)``."""
         cells = self.all_cells()
         grid = self.terminal_grid()
-        steps = [self.transition(cells, torch.full((cells.shape[0],), a), grid) for a in range(len(ACTION_DELTAS))]
+        steps = [self.transition(cells, torch.full((cells.shape[0],), a), grid) for a in range(len(self.action_order))]
         nxt = torch.stack([self.cell_index(s[0]) for s in steps], 1)
         reward = torch.stack([s[1] for s in steps], 1).double()
         cont = (~torch.stack([s[2] for s in steps], 1)).double()
@@ -184,7 +204,7 @@ class GoldfishLayout:
         key = (str(device), dtype)
         if key not in cache:
             cache[key] = (
-                torch.as_tensor(ACTION_DELTAS, dtype=dtype, device=device),
+                torch.as_tensor(self.action_deltas, dtype=dtype, device=device),
                 torch.tensor([self.width - 1, self.height - 1], dtype=dtype, device=device),
                 torch.tensor([-self.step_cost, self.bucket_reward, self.shark_reward], dtype=torch.float32,
                              device=device),
@@ -235,7 +255,8 @@ class GoldfishLayout:
 class GoldfishEnv(EnvBase):
     """Batched Goldfish-and-gold-bucket gridworld.
 
-    Reads ``"action"`` (categorical int64 index in ``ACTION_NAMES`` order, or a
+    Reads ``"action"`` (categorical int64 index in the layout's ``action_order``, by default
+    ``ACTION_NAMES``, or a
     one-hot vector when ``action_encoding="one_hot"``).
     Writes ``"observation"`` (float32 ``[*B, 2]``: the position scaled to [0, 1], or
     with ``observation="raw"`` the integer coordinates as floats),

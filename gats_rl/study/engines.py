@@ -47,11 +47,12 @@ from gats_rl.planners.uct import UCTSettings
 from gats_rl.study.agents import StudyAgent
 from gats_rl.study.ensemble import EnsembleQValues, StackedEnsemble
 from gats_rl.study.ensemble_dqn import EnsembleDQN
-from gats_rl.study.replay import EnsembleReplay, IndexedEnsembleReplay
-from gats_rl.study.tabular import EnumeratedModel, draw_leaf_edges, table_search
+from gats_rl.schema import defaults
+from gats_rl.study.replay import EnsembleReplay, IndexedEnsembleReplay, NotebookReplay
+from gats_rl.study.tabular import EnumeratedModel, LevelTables, PlannerForm, draw_leaf_edges, form_search, table_search
 from gats_rl.study.tabular_uct import table_uct
 
-__all__ = ["run_agent", "run_agents", "ENGINES"]
+__all__ = ["run_agent", "run_agents", "study_form", "ENGINES"]
 
 
 def _make_env(cfg: dict, batch: int) -> GoldfishEnv:
@@ -59,6 +60,24 @@ def _make_env(cfg: dict, batch: int) -> GoldfishEnv:
 
 
 ENGINES = ("table", "tree")
+
+
+def study_form(cfg: dict) -> dict:
+    """``study.form`` with the schema's defaults (the study's own form) for the keys it lacks:
+    ``loss_reduction``, ``replay``, ``target_init``, ``planner_reward``,
+    ``planner_terminal_stop``, ``planner_y_clamp``, ``tie_break``."""
+    prefix = "study.form."
+    out = {k[len(prefix):]: v for k, v in defaults().items() if k.startswith(prefix)}
+    given = (cfg.get("study") or {}).get("form") or {}
+    unknown = sorted(set(given) - set(out))
+    if unknown:
+        raise ValueError(f"unknown study.form key(s) {unknown}; known: {sorted(out)}")
+    return {**out, **given}
+
+
+def _non_default_form(form: dict) -> list[str]:
+    base = study_form({})
+    return sorted(k for k, v in form.items() if v != base[k])
 
 
 def run_agent(agent: StudyAgent, cfg: dict, seeds, *, progress: bool = True) -> dict:
@@ -81,6 +100,7 @@ class _Setup:
         torch.manual_seed(base_seed * 7919 + 1)
         self.gen = torch.Generator().manual_seed(base_seed + 17)
         net_cfg = cfg["network"]
+        self.form = form = study_form(cfg)
 
         def make_member():
             layers, width = [], 2
@@ -89,9 +109,29 @@ class _Setup:
                 width = h
             return nn.Sequential(*layers, nn.Linear(width, 4))
 
-        self.ensemble = StackedEnsemble(make_member, self.member_seeds)
+        # float32 is the notebook's; float64 rules rounding out (the notebook-form test).
+        self.dtype = {"float32": torch.float32, "float64": torch.float64}[cfg["study"].get("dtype") or "float32"]
+        if self.dtype != torch.float32:
+            base_member = make_member
+
+            def make_member():
+                return base_member().to(self.dtype)
+
+        target = None
+        if form["target_init"] == "independent":
+            # The notebook's order: Q, then Target_Q, from one random stream per run.
+            members, targets = [], []
+            for seed in self.member_seeds:
+                torch.manual_seed(seed)
+                members.append(make_member())
+                targets.append(make_member())
+            self.ensemble = StackedEnsemble(None, members=members)
+            target = TensorDict.from_modules(*targets, as_module=True)
+        else:
+            self.ensemble = StackedEnsemble(make_member, self.member_seeds)
         self.learner = EnsembleDQN(self.ensemble, gamma=self.gamma, lr=float(cfg["optim"]["lr"]),
-                                   momentum=float(cfg["optim"]["momentum"]), optim=cfg["optim"].get("name", "sgd"))
+                                   momentum=float(cfg["optim"]["momentum"]), optim=cfg["optim"].get("name", "sgd"),
+                                   reduction=form["loss_reduction"], target=target)
         self.env = _make_env(cfg, M)
         self.layout = self.env.layout
         self.depth = torch.tensor([agents[m // K].full_depth for m in range(M)])
@@ -194,6 +234,9 @@ def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = T
     engine = engine or cfg["study"].get("engine") or "table"
     if engine not in ENGINES:
         raise ValueError(f"study.engine must be one of {ENGINES}, got {engine!r}")
+    changed = _non_default_form(study_form(cfg))
+    if engine == "tree" and changed:
+        raise ValueError(f"study.form {changed} (the notebook's form) runs on study.engine: table only")
     setup = _Setup(agents, cfg, seeds)
     run = _run_table if engine == "table" else _run_tree
     t0 = time.perf_counter()
@@ -219,7 +262,7 @@ def _run_table(setup: _Setup, progress, progress_queue):
         raise ValueError(f"study.engine 'table' draws Dyna-Q's transitions from the leaves only; "
                          f"dyna.strategy {name!r} needs study.engine: tree")
     cells = layout.all_cells()
-    obs_table = env.observation_from_position(cells)  # what the Q network reads, per state row
+    obs_table = env.observation_from_position(cells).to(setup.dtype)  # what the Q network reads, per state row
     model = EnumeratedModel.from_env(TrueModelEnv.from_goldfish(GoldfishEnv(layout, observation=env.observation)),
                                      TensorDict({"observation": obs_table, "position": cells}, [cells.shape[0]]))
     S, A = model.num_states, model.num_actions
@@ -230,7 +273,20 @@ def _run_table(setup: _Setup, progress, progress_queue):
     live_rows = layout.cell_index(setup.cells)
     dyna_ids = setup.dyna_member.nonzero().squeeze(-1)
     per_step = (S * A if num is None else num) if any_dyna else 0
-    replay = IndexedEnsembleReplay(setup.capacities(per_step), S, gen)
+    form = setup.form
+    if form["replay"] == "notebook":
+        if setup.cfg["buffer"]["size"] != "all":
+            raise ValueError(f"study.form.replay: notebook keeps every step, as the notebook does: it needs "
+                             f"buffer.size: all, got {setup.cfg['buffer']['size']!r}")
+        generated = [c - setup.steps for c in setup.capacities(per_step)]
+        replay = NotebookReplay(setup.steps, S, A, start, gen, num_members=M, generated=generated)
+    else:
+        replay = IndexedEnsembleReplay(setup.capacities(per_step), S, gen)
+    notebook_replay = form["replay"] == "notebook"
+    planner_form = PlannerForm(form["planner_reward"], bool(form["planner_terminal_stop"]), form["planner_y_clamp"])
+    tables = None if planner_form.is_model else LevelTables.from_layout(layout, planner_form, int(setup.depth.max()))
+    random_ties = form["tie_break"] == "random"
+    full_tree = setup.uct_sims == 0
     member = torch.arange(M)
     idx = torch.full((M,), start, dtype=torch.long)
     ep_len = torch.zeros(M, dtype=torch.long)
@@ -242,8 +298,11 @@ def _run_table(setup: _Setup, progress, progress_queue):
         nonlocal q_table, xi, greedy
         with torch.no_grad():
             q_table = setup.ensemble.all_members(obs_table)  # [M, S, A]
-            xi = table_search(model, q_table, setup.depth, gamma)
-            greedy = xi.argmax(-1)  # [M, S]
+            if tables is None:
+                xi = table_search(model, q_table, setup.depth, gamma)
+            else:
+                xi = form_search(tables, q_table, setup.depth, gamma)
+            greedy = xi.argmax(-1)  # [M, S]: the first best action
 
     uct_ids = setup.uct_ids
     uct = setup.uct_settings()
@@ -268,6 +327,10 @@ def _run_table(setup: _Setup, progress, progress_queue):
     plan()
     for step in range(1, setup.steps + 1):
         action = greedy[member, idx]
+        if random_ties:  # a uniform draw among the exactly tied best actions (full-tree members)
+            row = xi[member, idx]
+            keys = torch.rand(M, A, generator=gen).masked_fill_(row != row.max(-1, keepdim=True).values, -1.0)
+            action = torch.where(full_tree, keys.argmax(-1), action)
         if uct_ids.numel():  # UCT plans at the fish's cell, with the Q of the last update
             _, act, calls = uct_plan(uct_ids, idx[uct_ids])
             action[uct_ids] = act
@@ -281,9 +344,12 @@ def _run_table(setup: _Setup, progress, progress_queue):
         action = torch.where(explore, torch.randint(4, (M,), generator=gen), action)
         f = idx * A + action
         nxt, reward, term = next_flat[f], reward_flat[f], term_flat[f]
-        replay.add_each(idx, action, nxt, reward, term)
         ep_len += 1
         done = term | (ep_len >= max_steps)
+        if notebook_replay:
+            replay.add_steps(idx, action, nxt, done)
+        else:
+            replay.add_each(idx, action, nxt, reward, term)
         running += reward
         if done.any():
             setup.log_ends(step, done, running, kind_flat[f])
@@ -293,7 +359,8 @@ def _run_table(setup: _Setup, progress, progress_queue):
         idx = nxt
         changed = False
         if step >= setup.learning_starts and step % setup.update_every == 0:
-            s, a, s2, r, t = replay.sample(setup.batch_size)
+            s, a, s2, r, t = (replay.sample(setup.batch_size, reward_flat, term_flat) if notebook_replay
+                              else replay.sample(setup.batch_size))
             setup.learner.update_from(obs_table[s], a, obs_table[s2], r, t)
             changed = True
         if step % setup.target_every == 0:

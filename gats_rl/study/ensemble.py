@@ -30,14 +30,17 @@ class StackedEnsemble(nn.Module):
     Args:
         make_member: builds one member (called ``K`` times, under ``torch.manual_seed(seed)``).
         seeds: one seed per member.
+        members: instead of the two above, the ``K`` member modules themselves.
     """
 
-    def __init__(self, make_member: Callable[[], nn.Module], seeds):
+    def __init__(self, make_member: Callable[[], nn.Module] | None, seeds=None, *, members=None):
         super().__init__()
-        members = []
-        for seed in seeds:
-            torch.manual_seed(int(seed))
-            members.append(make_member())
+        if members is None:
+            members = []
+            for seed in seeds:
+                torch.manual_seed(int(seed))
+                members.append(make_member())
+        members = list(members)
         self.num_members = len(members)
         self.params = TensorDict.from_modules(*members, as_module=True)
         # A parameter-free copy to call functionally; the stacked params are the only state.

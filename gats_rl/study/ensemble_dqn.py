@@ -15,11 +15,20 @@ __all__ = ["EnsembleDQN"]
 class EnsembleDQN:
     """DQN for ``K`` members at once: Huber TD loss (TD error clipped to +-1), a target
     copy synced every ``target_every`` updates' worth of steps, and SGD with momentum on
-    the stacked parameters (elementwise, so each member's step is its own)."""
+    the stacked parameters (elementwise, so each member's step is its own).
 
-    def __init__(self, ensemble: StackedEnsemble, *, gamma: float, lr: float, momentum: float, optim: str = "sgd"):
-        self.ensemble, self.gamma = ensemble, gamma
-        self.target = ensemble.frozen_params()
+    ``reduction``: ``"mean"`` averages each member's loss over its batch; ``"sum"`` sums it,
+    as the authors' notebook does (``current_value.backward(d_error)`` with the clamped TD
+    error of each sample: a step ``batch`` times larger at the same lr). ``target``: the
+    target network's initial parameters (default: a copy of the members'; the notebook
+    starts from an independent random net until the first sync)."""
+
+    def __init__(self, ensemble: StackedEnsemble, *, gamma: float, lr: float, momentum: float, optim: str = "sgd",
+                 reduction: str = "mean", target=None):
+        if reduction not in ("mean", "sum"):
+            raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
+        self.ensemble, self.gamma, self.reduction = ensemble, gamma, reduction
+        self.target = ensemble.frozen_params() if target is None else target.detach().clone()
         params = list(ensemble.parameters())
         if optim == "sgd":
             self.opt = torch.optim.SGD(params, lr=lr, momentum=momentum)
@@ -41,7 +50,8 @@ class EnsembleDQN:
         with torch.no_grad():
             q_next = self.ensemble(next_obs, self.target).max(-1).values
             target = reward + self.gamma * (~terminated) * q_next
-        return nn.functional.smooth_l1_loss(q_sa, target, reduction="none").mean(-1)
+        per_sample = nn.functional.smooth_l1_loss(q_sa, target, reduction="none")
+        return per_sample.mean(-1) if self.reduction == "mean" else per_sample.sum(-1)
 
     def update(self, batch: TensorDict) -> torch.Tensor:
         return self.step(self.loss(batch))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
-__all__ = ["EnsembleReplay", "IndexedEnsembleReplay"]
+__all__ = ["EnsembleReplay", "IndexedEnsembleReplay", "NotebookReplay"]
 
 
 class EnsembleReplay:
@@ -114,3 +114,89 @@ class IndexedEnsembleReplay:
         idx = (u * self.size.unsqueeze(-1)).long() + self.offset.unsqueeze(-1)
         return (self.state[idx].long(), self.action[idx].long(), self.next_state[idx].long(), self.reward[idx],
                 self.terminated[idx])
+
+
+class NotebookReplay:
+    """The authors' notebook's replay memory, misalignment included, for ``K`` members.
+
+    The notebook (``synthetic/Grid.ipynb``; ``../shared/notes/goldfish-notebook.md``) keeps
+    three growing arrays: ``states`` starts with the start cell and gets the next state of
+    every step, plus one more start-cell row at the start of every episode after the first;
+    ``actions`` and ``rewards`` get one row per step. A sample ``j`` (uniform over the steps
+    so far) is read as ``(states[j], actions[j], rewards[j], states[j + 1])``, with the
+    bootstrap dropped where the step's reward is not the life cost alone. After ``k``
+    episode starts the state rows are ``k`` ahead of the action rows, so only the first
+    episode's tuples are true transitions.
+
+    Here a step's row is its true ``(state, action)`` pair as one index ``state * A +
+    action`` (the action, reward and termination are read from the model's tables, where
+    the notebook stores the action and reward themselves), and ``states`` holds state rows.
+    Termination stands in for the notebook's reward test: in the Goldfish grid a step
+    terminates exactly where its reward is not the life cost alone.
+
+    Dyna-Q's generated transitions (which the notebook does not have) are true tuples kept
+    in an :class:`IndexedEnsembleReplay` of capacity ``generated``; a batch draws uniformly
+    over a member's real and generated rows together.
+    """
+
+    def __init__(self, steps: int, num_states: int, num_actions: int, start_row: int, generator: torch.Generator,
+                 *, num_members: int, generated=None):
+        self.K, self.A, self.steps, self.generator = num_members, num_actions, int(steps), generator
+        flat_dtype = torch.int16 if num_states * num_actions < 2**15 else torch.int32
+        row_dtype = torch.int16 if num_states < 2**15 else torch.int32
+        # At most one start row per step on top of one next state per step.
+        self.state_cap = 2 * self.steps + 1
+        self.states = torch.zeros(num_members, self.state_cap, dtype=row_dtype)
+        self.states[:, 0] = start_row
+        self.flat = torch.zeros(num_members, max(self.steps, 1), dtype=flat_dtype)
+        self.start_row = int(start_row)
+        self.num_rows = torch.ones(num_members, dtype=torch.long)  # state rows stored
+        self.size = torch.zeros(num_members, dtype=torch.long)  # steps stored
+        self.member = torch.arange(num_members)
+        gen = torch.as_tensor(generated if generated is not None else [0] * num_members).reshape(-1)
+        self.generated = IndexedEnsembleReplay(gen.clamp(min=1), num_states, generator) if int(gen.max()) > 0 else None
+
+    @property
+    def nbytes(self) -> int:
+        extra = self.generated.nbytes if self.generated is not None else 0
+        return self.states.numel() * self.states.element_size() + self.flat.numel() * self.flat.element_size() + extra
+
+    def add_steps(self, state, action, next_state, episode_over) -> None:
+        """One real step per member (``[K]`` each): its true state row and action, the row of
+        the state it moved to, and whether its episode ended (a new one starts next)."""
+        self.flat[self.member, self.size] = (state * self.A + action).to(self.flat.dtype)
+        self.size += 1
+        self.states[self.member, self.num_rows] = next_state.to(self.states.dtype)
+        self.num_rows += 1
+        # The notebook appends the start cell at the start of the next episode.
+        over = episode_over.nonzero().squeeze(-1)
+        if over.numel():
+            self.states[over, self.num_rows[over]] = self.start_row
+            self.num_rows[over] += 1
+
+    def add(self, member, state, action, next_state, reward, terminated) -> None:
+        """Generated transitions (Dyna-Q), row ``i`` to member ``member[i]``."""
+        if member.numel():
+            self.generated.add(member, state, action, next_state, reward, terminated)
+
+    def sample(self, batch: int, reward_flat: torch.Tensor, term_flat: torch.Tensor):
+        """``(state, action, next_state, reward, terminated)``, each ``[K, batch]``, read the
+        notebook's way: row ``j`` of the actions with rows ``j`` and ``j + 1`` of the states."""
+        total = self.size if self.generated is None else self.size + self.generated.size
+        u = torch.rand(self.K, batch, generator=self.generator)
+        j = (u * total.unsqueeze(-1)).long()
+        m = self.member.unsqueeze(-1)
+        real = j < self.size.unsqueeze(-1)
+        jr = torch.minimum(j, (self.size - 1).clamp(min=0).unsqueeze(-1))
+        f = self.flat[m, jr].long()
+        state, next_state = self.states[m, jr].long(), self.states[m, jr + 1].long()
+        action, reward, term = f % self.A, reward_flat[f], term_flat[f]
+        if self.generated is None:
+            return state, action, next_state, reward, term
+        g = (j - self.size.unsqueeze(-1)).clamp(min=0)
+        gen = self.generated
+        gi = torch.minimum(g, (gen.size - 1).clamp(min=0).unsqueeze(-1)) + gen.offset.unsqueeze(-1)
+        pick = lambda a, b: torch.where(real, a, b)  # noqa: E731
+        return (pick(state, gen.state[gi].long()), pick(action, gen.action[gi].long()),
+                pick(next_state, gen.next_state[gi].long()), pick(reward, gen.reward[gi]),
+                pick(term, gen.terminated[gi]))

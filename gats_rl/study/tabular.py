@@ -35,7 +35,7 @@ from torchrl.envs import EnvBase
 from gats_rl.conversions import encode_actions, num_actions_of
 from gats_rl.planners.search import planning_state_keys, unique_rows
 
-__all__ = ["EnumeratedModel", "table_search", "tree_nodes", "draw_leaf_edges"]
+__all__ = ["EnumeratedModel", "table_search", "tree_nodes", "draw_leaf_edges", "PlannerForm", "LevelTables", "form_search"]
 
 
 @dataclass
@@ -137,7 +137,7 @@ def table_search(model: EnumeratedModel, leaf_values: torch.Tensor, depth: int |
     S, A = model.num_states, model.num_actions
     if leaf_values.shape[-2:] != (S, A):
         raise ValueError(f"leaf_values must end in [S, A] = [{S}, {A}], got {tuple(leaf_values.shape)}")
-    leaf_values = leaf_values.to(torch.float32)
+    leaf_values = leaf_values if leaf_values.dtype == torch.float64 else leaf_values.to(torch.float32)
     nxt = model.next_index.clamp(min=0).reshape(-1)
     out = leaf_values
     value = leaf_values.max(-1).values
@@ -190,3 +190,128 @@ def draw_leaf_edges(model: EnumeratedModel, root: torch.Tensor, depth: torch.Ten
         owner = torch.arange(n).unsqueeze(-1).expand_as(top)[valid]
         flat = top[valid]
     return owner, flat // A, flat % A
+
+
+@dataclass(frozen=True)
+class PlannerForm:
+    """How the study's full tree imagines a step (``study.form.planner_*``).
+
+    The defaults are the study's form: the true model's own step, reward and termination.
+    The authors' notebook's ``recurs`` (``synthetic/Grid.ipynb``;
+    ``../shared/notes/goldfish-notebook.md``) is ``PlannerForm("after_move", False,
+    "remaining_depth")``:
+
+    * ``reward="after_move"``: a step pays the reward of the imagined cell *after* the move
+      (bucket or shark, and the life cost always), whatever the real env's timing;
+    * ``terminal_stop=False``: the tree expands below the bucket and the sharks (an imagined
+      fish at the bucket that bumps a wall is paid again at every further level);
+    * ``y_clamp="remaining_depth"``: a move along y is clamped to ``[0, h - 1]`` with ``h``
+      the tree's remaining depth, not the grid's height (the notebook's bug); moves along x
+      are clamped to the grid.
+    """
+
+    reward: str = "model"
+    terminal_stop: bool = True
+    y_clamp: str = "grid"
+
+    def __post_init__(self):
+        if self.reward not in ("model", "after_move"):
+            raise ValueError(f"planner reward must be 'model' or 'after_move', got {self.reward!r}")
+        if self.y_clamp not in ("grid", "remaining_depth"):
+            raise ValueError(f"planner y_clamp must be 'grid' or 'remaining_depth', got {self.y_clamp!r}")
+
+    @property
+    def is_model(self) -> bool:
+        """True for the true model's own step (what :func:`table_search` computes)."""
+        return self == PlannerForm()
+
+    @classmethod
+    def notebook(cls) -> PlannerForm:
+        return cls("after_move", False, "remaining_depth")
+
+
+@dataclass
+class LevelTables:
+    """The imagined step at each remaining depth ``h = 1..max_depth`` of a Goldfish tree in
+    a :class:`PlannerForm`: ``child[h - 1]`` (int64 ``[S, A]``, rows of
+    ``layout.all_cells()``), ``reward[h - 1]`` (float32 ``[S, A]``, the model's reward, for
+    ``reward="model"``), ``bucket[h - 1]`` / ``shark[h - 1]`` (float32 ``[S, A]``: the bucket's
+    and the shark's reward where the imagined cell is one, else 0, for
+    ``reward="after_move"``), ``stop[h - 1]`` (bool ``[S, A]``: no value below this step)
+    and ``step_cost``. Built by :meth:`from_layout`; read by :func:`form_search`."""
+
+    form: PlannerForm
+    child: list
+    reward: list
+    bucket: list
+    shark: list
+    stop: list
+    step_cost: float
+
+    @classmethod
+    def from_layout(cls, layout, form: PlannerForm, max_depth: int) -> LevelTables:
+        if form.y_clamp == "remaining_depth" and max_depth > layout.height:
+            raise ValueError(f"the notebook's y-clamp to [0, h - 1] leaves the {layout.width}x{layout.height} grid "
+                             f"below a remaining depth h > {layout.height}; got depth {max_depth}")
+        cells = layout.all_cells()
+        deltas = torch.as_tensor(layout.action_deltas)
+        grid = layout.terminal_grid()
+        S, A = cells.shape[0], deltas.shape[0]
+        cols = torch.arange(A)
+        rows = cells.repeat_interleave(A, 0)
+        model_next, model_reward, model_term = layout.transition(rows, cols.repeat(S), grid)
+        out = {k: [] for k in ("child", "reward", "bucket", "shark", "stop")}
+        for h in range(1, max_depth + 1):
+            raw = cells.unsqueeze(1) + deltas.unsqueeze(0)  # [S, A, 2]
+            y_max = (h - 1) if form.y_clamp == "remaining_depth" else layout.height - 1
+            moves_y = (deltas[:, 1] != 0).unsqueeze(0)
+            x = raw[..., 0].clamp(0, layout.width - 1)
+            y = torch.where(moves_y, raw[..., 1].clamp(0, y_max), cells[:, 1].unsqueeze(1).expand(S, A))
+            child = x * layout.height + y
+            code = grid[x, y]
+            if form.reward == "after_move":
+                reward = None
+                stop = code != 0
+            else:
+                reward = model_reward.reshape(S, A)
+                stop = model_term.reshape(S, A)
+                if form.y_clamp == "grid":  # the model's own step
+                    child = layout.cell_index(model_next).reshape(S, A)
+            out["child"].append(child)
+            out["reward"].append(reward)
+            out["bucket"].append(torch.where(code == 1, float(layout.bucket_reward), 0.0))
+            out["shark"].append(torch.where(code == -1, float(layout.shark_reward), 0.0))
+            out["stop"].append(stop if form.terminal_stop else torch.zeros_like(stop))
+        return cls(form=form, step_cost=float(layout.step_cost), **out)
+
+
+def form_search(tables: LevelTables, leaf_values: torch.Tensor, depth: torch.Tensor, gamma: float) -> torch.Tensor:
+    """:func:`table_search` with the imagined step of ``tables`` at each remaining depth:
+    ``Xi [..., S, A]`` of the depth-``depth`` tree (one depth per leading index) from
+    every state, dynamic programming over (state, remaining depth):
+
+        V_0(s) = max_a Q(s, a)
+        Xi_h(s, a) = R_h(s, a) + gamma * (1 - stop_h(s, a)) * V_{h-1}(child_h(s, a))
+
+    With ``reward="after_move"`` the sum is taken in the notebook's order,
+    ``((gamma * V + bucket) + shark) - step_cost``, so that its values agree with the
+    notebook's ``recurs`` to the last bit."""
+    lead = leaf_values.shape[:-2]
+    S, A = leaf_values.shape[-2:]
+    limit = torch.as_tensor(depth, dtype=torch.long).expand(lead)
+    max_depth = int(limit.max()) if limit.numel() else 0
+    if max_depth > len(tables.child):
+        raise ValueError(f"the tables reach depth {len(tables.child)}, not {max_depth}")
+    out = leaf_values = leaf_values if leaf_values.dtype == torch.float64 else leaf_values.to(torch.float32)
+    value = leaf_values.max(-1).values
+    for h in range(1, max_depth + 1):
+        child_value = value[..., tables.child[h - 1].reshape(-1)].reshape(*lead, S, A)
+        if tables.form.terminal_stop:
+            child_value = torch.where(tables.stop[h - 1], 0.0, child_value)
+        if tables.form.reward == "after_move":
+            xi = gamma * child_value + tables.bucket[h - 1] + tables.shark[h - 1] - tables.step_cost
+        else:
+            xi = tables.reward[h - 1] + gamma * child_value
+        out = torch.where((limit == h)[..., None, None], xi, out)
+        value = xi.max(-1).values
+    return out
