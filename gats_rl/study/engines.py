@@ -44,12 +44,19 @@ from gats_rl.envs.factory import goldfish_env
 from gats_rl.planners import TreeSearchPolicy, UCTSearchPolicy, tree_search, uct_search
 from gats_rl.planners.dyna import DynaQStage, make_dyna_strategy
 from gats_rl.planners.uct import UCTSettings
+from gats_rl.schema import defaults
 from gats_rl.study.agents import StudyAgent
 from gats_rl.study.ensemble import EnsembleQValues, StackedEnsemble
 from gats_rl.study.ensemble_dqn import EnsembleDQN
-from gats_rl.schema import defaults
 from gats_rl.study.replay import EnsembleReplay, IndexedEnsembleReplay, NotebookReplay
-from gats_rl.study.tabular import EnumeratedModel, LevelTables, PlannerForm, draw_leaf_edges, form_search, table_search
+from gats_rl.study.tabular import (
+    EnumeratedModel,
+    LevelTables,
+    PlannerForm,
+    draw_leaf_edges,
+    form_search,
+    table_search,
+)
 from gats_rl.study.tabular_uct import table_uct
 
 __all__ = ["run_agent", "run_agents", "study_form", "ENGINES"]
