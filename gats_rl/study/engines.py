@@ -55,6 +55,7 @@ from gats_rl.study.tabular import (
     PlannerForm,
     draw_leaf_edges,
     form_search,
+    random_among_ties,
     table_search,
 )
 from gats_rl.study.tabular_uct import table_uct
@@ -334,10 +335,8 @@ def _run_table(setup: _Setup, progress, progress_queue):
     plan()
     for step in range(1, setup.steps + 1):
         action = greedy[member, idx]
-        if random_ties:  # a uniform draw among the exactly tied best actions (full-tree members)
-            row = xi[member, idx]
-            keys = torch.rand(M, A, generator=gen).masked_fill_(row != row.max(-1, keepdim=True).values, -1.0)
-            action = torch.where(full_tree, keys.argmax(-1), action)
+        if random_ties:  # among the exactly tied best actions (full-tree members)
+            action = torch.where(full_tree, random_among_ties(xi[member, idx], gen), action)
         if uct_ids.numel():  # UCT plans at the fish's cell, with the Q of the last update
             _, act, calls = uct_plan(uct_ids, idx[uct_ids])
             action[uct_ids] = act

@@ -35,7 +35,8 @@ from torchrl.envs import EnvBase
 from gats_rl.conversions import encode_actions, num_actions_of
 from gats_rl.planners.search import planning_state_keys, unique_rows
 
-__all__ = ["EnumeratedModel", "table_search", "tree_nodes", "draw_leaf_edges", "PlannerForm", "LevelTables", "form_search"]
+__all__ = ["EnumeratedModel", "table_search", "tree_nodes", "draw_leaf_edges", "PlannerForm", "LevelTables", "form_search",
+           "random_among_ties"]
 
 
 @dataclass
@@ -315,3 +316,10 @@ def form_search(tables: LevelTables, leaf_values: torch.Tensor, depth: torch.Ten
         out = torch.where((limit == h)[..., None, None], xi, out)
         value = xi.max(-1).values
     return out
+
+
+def random_among_ties(values: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """A uniform draw among the exactly tied best actions of each row of ``values`` ``[N, A]``
+    (``study.form.tie_break: random``), with one ``torch.rand(N, A)`` from ``generator``."""
+    keys = torch.rand(values.shape, generator=generator)
+    return keys.masked_fill_(values != values.max(-1, keepdim=True).values, -1.0).argmax(-1)
