@@ -53,6 +53,7 @@ from gats_rl.study.tabular import (
     EnumeratedModel,
     LevelTables,
     PlannerForm,
+    draw_full_leaf_edges,
     draw_leaf_edges,
     form_search,
     random_among_ties,
@@ -163,8 +164,12 @@ class _Setup:
         q_star = self.layout.q_star(self.gamma)
         self.q_star_cells = q_star[cells[:, 0], cells[:, 1]]  # [C, 4]
         self.errors = []  # (step, e_Q per member, planner error per member)
-        # Episodes, appended as tensors when any ends: member, end step, return, outcome.
+        # Episodes, appended as tensors when any ends: member, end step, return, outcome,
+        # and whether its last move was an epsilon move (not the planner's).
         self.ends = []
+        # At each eval: (step, the members' parameters, their state-visit counts so far [M, S]).
+        self.snapshots = []
+        self.visits = torch.zeros(self.M * self.layout.num_states, dtype=torch.int64)
 
     def uct_settings(self) -> UCTSettings:
         """The UCT agents' settings, bound once: ``planner.uct``'s exploration, c, prior
@@ -183,17 +188,30 @@ class _Setup:
             return [int(size)] * self.M
         return [self.steps * (1 + (per_step_generated if bool(d) else 0)) for d in self.dyna_member]
 
-    def log_ends(self, step, done, running, outcome):
+    def log_ends(self, step, done, running, outcome, explored):
         k = done.nonzero().squeeze(-1)
-        self.ends.append((k, torch.full_like(k, step), running[k].clone(), outcome[k].clone()))
+        self.ends.append((k, torch.full_like(k, step), running[k].clone(), outcome[k].clone(), explored[k].clone()))
+
+    def snapshot(self, step):
+        S = self.layout.num_states
+        self.snapshots.append((step, self.ensemble.params.detach().clone(), self.visits.reshape(self.M, S).clone()))
 
     def episodes(self):
         """Per member: a list of ``(end step, return, outcome)``; outcome 1 bucket, -1 shark, 0 timeout."""
         out = [[] for _ in range(self.M)]
         if self.ends:
-            member, step, ret, kind = (torch.cat(x).tolist() for x in zip(*self.ends))
+            member, step, ret, kind = (torch.cat(x).tolist() for x in list(zip(*self.ends))[:4])
             for m, st, r, o in zip(member, step, ret, kind):
                 out[m].append((st, r, o))
+        return out
+
+    def last_moves_explored(self):
+        """Per member: for each episode, whether its last move was an epsilon move."""
+        out = [[] for _ in range(self.M)]
+        if self.ends:
+            member, explored = torch.cat([e[0] for e in self.ends]).tolist(), torch.cat([e[4] for e in self.ends]).tolist()
+            for m, x in zip(member, explored):
+                out[m].append(bool(x))
         return out
 
     def bar(self, progress):
@@ -204,6 +222,7 @@ class _Setup:
     def results(self, wall):
         params = self.ensemble.params.detach().clone()
         episodes = self.episodes()
+        explored = self.last_moves_explored()
         out = []
         for i, agent in enumerate(self.agents):
             sl = slice(i * self.K, (i + 1) * self.K)
@@ -215,6 +234,9 @@ class _Setup:
                 "model_calls_per_decision": calls,
                 "seeds": self.member_seeds[sl],
                 "episodes": episodes[sl], "errors": [(st, eq[sl], ep[sl]) for st, eq, ep in self.errors],
+                "last_move_explored": explored[sl],
+                # At each eval step: the members' parameters and state-visit counts ([K, S]).
+                "snapshots": [(st, p[sl], v[sl]) for st, p, v in self.snapshots],
                 # Agents trained together share the wall time; it is reported per batch.
                 "wall_s": wall, "params": params[sl],
             })
@@ -280,6 +302,7 @@ def _run_table(setup: _Setup, progress, progress_queue):
     start = int(layout.cell_index(torch.tensor(layout.start)))
     live_rows = layout.cell_index(setup.cells)
     dyna_ids = setup.dyna_member.nonzero().squeeze(-1)
+    dyna_depth = setup.depth[dyna_ids]
     per_step = (S * A if num is None else num) if any_dyna else 0
     form = setup.form
     if form["replay"] == "notebook":
@@ -287,9 +310,10 @@ def _run_table(setup: _Setup, progress, progress_queue):
             raise ValueError(f"study.form.replay: notebook keeps every step, as the notebook does: it needs "
                              f"buffer.size: all, got {setup.cfg['buffer']['size']!r}")
         generated = [c - setup.steps for c in setup.capacities(per_step)]
-        replay = NotebookReplay(setup.steps, S, A, start, gen, num_members=M, generated=generated)
+        replay = NotebookReplay(setup.steps, S, A, start, gen, num_members=M, generated=generated,
+                                tables=(next_flat, reward_flat, term_flat))
     else:
-        replay = IndexedEnsembleReplay(setup.capacities(per_step), S, gen)
+        replay = IndexedEnsembleReplay(setup.capacities(per_step), (next_flat, reward_flat, term_flat), A, gen)
     notebook_replay = form["replay"] == "notebook"
     planner_form = PlannerForm(form["planner_reward"], bool(form["planner_terminal_stop"]), form["planner_y_clamp"])
     tables = None if planner_form.is_model else LevelTables.from_layout(layout, planner_form, int(setup.depth.max()))
@@ -331,6 +355,7 @@ def _run_table(setup: _Setup, progress, progress_queue):
         e_plan = (plan_values - setup.q_star_cells).abs().amax((-1, -2))
         setup.errors.append((step, e_q.tolist(), e_plan.tolist()))
 
+    visits, visit_base, ones = setup.visits, member * S, torch.ones(M, dtype=torch.int64)
     bar = setup.bar(progress)
     plan()
     for step in range(1, setup.steps + 1):
@@ -343,11 +368,15 @@ def _run_table(setup: _Setup, progress, progress_queue):
             setup.model_calls[uct_ids] += calls.to(torch.float64)
             setup.decisions += 1
         if any_dyna:
-            owner, s, a = draw_leaf_edges(model, idx[dyna_ids], setup.depth[dyna_ids], num, gen)
-            f = s * A + a
-            replay.add(dyna_ids[owner], s, a, next_flat[f], reward_flat[f], term_flat[f])
+            blocks = None if num is None else draw_full_leaf_edges(model, idx[dyna_ids], dyna_depth, num, gen)
+            if blocks is not None:  # every tree has >= num leaf edges: `num` rows per member
+                replay.add_blocks(dyna_ids, blocks)
+            else:
+                owner, s, a = draw_leaf_edges(model, idx[dyna_ids], dyna_depth, num, gen)
+                replay.add_grouped(dyna_ids[owner], s * A + a)
         explore = torch.rand(M, generator=gen) < setup.eps
         action = torch.where(explore, torch.randint(4, (M,), generator=gen), action)
+        visits.index_add_(0, visit_base + idx, ones)
         f = idx * A + action
         nxt, reward, term = next_flat[f], reward_flat[f], term_flat[f]
         ep_len += 1
@@ -355,18 +384,19 @@ def _run_table(setup: _Setup, progress, progress_queue):
         if notebook_replay:
             replay.add_steps(idx, action, nxt, done)
         else:
-            replay.add_each(idx, action, nxt, reward, term)
+            replay.add_each(f)
         running += reward
         if done.any():
-            setup.log_ends(step, done, running, kind_flat[f])
+            setup.log_ends(step, done, running, kind_flat[f], explore)
             running.masked_fill_(done, 0.0)
             ep_len.masked_fill_(done, 0)
             nxt = torch.where(done, start, nxt)
         idx = nxt
         changed = False
         if step >= setup.learning_starts and step % setup.update_every == 0:
-            s, a, s2, r, t = (replay.sample(setup.batch_size, reward_flat, term_flat) if notebook_replay
-                              else replay.sample(setup.batch_size))
+            s, a, s2, r, t = replay.sample(setup.batch_size)
+            # (The target net runs on the batch: a per-state table of its values, kept between
+            # syncs, differs from it in the last bit, and the tree engine's run would not match.)
             setup.learner.update_from(obs_table[s], a, obs_table[s2], r, t)
             changed = True
         if step % setup.target_every == 0:
@@ -375,6 +405,7 @@ def _run_table(setup: _Setup, progress, progress_queue):
             plan()
         if setup.eval_every and (step % setup.eval_every == 0 or step == setup.steps):
             measure(step)
+            setup.snapshot(step)
         _tick(step, bar, progress_queue)
     bar.close()
 
@@ -466,6 +497,8 @@ def _run_tree(setup: _Setup, progress, progress_queue):
         explore = torch.rand(M, generator=gen) < setup.eps
         td["action"] = torch.where(explore, torch.randint(4, (M,), generator=gen), td["action"])
         position = td["position"]
+        setup.visits.index_add_(0, member.squeeze(-1) * setup.layout.num_states + setup.layout.cell_index(position),
+                                torch.ones(M, dtype=torch.int64))
         td = env.step(td)
         nxt = td["next"]
         replay.add(member.squeeze(-1), TensorDict({
@@ -477,7 +510,7 @@ def _run_tree(setup: _Setup, progress, progress_queue):
         if done.any():
             kind = torch.where(nxt["terminated"].squeeze(-1),
                                setup.layout.terminal_kind(position, nxt["position"], grid), 0)
-            setup.log_ends(step, done, running, kind)
+            setup.log_ends(step, done, running, kind, explore)
             running[done] = 0.0
         td = step_mdp(td, keep_other=True)
         if done.any():
@@ -491,5 +524,6 @@ def _run_tree(setup: _Setup, progress, progress_queue):
             setup.learner.sync_target()
         if setup.eval_every and (step % setup.eval_every == 0 or step == setup.steps):
             measure(step)
+            setup.snapshot(step)
         _tick(step, bar, progress_queue)
     bar.close()

@@ -45,11 +45,12 @@ class EnsembleReplay:
 
 class IndexedEnsembleReplay:
     """Per-member replay memories of an enumerated model's transitions, stored compactly:
-    a transition is its state row, action, next state row, reward and termination
-    (about 10 bytes), with the observations looked up from the state table when a batch
-    is drawn. Each member owns a region of one flat set of tensors, of its own capacity,
-    so members that store more (Dyna-Q's generated transitions) do not make the others'
-    memories larger.
+    a transition is one index ``state * A + action`` (2 bytes), its next state, reward
+    and termination read from the model's tables (``next_flat``, ``reward_flat``,
+    ``term_flat``, each ``[S * A]``) and its observations from the state table when a
+    batch is drawn: the model is deterministic, so the pair is the whole transition. Each
+    member owns a region of one flat tensor, of its own capacity, so members that store
+    more (Dyna-Q's generated transitions) do not make the others' memories larger.
 
     A full region is overwritten oldest first (a ring); a capacity of at least every
     transition a member will see keeps everything, as the authors' Goldfish notebook does.
@@ -58,62 +59,69 @@ class IndexedEnsembleReplay:
     transition per member per step their indexing overhead is most of the cost.
     """
 
-    def __init__(self, capacities, num_states: int, generator: torch.Generator):
+    def __init__(self, capacities, tables, num_actions: int, generator: torch.Generator):
         cap = torch.as_tensor(capacities, dtype=torch.long).reshape(-1)
         if int(cap.min()) < 1:
             raise ValueError(f"every member needs a capacity >= 1, got {cap.tolist()}")
+        self.next_flat, self.reward_flat, self.term_flat = tables
+        self.num_actions = int(num_actions)
         self.K, self.capacity, self.generator = cap.numel(), cap, generator
         self.offset = torch.cumsum(cap, 0) - cap
-        total = int(cap.sum())
-        index_dtype = torch.int16 if num_states < 2**15 else torch.int32
-        self.state = torch.zeros(total, dtype=index_dtype)
-        self.next_state = torch.zeros(total, dtype=index_dtype)
-        self.action = torch.zeros(total, dtype=torch.uint8)
-        self.reward = torch.zeros(total, dtype=torch.float32)
-        self.terminated = torch.zeros(total, dtype=torch.bool)
+        num_pairs = self.next_flat.numel()
+        self.flat = torch.zeros(int(cap.sum()), dtype=torch.int16 if num_pairs < 2**15 else torch.int32)
         self.ptr = torch.zeros(self.K, dtype=torch.long)
         self.size = torch.zeros(self.K, dtype=torch.long)
 
     @property
     def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in (self.state, self.next_state, self.action, self.reward,
-                                                          self.terminated))
+        return self.flat.numel() * self.flat.element_size()
 
-    def _write(self, slot, state, action, next_state, reward, terminated):
-        self.state[slot] = state.to(self.state.dtype)
-        self.next_state[slot] = next_state.to(self.state.dtype)
-        self.action[slot] = action.to(torch.uint8)
-        self.reward[slot] = reward.to(torch.float32)
-        self.terminated[slot] = terminated.to(torch.bool)
-
-    def add_each(self, state, action, next_state, reward, terminated) -> None:
-        """One transition per member, member ``k``'s at row ``k`` of each ``[K]`` tensor."""
-        self._write(self.offset + self.ptr, state, action, next_state, reward, terminated)
+    def add_each(self, flat) -> None:
+        """One transition per member, member ``k``'s at row ``k`` of ``flat`` ``[K]``."""
+        self.flat[self.offset + self.ptr] = flat.to(self.flat.dtype)
         self.ptr = (self.ptr + 1) % self.capacity
         self.size = torch.clamp(self.size + 1, max=self.capacity)
 
-    def add(self, member, state, action, next_state, reward, terminated) -> None:
+    def add(self, member, flat) -> None:
         """Any number of transitions, row ``i`` to member ``member[i]``."""
         member = member.reshape(-1)
         if member.numel() == 0:
             return
         order = torch.argsort(member, stable=True)
-        member = member[order]
+        self.add_grouped(member[order], flat.reshape(-1)[order])
+
+    def add_grouped(self, member, flat) -> None:
+        """:meth:`add` for rows already grouped by member in ascending order (what
+        :func:`~gats_rl.study.tabular.draw_leaf_edges` returns): no sort."""
+        if member.numel() == 0:
+            return
         counts = torch.bincount(member, minlength=self.K)
         starts = torch.cumsum(counts, 0) - counts
         rank = torch.arange(member.numel()) - starts[member]
         slot = self.offset[member] + (self.ptr[member] + rank) % self.capacity[member]
-        self._write(slot, state[order], action[order], next_state[order], reward[order], terminated[order])
+        self.flat[slot] = flat.to(self.flat.dtype)
         self.ptr = (self.ptr + counts) % self.capacity
         self.size = torch.minimum(self.size + counts, self.capacity)
+
+    def add_blocks(self, member, flat) -> None:
+        """``flat[i]`` (``[n, c]``) to member ``member[i]`` (distinct members): ``c`` rows each."""
+        c = flat.shape[1]
+        m = member.unsqueeze(-1)
+        slot = self.offset[m] + (self.ptr[m] + torch.arange(c)) % self.capacity[m]
+        self.flat[slot] = flat.to(self.flat.dtype)
+        self.ptr[member] = (self.ptr[member] + c) % self.capacity[member]
+        self.size[member] = torch.minimum(self.size[member] + c, self.capacity[member])
+
+    def rows(self, idx):
+        """``(state, action, next_state, reward, terminated)`` of stored rows ``idx``."""
+        f = self.flat[idx].long()
+        return f // self.num_actions, f % self.num_actions, self.next_flat[f], self.reward_flat[f], self.term_flat[f]
 
     def sample(self, batch: int):
         """``(state, action, next_state, reward, terminated)``, each ``[K, batch]`` (rows and
         actions as int64)."""
         u = torch.rand(self.K, batch, generator=self.generator)
-        idx = (u * self.size.unsqueeze(-1)).long() + self.offset.unsqueeze(-1)
-        return (self.state[idx].long(), self.action[idx].long(), self.next_state[idx].long(), self.reward[idx],
-                self.terminated[idx])
+        return self.rows((u * self.size.unsqueeze(-1)).long() + self.offset.unsqueeze(-1))
 
 
 class NotebookReplay:
@@ -136,11 +144,12 @@ class NotebookReplay:
 
     Dyna-Q's generated transitions (which the notebook does not have) are true tuples kept
     in an :class:`IndexedEnsembleReplay` of capacity ``generated``; a batch draws uniformly
-    over a member's real and generated rows together.
+    over a member's real and generated rows together. ``tables`` are the model's
+    ``(next_flat, reward_flat, term_flat)``.
     """
 
     def __init__(self, steps: int, num_states: int, num_actions: int, start_row: int, generator: torch.Generator,
-                 *, num_members: int, generated=None):
+                 *, num_members: int, tables, generated=None):
         self.K, self.A, self.steps, self.generator = num_members, num_actions, int(steps), generator
         flat_dtype = torch.int16 if num_states * num_actions < 2**15 else torch.int32
         row_dtype = torch.int16 if num_states < 2**15 else torch.int32
@@ -154,7 +163,9 @@ class NotebookReplay:
         self.size = torch.zeros(num_members, dtype=torch.long)  # steps stored
         self.member = torch.arange(num_members)
         gen = torch.as_tensor(generated if generated is not None else [0] * num_members).reshape(-1)
-        self.generated = IndexedEnsembleReplay(gen.clamp(min=1), num_states, generator) if int(gen.max()) > 0 else None
+        self.tables = tables
+        self.generated = (IndexedEnsembleReplay(gen.clamp(min=1), tables, num_actions, generator)
+                          if int(gen.max()) > 0 else None)
 
     @property
     def nbytes(self) -> int:
@@ -174,12 +185,16 @@ class NotebookReplay:
             self.states[over, self.num_rows[over]] = self.start_row
             self.num_rows[over] += 1
 
-    def add(self, member, state, action, next_state, reward, terminated) -> None:
-        """Generated transitions (Dyna-Q), row ``i`` to member ``member[i]``."""
+    def add_grouped(self, member, flat) -> None:
+        """Generated transitions (Dyna-Q), row ``i`` to member ``member[i]``, grouped by member."""
         if member.numel():
-            self.generated.add(member, state, action, next_state, reward, terminated)
+            self.generated.add_grouped(member, flat)
 
-    def sample(self, batch: int, reward_flat: torch.Tensor, term_flat: torch.Tensor):
+    def add_blocks(self, member, flat) -> None:
+        """Generated transitions (Dyna-Q), ``flat[i]`` (``[n, c]``) to member ``member[i]``."""
+        self.generated.add_blocks(member, flat)
+
+    def sample(self, batch: int):
         """``(state, action, next_state, reward, terminated)``, each ``[K, batch]``, read the
         notebook's way: row ``j`` of the actions with rows ``j`` and ``j + 1`` of the states."""
         total = self.size if self.generated is None else self.size + self.generated.size
@@ -190,13 +205,11 @@ class NotebookReplay:
         jr = torch.minimum(j, (self.size - 1).clamp(min=0).unsqueeze(-1))
         f = self.flat[m, jr].long()
         state, next_state = self.states[m, jr].long(), self.states[m, jr + 1].long()
+        _, reward_flat, term_flat = self.tables
         action, reward, term = f % self.A, reward_flat[f], term_flat[f]
         if self.generated is None:
             return state, action, next_state, reward, term
         g = (j - self.size.unsqueeze(-1)).clamp(min=0)
         gen = self.generated
         gi = torch.minimum(g, (gen.size - 1).clamp(min=0).unsqueeze(-1)) + gen.offset.unsqueeze(-1)
-        pick = lambda a, b: torch.where(real, a, b)  # noqa: E731
-        return (pick(state, gen.state[gi].long()), pick(action, gen.action[gi].long()),
-                pick(next_state, gen.next_state[gi].long()), pick(reward, gen.reward[gi]),
-                pick(term, gen.terminated[gi]))
+        return tuple(torch.where(real, a, b) for a, b in zip((state, action, next_state, reward, term), gen.rows(gi)))

@@ -21,10 +21,11 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from gats_rl.envs.factory import goldfish_env
 
-__all__ = ["report_study", "console_table", "step_axis", "step_xlabels", "bootstrap_ci", "summarize", "binned", "plot_curves", "plot_outcomes", "plot_errors", "write_table",
+__all__ = ["report_study", "shark_deaths", "write_snapshots", "console_table", "step_axis", "step_xlabels", "bootstrap_ci", "summarize", "binned", "plot_curves", "plot_outcomes", "plot_errors", "write_table",
            "write_episodes", "load_results", "OUTCOMES"]
 
 #: Outcome code -> name.
@@ -355,15 +356,36 @@ def console_table(rows: list[dict], width: int = 100) -> str:
 
 
 def write_episodes(results: list[dict], path: Path) -> None:
-    """Every episode as CSV: ``agent, depth, dyna, seed, episode, step, return, outcome``."""
+    """Every episode as CSV: ``agent, depth, dyna, seed, episode, step, return, outcome,
+    last_move`` (``planner`` or ``epsilon``: who chose the episode's last move)."""
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["agent", "depth", "dyna", "seed", "episode", "step", "return", "outcome"])
+        w.writerow(["agent", "depth", "dyna", "seed", "episode", "step", "return", "outcome", "last_move"])
         for res in results:
-            for seed, eps in zip(res["seeds"], res["episodes"]):
-                for i, (step, ret, out) in enumerate(eps):
+            explored = res.get("last_move_explored") or [[None] * len(eps) for eps in res["episodes"]]
+            for seed, eps, exp in zip(res["seeds"], res["episodes"], explored):
+                for i, ((step, ret, out), x) in enumerate(zip(eps, exp)):
                     w.writerow([res["agent"], res["depth"], int(res["dyna"]), seed, i + 1, step, f"{ret:.6g}",
-                                OUTCOMES[int(out)]])
+                                OUTCOMES[int(out)], "" if x is None else ("epsilon" if x else "planner")])
+
+
+def write_snapshots(results: list[dict], path: Path) -> None:
+    """Each agent's Q parameters and state-visit counts at every eval step, as plain tensors
+    (``torch.load(path, weights_only=True)``): ``{agent: {"steps": [n], "visits": [n, K, S],
+    "<layer>.<weight|bias>": [n, K, ...]}}``."""
+    out = {}
+    for res in results:
+        snaps = res.get("snapshots") or []
+        if not snaps:
+            continue
+        entry = {"steps": torch.tensor([st for st, _, _ in snaps]), "visits": torch.stack([v for _, _, v in snaps])}
+        for key in snaps[0][1].keys(True, True):
+            entry[".".join(key)] = torch.stack([p.get(key) for _, p, _ in snaps])
+        out[res["agent"]] = entry
+    if out:
+        tmp = path.with_suffix(".tmp")
+        torch.save(out, tmp)
+        tmp.replace(path)
 
 
 def load_results(returns_csv: Path, errors_csv: Path | None = None) -> list[dict]:
@@ -380,8 +402,13 @@ def load_results(returns_csv: Path, errors_csv: Path | None = None) -> list[dict
             if seed not in res["seeds"]:
                 res["seeds"].append(seed)
                 res["episodes"].append([])
-            res["episodes"][res["seeds"].index(seed)].append(
-                (int(row["step"]), float(row["return"]), codes[row["outcome"]]))
+            i = res["seeds"].index(seed)
+            res["episodes"][i].append((int(row["step"]), float(row["return"]), codes[row["outcome"]]))
+            if row.get("last_move"):  # (absent from studies written before it was logged)
+                res.setdefault("last_move_explored", [[] for _ in res["seeds"]])
+                while len(res["last_move_explored"]) < len(res["seeds"]):
+                    res["last_move_explored"].append([])
+                res["last_move_explored"][i].append(row["last_move"] == "epsilon")
     if errors_csv is not None and Path(errors_csv).exists():
         by_step: dict[tuple, dict] = {}
         with open(errors_csv, newline="") as f:
@@ -392,6 +419,25 @@ def load_results(returns_csv: Path, errors_csv: Path | None = None) -> list[dict
             res = agents[name]
             res["errors"].append((step, [per_seed[s][0] for s in res["seeds"]], [per_seed[s][1] for s in res["seeds"]]))
     return list(agents.values())
+
+
+def shark_deaths(res: dict) -> dict | None:
+    """An agent's shark deaths summed over seeds, split by who chose the fatal move: the
+    planner (the greedy action of its tree) or an epsilon move; over the whole run and over
+    each seed's last 10% of episodes. ``None`` where the run did not log it."""
+    explored = res.get("last_move_explored")
+    if not explored:
+        return None
+    out = {"all": {"planner": 0, "epsilon": 0}, "last_10pct": {"planner": 0, "epsilon": 0}}
+    for eps, exp in zip(res["episodes"], explored):
+        tail = len(eps) - max(1, len(eps) // 10)
+        for i, ((_, _, outcome), x) in enumerate(zip(eps, exp)):
+            if outcome == -1:
+                who = "epsilon" if x else "planner"
+                out["all"][who] += 1
+                if i >= tail:
+                    out["last_10pct"][who] += 1
+    return out
 
 
 def report_study(results: list[dict], cfg: dict, out_dir: str | Path, wall: float | None = None) -> dict:
@@ -406,6 +452,10 @@ def report_study(results: list[dict], cfg: dict, out_dir: str | Path, wall: floa
     best, worst = goldfish_env(cfg["env"]["goldfish"], gamma).layout.best_and_worst_return()
     early = cfg["study"].get("early_steps")
     rows = summarize(results, best=best, worst=worst, gamma=gamma, early_steps=int(early) if early else None)
+    for row, res in zip(rows, results):
+        deaths = shark_deaths(res)
+        if deaths is not None:
+            row["shark_deaths"] = deaths
     for row, res in zip(rows, results):  # UCT agents: their budget, depth and the model calls they used
         if res.get("simulations"):
             calls = res.get("model_calls_per_decision")

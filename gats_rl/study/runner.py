@@ -14,7 +14,7 @@ from tqdm.auto import tqdm
 from gats_rl.schema import validate_config
 from gats_rl.study.agents import StudyAgent, parse_agents
 from gats_rl.study.engines import run_agents
-from gats_rl.study.report import report_study, write_episodes
+from gats_rl.study.report import report_study, write_episodes, write_snapshots
 from gats_rl.trainers.run import RunFolder
 
 __all__ = ["run_study", "split_agents"]
@@ -90,6 +90,7 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
         results = [by_name[a.name] for a in agents]
     wall = time.perf_counter() - t0
     write_episodes(results, out / "returns.csv")
+    write_snapshots(results, out / "snapshots.pt")
     with open(out / "errors.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["agent", "seed", "step", "e_q", "planner_error", "bound"])

@@ -35,7 +35,8 @@ from torchrl.envs import EnvBase
 from gats_rl.conversions import encode_actions, num_actions_of
 from gats_rl.planners.search import planning_state_keys, unique_rows
 
-__all__ = ["EnumeratedModel", "table_search", "tree_nodes", "draw_leaf_edges", "PlannerForm", "LevelTables", "form_search",
+__all__ = ["EnumeratedModel", "table_search", "tree_nodes", "leaf_edge_table", "draw_leaf_edges",
+           "draw_full_leaf_edges", "PlannerForm", "LevelTables", "form_search",
            "random_among_ties"]
 
 
@@ -130,25 +131,53 @@ def table_search(model: EnumeratedModel, leaf_values: torch.Tensor, depth: int |
         depth: the tree depth, or one per leading index (int64 ``[...]``, e.g. per member).
         gamma: the discount.
     """
-    lead = leaf_values.shape[:-2]
-    limit = torch.as_tensor(depth, dtype=torch.long).expand(lead) if not isinstance(depth, int) else None
-    max_depth = int(depth) if limit is None else (int(limit.max()) if limit.numel() else 0)
-    if max_depth < 0 or (limit is not None and limit.numel() and int(limit.min()) < 0):
-        raise ValueError(f"depth must be >= 0, got {depth}")
     S, A = model.num_states, model.num_actions
     if leaf_values.shape[-2:] != (S, A):
         raise ValueError(f"leaf_values must end in [S, A] = [{S}, {A}], got {tuple(leaf_values.shape)}")
-    leaf_values = leaf_values if leaf_values.dtype == torch.float64 else leaf_values.to(torch.float32)
-    nxt = model.next_index.clamp(min=0).reshape(-1)
-    out = leaf_values
-    value = leaf_values.max(-1).values
+    # A terminal step reads the zero column S: the tree's where(term, 0, V(child)), in one gather.
+    child = torch.where(model.terminated, S, model.next_index.clamp(min=0)).reshape(-1)
+
+    def level(h, value):  # the tree's back-up, op for op: r + gamma * (0 or V(child))
+        return model.reward + gamma * _padded(value)[:, child].reshape(-1, S, A)
+
+    return _dynamic_programming(leaf_values, depth, level)
+
+
+def _padded(value: torch.Tensor) -> torch.Tensor:
+    """``[N, S]`` -> ``[N, S + 1]`` with a zero last column (the value below a stop)."""
+    return torch.nn.functional.pad(value, (0, 1))
+
+
+def _dynamic_programming(leaf_values: torch.Tensor, depth, level) -> torch.Tensor:
+    """Xi ``[..., S, A]`` of each leading index's depth-``depth`` tree, by ``level(h, V_{h-1})``
+    (``V [N, S]`` of the indices still deeper than ``h - 1``; returns their ``Xi_h [N, S, A]``).
+    Level ``h`` is computed only for the indices whose tree reaches it (the study's members
+    plan to depths 0 to 10 in one batch)."""
+    lead, (S, A) = leaf_values.shape[:-2], leaf_values.shape[-2:]
+    limit = torch.as_tensor(depth, dtype=torch.long).expand(lead).reshape(-1)
+    if limit.numel() and int(limit.min()) < 0:
+        raise ValueError(f"depth must be >= 0, got {depth}")
+    leaf = leaf_values if leaf_values.dtype == torch.float64 else leaf_values.to(torch.float32)
+    leaf = leaf.reshape(-1, S, A)
+    limits = limit.tolist()
+    max_depth = max(limits, default=0)
+    if max_depth == 0:
+        return leaf.reshape(*lead, S, A)
+    out = leaf.clone()
+    rows = [i for i, d in enumerate(limits) if d >= 1]
+    value = leaf[rows].max(-1).values
     for h in range(1, max_depth + 1):
-        # The tree's back-up, op for op: r + gamma * where(term, 0, V(child)).
-        cont = torch.where(model.terminated, 0.0, value[..., nxt].reshape(*lead, S, A))
-        xi = model.reward + gamma * cont
-        out = xi if limit is None else torch.where((limit == h)[..., None, None], xi, out)
+        xi = level(h, value)
+        ending = [j for j, i in enumerate(rows) if limits[i] == h]
+        if ending:
+            out[[rows[j] for j in ending]] = xi[ending]
+        if h == max_depth:
+            break
+        going = [j for j, i in enumerate(rows) if limits[i] > h]
         value = xi.max(-1).values
-    return out
+        if len(going) < len(rows):
+            rows, value = [rows[j] for j in going], value[going]
+    return out.reshape(*lead, S, A)
 
 
 def tree_nodes(model: EnumeratedModel, root: torch.Tensor, level: int | torch.Tensor) -> torch.Tensor:
@@ -169,17 +198,54 @@ def tree_nodes(model: EnumeratedModel, root: torch.Tensor, level: int | torch.Te
     return out
 
 
+def leaf_edge_table(model: EnumeratedModel, max_depth: int) -> torch.Tensor:
+    """Bool ``[max_depth + 1, S, S * A]``: entry ``[d, root]`` marks the transitions
+    ``(s, a)`` (flat ``s * A + a``) into the leaves of the depth-``d`` tree below ``root``,
+    the edges of its level ``d - 1`` (none for ``d = 0``). Cached on the model: the
+    tree's levels do not change, so Dyna-Q draws from this table instead of walking them."""
+    cache = model.__dict__.setdefault("_leaf_edges", {})
+    if max_depth not in cache:
+        S, A = model.num_states, model.num_actions
+        roots = torch.arange(S)
+        tables = [torch.zeros(S, S * A, dtype=torch.bool)]
+        for d in range(1, max_depth + 1):
+            nodes = tree_nodes(model, roots, d - 1)  # [S, S]
+            tables.append(nodes.unsqueeze(-1).expand(S, S, A).reshape(S, S * A))
+        cache[max_depth] = torch.stack(tables)
+    return cache[max_depth]
+
+
+def draw_full_leaf_edges(model: EnumeratedModel, root: torch.Tensor, depth: torch.Tensor, num: int,
+                         generator: torch.Generator | None = None) -> torch.Tensor | None:
+    """:func:`draw_leaf_edges` where every root's tree has at least ``num`` leaf edges (the
+    Goldfish grid's trees always do), as flat transitions ``state * A + action`` ``[n, num]``
+    (row ``i`` for root ``i``), from the same random draw; ``None`` when some root has
+    fewer, or a depth is 0 (then call :func:`draw_leaf_edges`)."""
+    n = root.shape[0]
+    depth = torch.as_tensor(depth, dtype=torch.long).expand(n)
+    table = leaf_edge_table(model, int(depth.max()) if n else 0)
+    counts = model.__dict__.setdefault("_leaf_edge_min", {})
+    depths = tuple(sorted(set(depth.tolist())))
+    key = (depths, num)
+    if key not in counts:  # (over every root of the model, not only these: checked once)
+        counts[key] = all(d > 0 and int(table[d].sum(-1).min()) >= num for d in depths)
+    if not counts[key]:
+        return None
+    keys = torch.rand(n, table.shape[-1], generator=generator).masked_fill_(~table[depth, root], -1.0)
+    return keys.topk(num, -1).indices
+
+
 def draw_leaf_edges(model: EnumeratedModel, root: torch.Tensor, depth: torch.Tensor, num: int | None,
                     generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Dyna-Q's leaf transitions from the table: up to ``num`` of the transitions into the
     leaves of each root's depth-``depth[i]`` tree (the edges of its level ``depth - 1``),
     drawn uniformly without replacement per root (all of them when ``num`` is None).
     Roots of depth 0 get none. Returns ``(owner [P], state [P], action [P])``: the root
-    each transition was drawn for, and the transition's state row and action."""
+    each transition was drawn for, and the transition's state row and action, grouped by
+    owner in root order."""
     n, S, A = root.shape[0], model.num_states, model.num_actions
     depth = torch.as_tensor(depth, dtype=torch.long).expand(n)
-    nodes = tree_nodes(model, root, (depth - 1).clamp(min=0)) & (depth > 0).unsqueeze(-1)
-    edges = nodes.unsqueeze(-1).expand(n, S, A).reshape(n, S * A)
+    edges = leaf_edge_table(model, int(depth.max()) if n else 0)[depth, root]  # [n, S * A]
     if num is None or num >= S * A:
         owner, flat = edges.nonzero(as_tuple=True)
     else:
@@ -297,25 +363,21 @@ def form_search(tables: LevelTables, leaf_values: torch.Tensor, depth: torch.Ten
     With ``reward="after_move"`` the sum is taken in the notebook's order,
     ``((gamma * V + bucket) + shark) - step_cost``, so that its values agree with the
     notebook's ``recurs`` to the last bit."""
-    lead = leaf_values.shape[:-2]
     S, A = leaf_values.shape[-2:]
-    limit = torch.as_tensor(depth, dtype=torch.long).expand(lead)
-    max_depth = int(limit.max()) if limit.numel() else 0
+    max_depth = int(torch.as_tensor(depth).max()) if torch.as_tensor(depth).numel() else 0
     if max_depth > len(tables.child):
         raise ValueError(f"the tables reach depth {len(tables.child)}, not {max_depth}")
-    out = leaf_values = leaf_values if leaf_values.dtype == torch.float64 else leaf_values.to(torch.float32)
-    value = leaf_values.max(-1).values
-    for h in range(1, max_depth + 1):
-        child_value = value[..., tables.child[h - 1].reshape(-1)].reshape(*lead, S, A)
-        if tables.form.terminal_stop:
-            child_value = torch.where(tables.stop[h - 1], 0.0, child_value)
+    # A stop reads the zero column S (see table_search).
+    child = [torch.where(stop, S, c).reshape(-1) if tables.form.terminal_stop else c.reshape(-1)
+             for c, stop in zip(tables.child, tables.stop)]
+
+    def level(h, value):
+        child_value = _padded(value)[:, child[h - 1]].reshape(-1, S, A)
         if tables.form.reward == "after_move":
-            xi = gamma * child_value + tables.bucket[h - 1] + tables.shark[h - 1] - tables.step_cost
-        else:
-            xi = tables.reward[h - 1] + gamma * child_value
-        out = torch.where((limit == h)[..., None, None], xi, out)
-        value = xi.max(-1).values
-    return out
+            return gamma * child_value + tables.bucket[h - 1] + tables.shark[h - 1] - tables.step_cost
+        return tables.reward[h - 1] + gamma * child_value
+
+    return _dynamic_programming(leaf_values, depth, level)
 
 
 def random_among_ties(values: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:

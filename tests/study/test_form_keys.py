@@ -152,7 +152,9 @@ def test_the_notebook_replay_reads_the_notebooks_misaligned_rows():
     """Against the notebook's own bookkeeping in plain lists, over episodes of random play."""
     K, S, A, start, steps = 2, 12, 4, 0, 200
     g = torch.Generator().manual_seed(0)
-    replay = NotebookReplay(steps, S, A, start, g, num_members=K)
+    reward_flat, term_flat = torch.arange(S * A).float(), torch.arange(S * A) % 3 == 0
+    replay = NotebookReplay(steps, S, A, start, g, num_members=K,
+                            tables=(torch.zeros(S * A, dtype=torch.long), reward_flat, term_flat))
     states = [[start] for _ in range(K)]
     acts, rows = [[] for _ in range(K)], [[] for _ in range(K)]
     pos = torch.zeros(K, dtype=torch.long)
@@ -168,9 +170,8 @@ def test_the_notebook_replay_reads_the_notebooks_misaligned_rows():
             if over[k]:
                 states[k].append(start)
         pos = torch.where(over, start, nxt)
-    reward_flat, term_flat = torch.arange(S * A).float(), torch.arange(S * A) % 3 == 0
     g.manual_seed(7)
-    s, a, s2, r, t = replay.sample(32, reward_flat, term_flat)
+    s, a, s2, r, t = replay.sample(32)
     g.manual_seed(7)
     j = (torch.rand(K, 32, generator=g) * steps).long()
     for k in range(K):

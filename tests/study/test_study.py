@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
+import torch
 
 from gats_rl.cli import main
 from gats_rl.config import load_config
@@ -31,7 +34,18 @@ def test_study_writes_curves_table_and_csv_and_repeats_exactly(tmp_path):
     table = (tmp_path / "a" / "table.md").read_text()
     assert [line.split("|")[1].strip() for line in table.splitlines()[2:5]] == ["DQN", "GATS-2", "GATS-1+Dyna"]
     rows = (tmp_path / "a" / "returns.csv").read_text().splitlines()
-    assert rows[0] == "agent,depth,dyna,seed,episode,step,return,outcome" and len(rows) > 20
+    assert rows[0] == "agent,depth,dyna,seed,episode,step,return,outcome,last_move" and len(rows) > 20
+    assert {r.rsplit(",", 1)[1] for r in rows[1:]} == {"planner", "epsilon"}
+    # shark deaths split by who chose the fatal move, the same from the run and from its files
+    deaths = [agent["shark_deaths"] for agent in a["summary"]["agents"]]
+    assert all(sum(d["all"].values()) >= sum(d["last_10pct"].values()) for d in deaths)
+    assert sum(d["all"]["epsilon"] for d in deaths) > 0
+    # snapshots at every eval: parameters and visit counts, loadable without unpickling
+    snaps = torch.load(tmp_path / "a" / "snapshots.pt", weights_only=True)
+    dqn = snaps["DQN"]
+    assert dqn["steps"].tolist()[-1] == cfg["study"]["steps"]
+    assert dqn["visits"][-1].sum(-1).tolist() == [cfg["study"]["steps"]] * cfg["study"]["seeds"]
+    assert torch.equal(dqn["2.weight"][-1], a["results"][0]["params"]["2", "weight"])
     # the errors: measured planner error within Proposition 1's bound gamma^H e_Q (exact model)
     for res in a["results"]:
         for _, e_q, e_plan in res["errors"]:
@@ -40,10 +54,12 @@ def test_study_writes_curves_table_and_csv_and_repeats_exactly(tmp_path):
     b = run_study(cfg, tmp_path / "b", progress=False)
     assert (tmp_path / "b" / "returns.csv").read_text() == (tmp_path / "a" / "returns.csv").read_text()
     assert b["summary"]["agents"][0]["last_10pct"] == a["summary"]["agents"][0]["last_10pct"]
-    # re-reported from its files alone, the same table
+    # re-reported from its files alone, the same table and death split
     (tmp_path / "a" / "table.md").unlink()
     assert main(["goldfish", "--report", str(tmp_path / "a")]) == 0
     assert (tmp_path / "a" / "table.md").read_text() == table
+    again = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert [agent["shark_deaths"] for agent in again["agents"]] == deaths
 
 
 def test_the_table_engine_runs_the_same_study_as_the_tree_engine_on_trueModelEnv():
@@ -121,9 +137,16 @@ def test_the_table_engine_feeds_each_dyna_member_its_own_generated_transitions_o
     calls = []
 
     class RecordingReplay(study.IndexedEnsembleReplay):
-        def add(self, member, *rows):
-            calls.append((member.clone(), [r.clone() for r in rows]))
-            super().add(member, *rows)
+        def add_grouped(self, member, flat):
+            calls.append((member.clone(), [x.clone() for x in self.rows_of(flat)]))
+            super().add_grouped(member, flat)
+
+        def add_blocks(self, member, flat):
+            self.add_grouped(member.repeat_interleave(flat.shape[1]), flat.reshape(-1))
+
+        def rows_of(self, flat):
+            f = flat.long()
+            return f // 4, f % 4, self.next_flat[f], self.reward_flat[f], self.term_flat[f]
 
     monkeypatch.setattr(study, "IndexedEnsembleReplay", RecordingReplay)
     cfg = load_config("goldfish_study_quick", ["study.steps=200", "updates.learning_starts=100000", "study.eval_every=0",

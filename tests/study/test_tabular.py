@@ -11,7 +11,13 @@ from gats_rl.envs import GoldfishEnv, GoldfishLayout, TrueModelEnv
 from gats_rl.models import make_mlp_q_network
 from gats_rl.planners import tree_search
 from gats_rl.planners.dyna import LeafNodes
-from gats_rl.study.tabular import EnumeratedModel, draw_leaf_edges, table_search, tree_nodes
+from gats_rl.study.tabular import (
+    EnumeratedModel,
+    draw_full_leaf_edges,
+    draw_leaf_edges,
+    table_search,
+    tree_nodes,
+)
 
 
 def random_layout(gen: torch.Generator, reward_on: str = "arrival") -> GoldfishLayout:
@@ -135,6 +141,31 @@ def test_draw_leaf_edges_draws_from_the_trees_leaf_transitions():
         assert seen[k] == expected  # every leaf edge drawn at some point, nothing else
     owner, s, a = draw_leaf_edges(model, root_rows, torch.tensor([0, 1, 1]), None)
     assert owner.tolist() == [1] * 4 + [2] * 4  # depth 0 has no leaves; num=None: all of them
+    # The fast form: the same draw from the same stream, as [root, num] blocks ...
+    for _ in range(5):
+        state = gen.get_state()
+        owner, s, a = draw_leaf_edges(model, root_rows, depth, 3, gen)
+        gen.set_state(state)
+        blocks = draw_full_leaf_edges(model, root_rows, depth, 3, gen)
+        assert torch.equal(blocks.reshape(-1), s * 4 + a) and torch.equal(owner, torch.arange(3).repeat_interleave(3))
+    # ... and None where a tree has fewer leaf edges than asked for (depth 1: the root's 4).
+    assert draw_full_leaf_edges(model, root_rows, depth, 5, gen) is None
+    assert draw_full_leaf_edges(model, root_rows, torch.tensor([0, 1, 1]), 3, gen) is None
+
+
+def test_add_blocks_stores_what_add_grouped_stores():
+    from gats_rl.study.replay import IndexedEnsembleReplay
+
+    tables = (torch.arange(40), torch.arange(40).float(), torch.arange(40) % 2 == 0)
+    a, b = (IndexedEnsembleReplay([5, 7, 3], tables, 4, torch.Generator()) for _ in range(2))
+    g = torch.Generator().manual_seed(0)
+    for _ in range(4):
+        flat = torch.randint(0, 40, (2, 3), generator=g)
+        members = torch.tensor([0, 2])
+        a.add_blocks(members, flat)
+        b.add_grouped(members.repeat_interleave(3), flat.reshape(-1))
+    assert torch.equal(a.flat, b.flat) and torch.equal(a.ptr, b.ptr) and torch.equal(a.size, b.size)
+    assert a.size.tolist() == [5, 0, 3]  # rings of 5 and 3 wrapped
 
 
 def test_enumerated_model_rejects_a_state_set_that_is_not_closed_or_not_unique():
