@@ -356,6 +356,7 @@ def _run_table(setup: _Setup, progress, progress_queue):
         setup.errors.append((step, e_q.tolist(), e_plan.tolist()))
 
     visits, visit_base, ones = setup.visits, member * S, torch.ones(M, dtype=torch.int64)
+    arrival, last_explore = layout.reward_on == "arrival", torch.zeros(M, dtype=torch.bool)
     bar = setup.bar(progress)
     plan()
     for step in range(1, setup.steps + 1):
@@ -387,11 +388,15 @@ def _run_table(setup: _Setup, progress, progress_queue):
             replay.add_each(f)
         running += reward
         if done.any():
-            setup.log_ends(step, done, running, kind_flat[f], explore)
+            # Who moved the fish into the cell that ended it: this step's mover with rewards on
+            # arrival; with rewards on departure the step before this one (this step only
+            # leaves the bucket or the shark).
+            setup.log_ends(step, done, running, kind_flat[f], explore if arrival else last_explore)
             running.masked_fill_(done, 0.0)
             ep_len.masked_fill_(done, 0)
             nxt = torch.where(done, start, nxt)
         idx = nxt
+        last_explore = explore
         changed = False
         if step >= setup.learning_starts and step % setup.update_every == 0:
             s, a, s2, r, t = replay.sample(setup.batch_size)
@@ -486,6 +491,7 @@ def _run_tree(setup: _Setup, progress, progress_queue):
 
     bar = setup.bar(progress)
     grid = setup.layout.terminal_grid()
+    arrival, last_explore = setup.layout.reward_on == "arrival", torch.zeros(M, dtype=torch.bool)
     for step in range(1, setup.steps + 1):
         with torch.no_grad():
             policy(td)
@@ -510,8 +516,9 @@ def _run_tree(setup: _Setup, progress, progress_queue):
         if done.any():
             kind = torch.where(nxt["terminated"].squeeze(-1),
                                setup.layout.terminal_kind(position, nxt["position"], grid), 0)
-            setup.log_ends(step, done, running, kind, explore)
+            setup.log_ends(step, done, running, kind, explore if arrival else last_explore)
             running[done] = 0.0
+        last_explore = explore
         td = step_mdp(td, keep_other=True)
         if done.any():
             td["_reset"] = done.unsqueeze(-1)

@@ -357,7 +357,9 @@ def console_table(rows: list[dict], width: int = 100) -> str:
 
 def write_episodes(results: list[dict], path: Path) -> None:
     """Every episode as CSV: ``agent, depth, dyna, seed, episode, step, return, outcome,
-    last_move`` (``planner`` or ``epsilon``: who chose the episode's last move)."""
+    last_move`` (``planner`` or ``epsilon``: who chose the move into the cell that ended
+    the episode, the last move with rewards on arrival, the one before with rewards on
+    departure; for a timeout, the last move)."""
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["agent", "depth", "dyna", "seed", "episode", "step", "return", "outcome", "last_move"])

@@ -290,3 +290,22 @@ def test_uct_agents_run_the_same_study_on_both_engines(tmp_path):
     for res in fast[1:]:
         for _, e_q, e_plan in res["errors"]:
             assert all(ep <= eq + 1e-4 for eq, ep in zip(e_q, e_plan))
+
+
+@pytest.mark.parametrize("reward_on", ["arrival", "departure"])
+def test_deaths_are_credited_to_whoever_moved_the_fish_into_the_shark(reward_on):
+    """With epsilon 1 every move is random, so every shark death is an epsilon move's; with
+    epsilon 0 none is. With rewards on departure the fatal move is the one before the last
+    (the last only leaves the shark row)."""
+    import gats_rl.study.engines as study
+    from gats_rl.study.report import shark_deaths
+
+    for eps, who, engines in ((1.0, "epsilon", ("table", "tree")), (0.0, "planner", ("table",))):
+        steps = 3000 if eps == 0 else 800  # (random play meets a shark quickly)
+        cfg = load_config("goldfish_study_quick", [f"study.steps={steps}", "study.eval_every=0", f"exploration.eps={eps}",
+                                                   f"env.goldfish.reward_on={reward_on}", "updates.learning_starts=500"])
+        for engine in engines:
+            res = study.run_agents(parse_agents(["dqn"]), cfg, seeds=[0, 1], progress=False, engine=engine)[0]
+            deaths = shark_deaths(res)["all"]
+            other = "planner" if who == "epsilon" else "epsilon"
+            assert deaths[who] > 0 and deaths[other] == 0, (eps, engine, deaths)
