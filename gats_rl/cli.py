@@ -67,6 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--full", action="store_true", help="the full study (preset goldfish_study) instead of the quick one")
     p.add_argument("--report", metavar="DIR", default=None,
                    help="redraw the table and figures of a finished study in DIR from its CSV files, without running")
+    p.add_argument("--at", type=int, nargs="+", default=None, metavar="STEP",
+                   help="with --report: draw the per-agent state pictures (states_<agent>.png) at these steps "
+                   "(the nearest eval steps; default: the first, middle and last)")
+    p.add_argument("--seed-index", type=int, default=0, help="with --report: which seed's states to draw (0 = the first)")
     p.add_argument("--preset", default=None, help="preset name or YAML path (overrides --full)")
     p.add_argument("--depths", type=int, nargs="+", default=None, help="depths of the plain agents (0 = DQN)")
     p.add_argument("--dyna-depths", type=int, nargs="*", default=None, help="depths of the GATS + Dyna-Q agents")
@@ -181,7 +185,7 @@ def _cmd_goldfish(args) -> int:
     from gats_rl.study import parse_agents
 
     if args.report:
-        return _report_goldfish(Path(args.report))
+        return _report_goldfish(Path(args.report), at=args.at, seed_index=args.seed_index)
     preset = args.preset or ("goldfish_study" if args.full else "goldfish_study_quick")
     cfg = load_config(preset, args.overrides)
     scfg = cfg["study"]
@@ -222,9 +226,14 @@ def _cmd_goldfish(args) -> int:
 def _print_goldfish_files(out: Path) -> None:
     print(f"figure: {out / 'returns.png'}\noutcomes: {out / 'outcomes.png'}\nerrors vs Proposition 1: "
           f"{out / 'errors.png'}\ntable (every column): {out / 'table.md'}\nevery episode: {out / 'returns.csv'}")
+    if (out / "deaths.png").exists():
+        print(f"shark deaths, planner vs epsilon: {out / 'deaths.png'}")
+    states = sorted(out.glob("states_*.png"))
+    if states:
+        print(f"per-agent states (arrows, visits, Q - Q*): {out / 'states_<agent>.png'} ({len(states)} agents)")
 
 
-def _report_goldfish(out: Path) -> int:
+def _report_goldfish(out: Path, at=None, seed_index: int = 0) -> int:
     """Re-reports a finished study from its files (its config and CSVs; nothing is unpickled)."""
     import json
 
@@ -250,6 +259,10 @@ def _report_goldfish(out: Path) -> int:
         for res in results:
             res["wall_s"] = walls.get(res["agent"], float("nan"))
     print(report_study(results, cfg, out, wall)["console_table"])
+    if at is not None or seed_index:
+        from gats_rl.study.pictures import draw_states
+
+        draw_states(out, cfg, at=at, seed_index=seed_index)
     _print_goldfish_files(out)
     return 0
 

@@ -466,6 +466,11 @@ def report_study(results: list[dict], cfg: dict, out_dir: str | Path, wall: floa
     plot_curves(results, out / "returns.png", steps=steps, best=best, worst=worst)
     plot_outcomes(results, out / "outcomes.png", steps=steps)
     plot_errors(results, gamma, out / "errors.png")
+    from gats_rl.study.pictures import draw_states, plot_deaths
+
+    plot_deaths(results, out / "deaths.png", steps=steps)
+    if (out / "snapshots.pt").exists():
+        draw_states(out, cfg)
     edges = np.linspace(0, steps, 101)
     with open(out / "curves.csv", "w", newline="") as f:
         w = csv.writer(f)

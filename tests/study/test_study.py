@@ -29,7 +29,7 @@ def test_study_writes_curves_table_and_csv_and_repeats_exactly(tmp_path):
     cfg = load_config("goldfish_study_quick", TINY)
     a = run_study(cfg, tmp_path / "a", progress=False)
     for name in ("returns.csv", "errors.csv", "curves.csv", "returns.png", "outcomes.png", "errors.png", "table.md",
-                 "summary.json", "config.yaml"):
+                 "summary.json", "config.yaml", "snapshots.pt", "deaths.png", "states_DQN.png", "states_GATS-2.png"):
         assert (tmp_path / "a" / name).stat().st_size > 0, name
     table = (tmp_path / "a" / "table.md").read_text()
     assert [line.split("|")[1].strip() for line in table.splitlines()[2:5]] == ["DQN", "GATS-2", "GATS-1+Dyna"]
@@ -46,6 +46,19 @@ def test_study_writes_curves_table_and_csv_and_repeats_exactly(tmp_path):
     assert dqn["steps"].tolist()[-1] == cfg["study"]["steps"]
     assert dqn["visits"][-1].sum(-1).tolist() == [cfg["study"]["steps"]] * cfg["study"]["seeds"]
     assert torch.equal(dqn["2.weight"][-1], a["results"][0]["params"]["2", "weight"])
+    # the pictures' planner is the run's: its error at the last eval is the one the run logged
+    from gats_rl.envs.factory import goldfish_env
+    from gats_rl.study.pictures import planner_values, q_from_snapshot
+
+    layout = goldfish_env(cfg["env"]["goldfish"], 0.99).layout
+    live = layout.cell_index(layout.live_cells())
+    q_star = layout.q_star(0.99).reshape(-1, 4)
+    gats = a["results"][1]
+    entry = snaps[gats["agent"]]
+    obs = goldfish_env(cfg["env"]["goldfish"], 0.99).observation_from_position(layout.all_cells())
+    for seed in range(cfg["study"]["seeds"]):
+        xi = planner_values(cfg, gats["depth"], q_from_snapshot(entry, -1, seed, obs))
+        assert abs(float((xi[live] - q_star[live]).abs().max()) - gats["errors"][-1][2][seed]) < 1e-4
     # the errors: measured planner error within Proposition 1's bound gamma^H e_Q (exact model)
     for res in a["results"]:
         for _, e_q, e_plan in res["errors"]:
