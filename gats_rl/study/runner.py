@@ -53,6 +53,7 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
     ``returns.csv`` (every episode), ``errors.csv``, and :func:`report_study`'s table,
     figures and summary under ``out_dir``."""
     validate_config(cfg)
+    progress = progress and bool((cfg.get("logger") or {}).get("progress", True))  # logger.progress: false silences the bar
     run = RunFolder(out_dir, cfg)  # (a study writes no checkpoint, so it cannot resume yet)
     out = run.path
     # First, so that a study can be re-reported (`gats-rl goldfish --report`) from its files alone.

@@ -322,3 +322,20 @@ def test_deaths_are_credited_to_whoever_moved_the_fish_into_the_shark(reward_on)
             deaths = shark_deaths(res)["all"]
             other = "planner" if who == "epsilon" else "epsilon"
             assert deaths[who] > 0 and deaths[other] == 0, (eps, engine, deaths)
+
+
+def test_logger_progress_false_silences_the_study_bar(tmp_path, monkeypatch):
+    import gats_rl.study.runner as runner
+
+    seen = []
+
+    def stop(agents, cfg, seeds, *, progress=True, **kwargs):
+        seen.append(progress)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "run_agents", stop)
+    for value in ("true", "false"):
+        cfg = load_config("goldfish_study_quick", [*TINY, "study.workers=1", f"logger.progress={value}"])
+        with pytest.raises(KeyboardInterrupt):
+            run_study(cfg, tmp_path / value)
+    assert seen == [True, False]
