@@ -4,6 +4,7 @@ authors' notebook's at a time, in both directions, for DQN, GATS-2 and GATS-10.
     python tools/goldfish_ablation.py list                       # the runs and their overrides
     python tools/goldfish_ablation.py run NAME [--steps N] [--out DIR]   # one run (resumable by name)
     python tools/goldfish_ablation.py run all  [--steps N] [--out DIR]   # every run not done yet
+    python tools/goldfish_ablation.py run NAME --set study.workers=1    # extra overrides for every run
     python tools/goldfish_ablation.py table [--out DIR]          # the table of which difference moves which claim
 
 A run is ``gats-rl goldfish`` on ``goldfish_study`` ("ours") or ``goldfish_study_notebook``
@@ -46,8 +47,9 @@ def runs() -> dict[str, tuple[str, list[str]]]:
     return out
 
 
-def run_one(name: str, out: Path, steps: int | None) -> None:
+def run_one(name: str, out: Path, steps: int | None, extra: list[str] = ()) -> None:
     preset, overrides = runs()[name]
+    overrides = [*overrides, *extra]
     folder = out / name
     if (folder / "summary.json").exists():
         print(f"{name}: done already ({folder})")
@@ -92,6 +94,8 @@ def main(argv=None) -> int:
     ap.add_argument("name", nargs="?", default=None)
     ap.add_argument("--steps", type=int, default=None, help="env steps per seed (default: the preset's 2.1M)")
     ap.add_argument("--out", default="runs/goldfish_ablation")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an extra override for every run (e.g. study.workers=1: one process, the other core free)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     if args.command == "list":
@@ -105,7 +109,7 @@ def main(argv=None) -> int:
             print(f"unknown run {args.name!r}; known: all, {', '.join(runs())}", file=sys.stderr)
             return 2
         for name in names:
-            run_one(name, out, args.steps)
+            run_one(name, out, args.steps, args.set)
         return 0
     print(table(out))
     return 0
