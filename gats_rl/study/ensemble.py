@@ -76,16 +76,35 @@ class StackedEnsemble(nn.Module):
             return self._mlp_stacked(x.expand(self.num_members, *x.shape), params)
         return torch.vmap(self._call, in_dims=(0, None))(params, x)
 
-    def _mlp_stacked(self, x, params):
+    def mlp_leaves(self, params: TensorDictBase | None = None) -> list | None:
+        """For a Sequential of Linear layers and parameter-free activations: per layer,
+        ``(weight [K, out, in], bias [K, out] or None)`` for a Linear and ``layer`` for an
+        activation, read from ``params`` (default the ensemble's own). Cached per params object:
+        its tensors are updated in place, so the list stays valid, but a leaf *replaced* in
+        ``params`` after the first call is not seen. ``None`` for other networks."""
+        if self._mlp_layers is None:
+            return None
+        params = self.params if params is None else params
+        # (A tensordict lookup costs ~15 us: read once per params object, not per layer per
+        # call; one slot for the ensemble's own and one for the last other, e.g. a target.)
+        slot = "_own_leaves" if params is self.params else "_other_leaves"
+        cached = self.__dict__.get(slot)
+        if cached is not None and cached[0] is params:
+            return cached[1]
+        leaves = [layer if name is None else (params.get((name, "weight")), params.get((name, "bias"), None))
+                  for name, layer in self._mlp_layers]
+        self.__dict__[slot] = (params, leaves)
+        return leaves
+
+    def _mlp_stacked(self, x, params, leaves=None):
         # [K, N, in] through each member's layers with one batched matmul per layer:
         # a third of vmap's time for the study's 2-50-4 MLP (forward and backward).
         h = x
-        for name, layer in self._mlp_layers:
-            if name is None:
+        for layer in leaves or self.mlp_leaves(params):
+            if not isinstance(layer, tuple):
                 h = layer(h)
                 continue
-            weight = params.get((name, "weight"))  # [K, out, in]
-            bias = params.get((name, "bias"), None)
+            weight, bias = layer  # [K, out, in], [K, out]
             if bias is None:
                 h = torch.bmm(h, weight.transpose(1, 2))
             else:

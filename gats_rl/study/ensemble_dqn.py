@@ -30,6 +30,8 @@ class EnsembleDQN:
         self.ensemble, self.gamma, self.reduction = ensemble, gamma, reduction
         self.target = ensemble.frozen_params() if target is None else target.detach().clone()
         params = list(ensemble.parameters())
+        self.opt_name, self.lr, self.momentum = optim, lr, momentum
+        self._manual, self._bufs = None, None  # the hand-written SGD step (update_from) and its momentum
         if optim == "sgd":
             self.opt = torch.optim.SGD(params, lr=lr, momentum=momentum)
         elif optim == "adam":
@@ -54,11 +56,81 @@ class EnsembleDQN:
         return per_sample.mean(-1) if self.reduction == "mean" else per_sample.sum(-1)
 
     def update(self, batch: TensorDict) -> torch.Tensor:
-        return self.step(self.loss(batch))
+        """One step on a ``[K, B]`` batch (the keys of :meth:`loss`); returns the per-member loss."""
+        return self.update_from(batch["observation"], batch["action"], batch["next", "observation"],
+                                batch["next", "reward"].squeeze(-1), batch["next", "terminated"].squeeze(-1))
 
     def update_from(self, obs, action, next_obs, reward, terminated) -> torch.Tensor:
-        """:meth:`update` on plain tensors (see :meth:`loss_from`)."""
+        """:meth:`update` on plain tensors (see :meth:`loss_from`). For an MLP of Linear and
+        ReLU layers under SGD, by :meth:`_mlp_sgd_update`: the same step without autograd."""
+        if self._manual is None:
+            leaves = self.ensemble.mlp_leaves()
+            self._manual = (self.opt_name == "sgd" and leaves is not None
+                            and all(isinstance(x, tuple) or isinstance(x, nn.ReLU) for x in leaves))
+        if self._manual:
+            return self._mlp_sgd_update(obs, action, next_obs, reward, terminated)
         return self.step(self.loss_from(obs, action, next_obs, reward, terminated))
+
+    @torch.no_grad()
+    def _mlp_sgd_update(self, obs, action, next_obs, reward, terminated) -> torch.Tensor:
+        # Autograd's step written out: its graph bookkeeping and the optimiser's per-tensor
+        # loop were ~80% of an update on the study's 2-50-4 MLP (issue 27's profile). Each
+        # gradient is computed as autograd's backward of the same forward computes it
+        # (baddbmm, gather, smooth L1 with beta 1, mean or sum), then the SGD momentum
+        # step torch.optim.SGD takes (buf = m * buf + g; p -= lr * buf). A test checks
+        # it against autograd + torch.optim.SGD.
+        leaves = self.ensemble.mlp_leaves()
+        inputs, h = [], obs
+        for layer in leaves:  # the forward, keeping each Linear's input and each ReLU's output
+            if isinstance(layer, tuple):
+                inputs.append(h)
+                weight, bias = layer
+                h = torch.bmm(h, weight.transpose(1, 2)) if bias is None else \
+                    torch.baddbmm(bias.unsqueeze(1), h, weight.transpose(1, 2))
+            else:
+                h = torch.relu(h)
+                inputs.append(h)
+        q = h
+        q_sa = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        q_next = self.ensemble(next_obs, self.target).max(-1).values
+        target = reward + self.gamma * (~terminated) * q_next
+        diff = q_sa - target
+        per_sample = nn.functional.smooth_l1_loss(q_sa, target, reduction="none")
+        per_member = per_sample.mean(-1) if self.reduction == "mean" else per_sample.sum(-1)
+        # d smooth_l1 / d q_sa with beta 1 is clamp(diff, -1, 1); the mean's 1 / B.
+        g = diff.clamp(-1.0, 1.0)
+        if self.reduction == "mean":
+            g = g / diff.shape[-1]
+        grad = torch.zeros_like(q).scatter_(-1, action.unsqueeze(-1), g.unsqueeze(-1))
+        grads = []
+        for layer, x in zip(reversed(leaves), reversed(inputs)):
+            if not isinstance(layer, tuple):  # x is the ReLU's output
+                grad = torch.ops.aten.threshold_backward(grad, x, 0)  # (ReLU's own backward: one op)
+                continue
+            weight, bias = layer
+            grads.append((torch.bmm(x.transpose(1, 2), grad).transpose(1, 2),
+                          None if bias is None else grad.sum(1)))
+            if x is not obs:
+                grad = torch.bmm(grad, weight)
+        params, gs = [], []
+        for (weight, bias), (g_w, g_b) in zip([x for x in leaves if isinstance(x, tuple)], reversed(grads)):
+            params.append(weight)
+            gs.append(g_w)
+            if bias is not None:
+                params.append(bias)
+                gs.append(g_b)
+        for p, g_ in zip(params, gs):  # .grad as after autograd's backward
+            p.grad = g_
+        if not self.momentum:
+            torch._foreach_add_(params, gs, alpha=-self.lr)
+            return per_member
+        if self._bufs is None:  # torch.optim.SGD's first step: buf = grad
+            self._bufs = [g_.clone() for g_ in gs]
+        else:
+            torch._foreach_mul_(self._bufs, self.momentum)
+            torch._foreach_add_(self._bufs, gs)
+        torch._foreach_add_(params, self._bufs, alpha=-self.lr)
+        return per_member
 
     def step(self, per_member: torch.Tensor) -> torch.Tensor:
         self.opt.zero_grad(set_to_none=True)

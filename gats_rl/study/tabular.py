@@ -135,22 +135,47 @@ def table_search(model: EnumeratedModel, leaf_values: torch.Tensor, depth: int |
     if leaf_values.shape[-2:] != (S, A):
         raise ValueError(f"leaf_values must end in [S, A] = [{S}, {A}], got {tuple(leaf_values.shape)}")
     # A terminal step reads the zero column S: the tree's where(term, 0, V(child)), in one gather.
-    child = torch.where(model.terminated, S, model.next_index.clamp(min=0)).reshape(-1)
+    child = model.__dict__.get("_padded_child")
+    if child is None:  # (cached: the model's table does not change)
+        child = model.__dict__["_padded_child"] = torch.where(model.terminated, S, model.next_index.clamp(min=0)).reshape(-1)
 
-    def level(h, value):  # the tree's back-up, op for op: r + gamma * (0 or V(child))
-        return model.reward + gamma * _padded(value)[:, child].reshape(-1, S, A)
+    def level(h, padded):  # the tree's back-up, op for op: r + gamma * (0 or V(child))
+        return model.reward + gamma * padded.index_select(1, child).reshape(-1, S, A)
 
     return _dynamic_programming(leaf_values, depth, level)
 
 
-def _padded(value: torch.Tensor) -> torch.Tensor:
-    """``[N, S]`` -> ``[N, S + 1]`` with a zero last column (the value below a stop)."""
-    return torch.nn.functional.pad(value, (0, 1))
+_SCHEDULES: dict[tuple[int, ...], tuple] = {}
+
+
+def _schedule(limits: tuple[int, ...]):
+    """The index tensors of :func:`_dynamic_programming` for these per-index depths, built
+    once per depth tuple (a run's depths never change; building them per call was a
+    fifth of a plan): the indices deeper than 0, and per level ``h`` the positions (among
+    the indices still going) of those whose tree ends at ``h`` and their indices, and the
+    positions that go on below ``h`` (``None`` when all do)."""
+    if limits not in _SCHEDULES:
+        if len(_SCHEDULES) > 256:  # (a run uses one or two; tests and sweeps many)
+            _SCHEDULES.clear()
+        rows = [i for i, d in enumerate(limits) if d >= 1]
+        levels, current = [], rows
+        max_depth = max(limits, default=0)
+        for h in range(1, max_depth + 1):
+            ending = [j for j, i in enumerate(current) if limits[i] == h]
+            going = [j for j, i in enumerate(current) if limits[i] > h]
+            levels.append((torch.tensor(ending, dtype=torch.long) if ending else None,
+                           torch.tensor([current[j] for j in ending], dtype=torch.long),
+                           None if h == max_depth or len(going) == len(current) else torch.tensor(going, dtype=torch.long)))
+            current = [current[j] for j in going]
+        all_rows = len(rows) == len(limits)
+        _SCHEDULES[limits] = (None if all_rows else torch.tensor(rows, dtype=torch.long), levels)
+    return _SCHEDULES[limits]
 
 
 def _dynamic_programming(leaf_values: torch.Tensor, depth, level) -> torch.Tensor:
-    """Xi ``[..., S, A]`` of each leading index's depth-``depth`` tree, by ``level(h, V_{h-1})``
-    (``V [N, S]`` of the indices still deeper than ``h - 1``; returns their ``Xi_h [N, S, A]``).
+    """Xi ``[..., S, A]`` of each leading index's depth-``depth`` tree, by ``level(h, V)``
+    (``V [N, S + 1]``: ``V_{h-1}`` of the indices still deeper than ``h - 1`` and a zero last
+    column, the value below a stop; returns their ``Xi_h [N, S, A]``).
     Level ``h`` is computed only for the indices whose tree reaches it (the study's members
     plan to depths 0 to 10 in one batch)."""
     lead, (S, A) = leaf_values.shape[:-2], leaf_values.shape[-2:]
@@ -159,24 +184,23 @@ def _dynamic_programming(leaf_values: torch.Tensor, depth, level) -> torch.Tenso
         raise ValueError(f"depth must be >= 0, got {depth}")
     leaf = leaf_values if leaf_values.dtype == torch.float64 else leaf_values.to(torch.float32)
     leaf = leaf.reshape(-1, S, A)
-    limits = limit.tolist()
-    max_depth = max(limits, default=0)
-    if max_depth == 0:
+    limits = tuple(limit.tolist())
+    if max(limits, default=0) == 0:
         return leaf.reshape(*lead, S, A)
+    rows, levels = _schedule(limits)
     out = leaf.clone()
-    rows = [i for i, d in enumerate(limits) if d >= 1]
-    value = leaf[rows].max(-1).values
-    for h in range(1, max_depth + 1):
-        xi = level(h, value)
-        ending = [j for j, i in enumerate(rows) if limits[i] == h]
-        if ending:
-            out[[rows[j] for j in ending]] = xi[ending]
-        if h == max_depth:
+    start = leaf if rows is None else leaf.index_select(0, rows)
+    padded = start.new_zeros(start.shape[0], S + 1)
+    padded[:, :S] = start.amax(-1)
+    for h, (ending, ending_rows, going) in enumerate(levels, 1):
+        xi = level(h, padded)
+        if ending is not None:
+            out.index_copy_(0, ending_rows, xi if ending.numel() == xi.shape[0] else xi.index_select(0, ending))
+        if h == len(levels):
             break
-        going = [j for j, i in enumerate(rows) if limits[i] > h]
-        value = xi.max(-1).values
-        if len(going) < len(rows):
-            rows, value = [rows[j] for j in going], value[going]
+        if going is not None:
+            xi, padded = xi.index_select(0, going), padded.index_select(0, going)
+        padded[:, :S] = xi.amax(-1)
     return out.reshape(*lead, S, A)
 
 
@@ -368,11 +392,14 @@ def form_search(tables: LevelTables, leaf_values: torch.Tensor, depth: torch.Ten
     if max_depth > len(tables.child):
         raise ValueError(f"the tables reach depth {len(tables.child)}, not {max_depth}")
     # A stop reads the zero column S (see table_search).
-    child = [torch.where(stop, S, c).reshape(-1) if tables.form.terminal_stop else c.reshape(-1)
-             for c, stop in zip(tables.child, tables.stop)]
+    child = tables.__dict__.get("_padded_child")
+    if child is None:  # (cached: the tables do not change)
+        child = tables.__dict__["_padded_child"] = [
+            torch.where(stop, S, c).reshape(-1) if tables.form.terminal_stop else c.reshape(-1)
+            for c, stop in zip(tables.child, tables.stop)]
 
-    def level(h, value):
-        child_value = _padded(value)[:, child[h - 1]].reshape(-1, S, A)
+    def level(h, padded):
+        child_value = padded.index_select(1, child[h - 1]).reshape(-1, S, A)
         if tables.form.reward == "after_move":
             return gamma * child_value + tables.bucket[h - 1] + tables.shark[h - 1] - tables.step_cost
         return tables.reward[h - 1] + gamma * child_value

@@ -50,3 +50,48 @@ def test_each_ensemble_member_updates_as_if_trained_alone(optim):
             torch.testing.assert_close(p_ens, p_alone, atol=1e-5, rtol=1e-5, msg=f"member {k} {name}")
     # members with the same seed saw different batches, so they differ now
     assert not torch.equal(ens.member(1)[0].weight, ens.member(3)[0].weight)
+
+
+def _mlp_of(cells, activation=nn.ReLU):
+    def make():
+        layers, width = [], 2
+        for h in cells:
+            layers += [nn.Linear(width, h), activation()]
+            width = h
+        return nn.Sequential(*layers, nn.Linear(width, 4))
+    return make
+
+
+@pytest.mark.parametrize("cells", [[50], [32, 16]])
+@pytest.mark.parametrize("reduction", ["mean", "sum"])
+@pytest.mark.parametrize("momentum", [0.9, 0.0])
+def test_the_hand_written_sgd_step_is_autograd_and_torch_sgd_to_the_bit(cells, reduction, momentum):
+    # update_from's fast path (no autograd) against loss_from + backward + torch.optim.SGD,
+    # over 30 steps with target syncs, on the study's raw integer coordinates.
+    fast_ens, ref_ens = StackedEnsemble(_mlp_of(cells), [0, 1, 2]), StackedEnsemble(_mlp_of(cells), [0, 1, 2])
+    fast = EnsembleDQN(fast_ens, gamma=0.99, lr=1e-3, momentum=momentum, reduction=reduction)
+    ref = EnsembleDQN(ref_ens, gamma=0.99, lr=1e-3, momentum=momentum, reduction=reduction)
+    g = torch.Generator().manual_seed(0)
+    for step in range(30):
+        obs, nxt = torch.randint(0, 10, (3, 64, 2), generator=g).float(), torch.randint(0, 10, (3, 64, 2), generator=g).float()
+        act, rew, term = torch.randint(4, (3, 64), generator=g), torch.randn(3, 64, generator=g), torch.rand(3, 64, generator=g) < 0.1
+        loss = fast.update_from(obs, act, nxt, rew, term)
+        assert fast._manual  # (the fast path ran)
+        assert torch.equal(loss, ref.step(ref.loss_from(obs, act, nxt, rew, term)))
+        if step % 10 == 9:
+            fast.sync_target()
+            ref.sync_target()
+    for (key, a), b in zip(fast_ens.params.items(True, True), ref_ens.params.values(True, True)):
+        assert torch.equal(a, b), key
+        assert torch.equal(a.grad, b.grad), key  # .grad as autograd leaves it
+    assert not torch.equal(fast_ens.params.detach()["0", "weight"], StackedEnsemble(_mlp_of(cells), [0, 1, 2]).params["0", "weight"])
+
+
+def test_networks_the_hand_written_step_does_not_cover_go_through_autograd():
+    for make, optim in ((_mlp_of([8], nn.Tanh), "sgd"), (_mlp_of([8]), "adam")):
+        ens = StackedEnsemble(make, [0, 1])
+        learner = EnsembleDQN(ens, gamma=0.99, lr=1e-2, momentum=0.9, optim=optim)
+        before = ens.params.detach().clone()
+        learner.update(_batch(2, 16, seed=0))
+        assert learner._manual is False
+        assert not torch.equal(ens.params["0", "weight"], before["0", "weight"])
