@@ -51,9 +51,9 @@ from gats_rl.study.ensemble_dqn import EnsembleDQN
 from gats_rl.study.replay import EnsembleReplay, IndexedEnsembleReplay, NotebookReplay
 from gats_rl.study.tabular import (
     EnumeratedModel,
+    LeafEdgeSampler,
     LevelTables,
     PlannerForm,
-    draw_full_leaf_edges,
     draw_leaf_edges,
     form_search,
     random_among_ties,
@@ -281,6 +281,42 @@ def _tick(step, bar, progress_queue):
             progress_queue.put(1000)
 
 
+class _PendingRows:
+    """Rows for an :class:`IndexedEnsembleReplay`, held until the next sample and then
+    written with one ``add_blocks`` per member group: each member gets the same rows in
+    the same order as with a write per step (Dyna-Q's ``c`` generated rows, then the real
+    one, step after step), for a third of the cost (issue 27's profile)."""
+
+    def __init__(self, replay: IndexedEnsembleReplay, num_members: int, dyna_ids: torch.Tensor):
+        self.replay, self.dyna_ids = replay, dyna_ids
+        mine = torch.zeros(num_members, dtype=torch.bool)
+        mine[dyna_ids] = True
+        self.plain_ids = (~mine).nonzero().squeeze(-1)
+        self.real, self.generated = [], []
+
+    def add(self, real: torch.Tensor, generated: torch.Tensor | None = None) -> None:
+        """This step's real transition per member (flat ``[M]``) and the Dyna members'
+        generated ones (``[len(dyna_ids), c]``, or None without Dyna members)."""
+        self.real.append(real)
+        if generated is not None:
+            self.generated.append(generated)
+        if len(self.real) >= 1024:  # (before learning starts nothing samples)
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.real:
+            return
+        real = torch.stack(self.real, 1)  # [M, T]
+        if self.generated:
+            steps = torch.cat([torch.stack(self.generated, 1), real[self.dyna_ids].unsqueeze(-1)], -1)
+            self.replay.add_blocks(self.dyna_ids, steps.reshape(steps.shape[0], -1))
+            if self.plain_ids.numel():
+                self.replay.add_blocks(self.plain_ids, real[self.plain_ids])
+        else:
+            self.replay.add_blocks(torch.arange(real.shape[0]), real)
+        self.real, self.generated = [], []
+
+
 def _run_table(setup: _Setup, progress, progress_queue):
     """The fast engine: the true model as a table, the plan of every state and member
     as one table of Xi, the real env stepped through the same table, and a compact
@@ -315,6 +351,9 @@ def _run_table(setup: _Setup, progress, progress_queue):
     else:
         replay = IndexedEnsembleReplay(setup.capacities(per_step), (next_flat, reward_flat, term_flat), A, gen)
     notebook_replay = form["replay"] == "notebook"
+    sampler = LeafEdgeSampler(model, dyna_depth, num) if any_dyna and num is not None else None
+    blocks_each_step = sampler is not None and sampler.full  # else draw_leaf_edges' variable counts
+    pending = None if notebook_replay or (any_dyna and not blocks_each_step) else _PendingRows(replay, M, dyna_ids)
     planner_form = PlannerForm(form["planner_reward"], bool(form["planner_terminal_stop"]), form["planner_y_clamp"])
     tables = None if planner_form.is_model else LevelTables.from_layout(layout, planner_form, int(setup.depth.max()))
     random_ties = form["tie_break"] == "random"
@@ -368,10 +407,12 @@ def _run_table(setup: _Setup, progress, progress_queue):
             action[uct_ids] = act
             setup.model_calls[uct_ids] += calls.to(torch.float64)
             setup.decisions += 1
+        blocks = None
         if any_dyna:
-            blocks = None if num is None else draw_full_leaf_edges(model, idx[dyna_ids], dyna_depth, num, gen)
-            if blocks is not None:  # every tree has >= num leaf edges: `num` rows per member
-                replay.add_blocks(dyna_ids, blocks)
+            if blocks_each_step:  # every tree has >= num leaf edges: `num` rows per member
+                blocks = sampler(idx[dyna_ids], gen)
+                if pending is None:
+                    replay.add_blocks(dyna_ids, blocks)
             else:
                 owner, s, a = draw_leaf_edges(model, idx[dyna_ids], dyna_depth, num, gen)
                 replay.add_grouped(dyna_ids[owner], s * A + a)
@@ -384,6 +425,8 @@ def _run_table(setup: _Setup, progress, progress_queue):
         done = term | (ep_len >= max_steps)
         if notebook_replay:
             replay.add_steps(idx, action, nxt, done)
+        elif pending is not None:
+            pending.add(f, blocks)
         else:
             replay.add_each(f)
         running += reward
@@ -399,6 +442,8 @@ def _run_table(setup: _Setup, progress, progress_queue):
         last_explore = explore
         changed = False
         if step >= setup.learning_starts and step % setup.update_every == 0:
+            if pending is not None:
+                pending.flush()
             s, a, s2, r, t = replay.sample(setup.batch_size)
             # (The target net runs on the batch: a per-state table of its values, kept between
             # syncs, differs from it in the last bit, and the tree engine's run would not match.)
@@ -412,6 +457,8 @@ def _run_table(setup: _Setup, progress, progress_queue):
             measure(step)
             setup.snapshot(step)
         _tick(step, bar, progress_queue)
+    if pending is not None:
+        pending.flush()
     bar.close()
 
 

@@ -36,7 +36,7 @@ from gats_rl.conversions import encode_actions, num_actions_of
 from gats_rl.planners.search import planning_state_keys, unique_rows
 
 __all__ = ["EnumeratedModel", "table_search", "tree_nodes", "leaf_edge_table", "draw_leaf_edges",
-           "draw_full_leaf_edges", "PlannerForm", "LevelTables", "form_search",
+           "draw_full_leaf_edges", "LeafEdgeSampler", "PlannerForm", "LevelTables", "form_search",
            "random_among_ties"]
 
 
@@ -257,6 +257,27 @@ def draw_full_leaf_edges(model: EnumeratedModel, root: torch.Tensor, depth: torc
         return None
     keys = torch.rand(n, table.shape[-1], generator=generator).masked_fill_(~table[depth, root], -1.0)
     return keys.topk(num, -1).indices
+
+
+class LeafEdgeSampler:
+    """:func:`draw_full_leaf_edges` bound once to fixed roots' depths ``depth`` ``[n]`` and
+    ``num`` (Dyna-Q's members in the study): the table lookups done at construction, so a
+    draw is one ``torch.rand(n, S * A)``, a mask and a ``topk`` (the same draw, to the bit).
+    ``full`` says whether every tree of these depths has ``num`` leaf edges; when it is
+    false, call :func:`draw_leaf_edges` instead."""
+
+    def __init__(self, model: EnumeratedModel, depth: torch.Tensor, num: int):
+        depth = torch.as_tensor(depth, dtype=torch.long).reshape(-1)
+        S, A = model.num_states, model.num_actions
+        table = leaf_edge_table(model, int(depth.max()) if depth.numel() else 0)
+        self.full = all(d > 0 and int(table[d].sum(-1).min()) >= num for d in set(depth.tolist()))
+        self.blocked = (~table).reshape(-1, S * A)  # row d * S + root
+        self.base, self.num = depth * S, int(num)
+
+    def __call__(self, root: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        keys = torch.rand(root.shape[0], self.blocked.shape[-1], generator=generator)
+        keys.masked_fill_(self.blocked.index_select(0, self.base + root), -1.0)
+        return keys.topk(self.num, -1).indices
 
 
 def draw_leaf_edges(model: EnumeratedModel, root: torch.Tensor, depth: torch.Tensor, num: int | None,

@@ -140,41 +140,56 @@ def test_cli_goldfish_quick(tmp_path, capsys):
 
 def test_the_table_engine_feeds_each_dyna_member_its_own_generated_transitions_of_the_true_model(monkeypatch):
     """GATS-2 and GATS-2+Dyna side by side: every step, each Dyna member's memory gets
-    ``dyna.num`` generated transitions drawn from its own tree's leaf edges, each a true
-    transition of the Goldfish model; the plain GATS members get none."""
+    ``dyna.num`` generated transitions drawn from the leaf edges of its own tree below the
+    fish's cell, then the real step; the plain GATS members get the real steps only."""
     import torch
 
     import gats_rl.study.engines as study
     from gats_rl.envs.factory import goldfish_layout
+    from gats_rl.study.tabular import leaf_edge_table
 
-    calls = []
+    memories = []
 
-    class RecordingReplay(study.IndexedEnsembleReplay):
-        def add_grouped(self, member, flat):
-            calls.append((member.clone(), [x.clone() for x in self.rows_of(flat)]))
-            super().add_grouped(member, flat)
+    class KeptReplay(study.IndexedEnsembleReplay):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            memories.append(self)
 
-        def add_blocks(self, member, flat):
-            self.add_grouped(member.repeat_interleave(flat.shape[1]), flat.reshape(-1))
-
-        def rows_of(self, flat):
-            f = flat.long()
-            return f // 4, f % 4, self.next_flat[f], self.reward_flat[f], self.term_flat[f]
-
-    monkeypatch.setattr(study, "IndexedEnsembleReplay", RecordingReplay)
-    cfg = load_config("goldfish_study_quick", ["study.steps=200", "updates.learning_starts=100000", "study.eval_every=0",
+    monkeypatch.setattr(study, "IndexedEnsembleReplay", KeptReplay)
+    steps = 200
+    cfg = load_config("goldfish_study_quick", [f"study.steps={steps}", "updates.learning_starts=100000", "study.eval_every=0",
                                                "env.goldfish.width=4", "env.goldfish.height=4",
                                                "env.goldfish.bucket=[3,0]", "dyna.num=3"])
     study.run_agents(parse_agents(["gats-2", "gats-2+dyna"]), cfg, seeds=[0, 1], progress=False)
-    assert len(calls) == 200  # one generated batch per step
+    (replay,) = memories
     layout = goldfish_layout(cfg["env"]["goldfish"], cfg["loss"]["gamma"])
-    cells = layout.all_cells()
-    for member, (state, action, nxt, reward, term) in calls:
-        assert set(member.tolist()) <= {2, 3}  # members 2 and 3 are the Dyna agent's
-        assert [int((member == k).sum()) for k in (2, 3)] == [3, 3]  # dyna.num per Dyna member
-        true_next, true_reward, true_term = layout.transition(cells[state], action)
-        assert torch.equal(cells[nxt], true_next) and torch.equal(reward, true_reward) and torch.equal(term, true_term)
-    assert any(bool(t.any()) for _, (*_, t) in calls)  # leaves next to the sharks or the bucket are drawn too
+    start = int(layout.cell_index(torch.tensor(layout.start)))
+    assert replay.size.tolist() == [steps, steps, 4 * steps, 4 * steps]  # members 2 and 3 are the Dyna agent's
+    leaf_edges = None
+    for k in range(4):
+        rows = replay.flat[replay.offset[k]:replay.offset[k] + replay.size[k]].long()
+        per_step = rows.reshape(steps, -1)
+        real = per_step[:, -1]
+        # The real steps chain: each starts where the last one went, or at the start cell.
+        nxt, term = replay.next_flat[real], replay.term_flat[real]
+        follows = (real[1:] // 4 == nxt[:-1]) | ((real[1:] // 4 == start) & term[:-1])
+        assert bool(follows[:95].all()), k  # (the first timeout is at step 100)
+        if k < 2:
+            assert per_step.shape[1] == 1
+            continue
+        if leaf_edges is None:
+            from tensordict import TensorDict
+
+            from gats_rl.envs import GoldfishEnv, TrueModelEnv
+            from gats_rl.study.tabular import EnumeratedModel
+            env = GoldfishEnv(layout)
+            cells = layout.all_cells()
+            model = EnumeratedModel.from_env(TrueModelEnv.from_goldfish(env), TensorDict(
+                {"observation": env.observation_from_position(cells), "position": cells}, [cells.shape[0]]))
+            leaf_edges = leaf_edge_table(model, 2)[2]  # [root, S * A]
+        generated = per_step[:, :3]
+        assert bool(leaf_edges[(real // 4).unsqueeze(-1), generated].all()), k  # its own tree's leaf edges
+        assert bool((generated[:, 0] != generated[:, 1]).all())  # drawn without replacement
 
 
 def test_the_tree_engine_feeds_each_dyna_member_its_own_generated_transitions_of_the_true_model(monkeypatch):
@@ -339,3 +354,28 @@ def test_logger_progress_false_silences_the_study_bar(tmp_path, monkeypatch):
         with pytest.raises(KeyboardInterrupt):
             run_study(cfg, tmp_path / value)
     assert seen == [True, False]
+
+
+def test_the_table_engine_writes_its_replay_in_blocks_to_the_same_result_as_step_by_step(monkeypatch):
+    """Rows held until the next sample (``_PendingRows``) give the same run, to the bit, as
+    one write per step, with Dyna-Q members and updates."""
+    import torch
+
+    import gats_rl.study.engines as study
+
+    cfg = load_config("goldfish_study_quick", ["study.steps=1500", "updates.learning_starts=200", "study.eval_every=0",
+                                               "buffer.size=300", "dyna.num=3"])  # rings that wrap, too
+    agents = parse_agents(["dqn", "gats-2+dyna"])
+    blocks = study.run_agents(agents, cfg, seeds=[0, 1], progress=False)
+
+    class EachStep(study._PendingRows):
+        def add(self, real, generated=None):
+            super().add(real, generated)
+            self.flush()
+
+    monkeypatch.setattr(study, "_PendingRows", EachStep)
+    each = study.run_agents(agents, cfg, seeds=[0, 1], progress=False)
+    for b, e in zip(blocks, each):
+        assert b["episodes"] == e["episodes"] and len(b["episodes"][0]) > 5
+        for key, value in b["params"].items(True, True):
+            assert torch.equal(value, e["params"][key]), key

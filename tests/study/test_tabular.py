@@ -13,6 +13,7 @@ from gats_rl.planners import tree_search
 from gats_rl.planners.dyna import LeafNodes
 from gats_rl.study.tabular import (
     EnumeratedModel,
+    LeafEdgeSampler,
     draw_full_leaf_edges,
     draw_leaf_edges,
     table_search,
@@ -148,6 +149,9 @@ def test_draw_leaf_edges_draws_from_the_trees_leaf_transitions():
         gen.set_state(state)
         blocks = draw_full_leaf_edges(model, root_rows, depth, 3, gen)
         assert torch.equal(blocks.reshape(-1), s * 4 + a) and torch.equal(owner, torch.arange(3).repeat_interleave(3))
+        gen.set_state(state)  # ... and the sampler bound once to the depths: the same draw again
+        assert torch.equal(LeafEdgeSampler(model, depth, 3)(root_rows, gen), blocks)
+    assert LeafEdgeSampler(model, depth, 3).full and not LeafEdgeSampler(model, depth, 5).full
     # ... and None where a tree has fewer leaf edges than asked for (depth 1: the root's 4).
     assert draw_full_leaf_edges(model, root_rows, depth, 5, gen) is None
     assert draw_full_leaf_edges(model, root_rows, torch.tensor([0, 1, 1]), 3, gen) is None
