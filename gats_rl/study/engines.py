@@ -317,6 +317,31 @@ class _PendingRows:
         self.real, self.generated = [], []
 
 
+class _PendingNotebookRows:
+    """:class:`_PendingRows` for a :class:`NotebookReplay`: its real steps and Dyna-Q's
+    generated rows (a store of their own) held until the next sample, then written with
+    ``add_step_blocks`` and one ``add_blocks``: the same rows at the same places."""
+
+    def __init__(self, replay: NotebookReplay, dyna_ids: torch.Tensor):
+        self.replay, self.dyna_ids = replay, dyna_ids
+        self.steps, self.generated = [], []
+
+    def add(self, state, action, next_state, over, generated=None) -> None:
+        self.steps.append((state, action, next_state, over))
+        if generated is not None:
+            self.generated.append(generated)
+        if len(self.steps) >= 1024:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.steps:
+            return
+        self.replay.add_step_blocks(*(torch.stack(x, 1) for x in zip(*self.steps)))
+        if self.generated:
+            self.replay.add_blocks(self.dyna_ids, torch.cat(self.generated, 1))
+        self.steps, self.generated = [], []
+
+
 def _run_table(setup: _Setup, progress, progress_queue):
     """The fast engine: the true model as a table, the plan of every state and member
     as one table of Xi, the real env stepped through the same table, and a compact
@@ -353,7 +378,9 @@ def _run_table(setup: _Setup, progress, progress_queue):
     notebook_replay = form["replay"] == "notebook"
     sampler = LeafEdgeSampler(model, dyna_depth, num) if any_dyna and num is not None else None
     blocks_each_step = sampler is not None and sampler.full  # else draw_leaf_edges' variable counts
-    pending = None if notebook_replay or (any_dyna and not blocks_each_step) else _PendingRows(replay, M, dyna_ids)
+    pending = None
+    if not any_dyna or blocks_each_step:  # (else draw_leaf_edges' variable counts, written as drawn)
+        pending = _PendingNotebookRows(replay, dyna_ids) if notebook_replay else _PendingRows(replay, M, dyna_ids)
     planner_form = PlannerForm(form["planner_reward"], bool(form["planner_terminal_stop"]), form["planner_y_clamp"])
     tables = None if planner_form.is_model else LevelTables.from_layout(layout, planner_form, int(setup.depth.max()))
     random_ties = form["tie_break"] == "random"
@@ -423,12 +450,12 @@ def _run_table(setup: _Setup, progress, progress_queue):
         nxt, reward, term = next_flat[f], reward_flat[f], term_flat[f]
         ep_len += 1
         done = term | (ep_len >= max_steps)
-        if notebook_replay:
-            replay.add_steps(idx, action, nxt, done)
-        elif pending is not None:
-            pending.add(f, blocks)
+        if pending is None:
+            replay.add_steps(idx, action, nxt, done) if notebook_replay else replay.add_each(f)
+        elif notebook_replay:
+            pending.add(idx, action, nxt, done, blocks)
         else:
-            replay.add_each(f)
+            pending.add(f, blocks)
         running += reward
         if done.any():
             # Who moved the fish into the cell that ended it: this step's mover with rewards on

@@ -185,6 +185,20 @@ class NotebookReplay:
             self.states[over, self.num_rows[over]] = self.start_row
             self.num_rows[over] += 1
 
+    def add_step_blocks(self, state, action, next_state, episode_over) -> None:
+        """:meth:`add_steps` for ``T`` steps at once (each ``[K, T]``, step order along the
+        last dim): the same rows at the same places, with one write per array."""
+        T = state.shape[1]
+        m = self.member.unsqueeze(-1)
+        self.flat[m, self.size.unsqueeze(-1) + torch.arange(T)] = (state * self.A + action).to(self.flat.dtype)
+        self.size += T
+        rows = 1 + episode_over.long()  # the next state, and the start cell after an episode's end
+        at = self.num_rows.unsqueeze(-1) + rows.cumsum(-1) - rows  # where each step's next state goes
+        self.states[m, at] = next_state.to(self.states.dtype)
+        over = episode_over.nonzero(as_tuple=True)
+        self.states[over[0], at[over] + 1] = self.start_row
+        self.num_rows += rows.sum(-1)
+
     def add_grouped(self, member, flat) -> None:
         """Generated transitions (Dyna-Q), row ``i`` to member ``member[i]``, grouped by member."""
         if member.numel():

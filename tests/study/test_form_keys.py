@@ -185,6 +185,25 @@ def test_the_notebook_replay_reads_the_notebooks_misaligned_rows():
     assert any(s[k].tolist() != true_state[k] for k in range(K))
 
 
+def test_the_notebook_replay_written_in_blocks_holds_what_step_by_step_writes_hold():
+    K, S, A, start, steps = 3, 12, 4, 5, 300
+    g = torch.Generator().manual_seed(1)
+    tables = (torch.zeros(S * A, dtype=torch.long), torch.zeros(S * A), torch.zeros(S * A, dtype=torch.bool))
+    each, blocks = (NotebookReplay(steps, S, A, start, torch.Generator(), num_members=K, tables=tables) for _ in range(2))
+    done = 0
+    for T in (1, 7, 64, 3, 100, 125):  # blocks of several lengths, 300 steps in all
+        s, a = torch.randint(0, S, (K, T), generator=g), torch.randint(0, A, (K, T), generator=g)
+        nxt, over = torch.randint(0, S, (K, T), generator=g), torch.rand(K, T, generator=g) < 0.2
+        for t in range(T):
+            each.add_steps(s[:, t], a[:, t], nxt[:, t], over[:, t])
+        blocks.add_step_blocks(s, a, nxt, over)
+        done += T
+    assert done == steps and int(over.sum()) > 0
+    for name in ("flat", "states", "size", "num_rows"):
+        assert torch.equal(getattr(blocks, name), getattr(each, name)), name
+    assert int(each.num_rows.min()) > steps + 10  # start rows were appended
+
+
 def test_random_ties_draw_uniformly_among_exact_ties_only():
     values = torch.tensor([[1.0, 3.0, 3.0, 0.0], [5.0, 1.0, 2.0, 3.0], [2.0, 2.0, 2.0, 2.0]])
     g = torch.Generator().manual_seed(0)

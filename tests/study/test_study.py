@@ -356,25 +356,45 @@ def test_logger_progress_false_silences_the_study_bar(tmp_path, monkeypatch):
     assert seen == [True, False]
 
 
-def test_the_table_engine_writes_its_replay_in_blocks_to_the_same_result_as_step_by_step(monkeypatch):
-    """Rows held until the next sample (``_PendingRows``) give the same run, to the bit, as
-    one write per step, with Dyna-Q members and updates."""
+@pytest.mark.parametrize("preset, agents, extra", [
+    ("goldfish_study_quick", ["dqn", "gats-2+dyna"], ["buffer.size=300"]),  # rings that wrap, too
+    ("goldfish_study_notebook", ["dqn", "gats-2"], []),
+    # (with rewards on departure a tree below the bucket has no leaf edges: Dyna-Q's draws
+    # then vary in number and are written as drawn)
+    ("goldfish_study_notebook", ["dqn", "gats-2+dyna"], ["env.goldfish.reward_on=arrival"]),
+])
+def test_the_table_engine_writes_its_replay_in_blocks_to_the_same_result_as_step_by_step(monkeypatch, preset, agents,
+                                                                                          extra):
+    """Rows held until the next sample (``_PendingRows``, ``_PendingNotebookRows``) give the
+    same run, to the bit, as one write per step, with Dyna-Q members and updates."""
     import torch
 
     import gats_rl.study.engines as study
 
-    cfg = load_config("goldfish_study_quick", ["study.steps=1500", "updates.learning_starts=200", "study.eval_every=0",
-                                               "buffer.size=300", "dyna.num=3"])  # rings that wrap, too
-    agents = parse_agents(["dqn", "gats-2+dyna"])
+    cfg = load_config(preset, ["study.steps=1500", "updates.learning_starts=200", "study.eval_every=0", "dyna.num=3",
+                               "study.seeds=2", *extra])
+    agents = parse_agents(agents)
     blocks = study.run_agents(agents, cfg, seeds=[0, 1], progress=False)
+    calls = []
 
-    class EachStep(study._PendingRows):
+    class EachStep(study._PendingRows):  # the writes of one step, as they come
         def add(self, real, generated=None):
-            super().add(real, generated)
-            self.flush()
+            calls.append(generated is not None)
+            if generated is not None:
+                self.replay.add_blocks(self.dyna_ids, generated)
+            self.replay.add_each(real)
+
+    class EachNotebookStep(study._PendingNotebookRows):
+        def add(self, state, action, next_state, over, generated=None):
+            calls.append(generated is not None)
+            self.replay.add_steps(state, action, next_state, over)
+            if generated is not None:
+                self.replay.add_blocks(self.dyna_ids, generated)
 
     monkeypatch.setattr(study, "_PendingRows", EachStep)
+    monkeypatch.setattr(study, "_PendingNotebookRows", EachNotebookStep)
     each = study.run_agents(agents, cfg, seeds=[0, 1], progress=False)
+    assert len(calls) == 1500 and all(calls) == any(a.dyna for a in agents)  # (the held rows were used)
     for b, e in zip(blocks, each):
         assert b["episodes"] == e["episodes"] and len(b["episodes"][0]) > 5
         for key, value in b["params"].items(True, True):
