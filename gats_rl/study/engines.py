@@ -294,9 +294,10 @@ class _PendingRows:
         self.plain_ids = (~mine).nonzero().squeeze(-1)
         self.real, self.generated = [], []
 
-    def add(self, real: torch.Tensor, generated: torch.Tensor | None = None) -> None:
+    def add(self, real: torch.Tensor, generated=None) -> None:
         """This step's real transition per member (flat ``[M]``) and the Dyna members'
-        generated ones (``[len(dyna_ids), c]``, or None without Dyna members)."""
+        generated ones (:meth:`LeafEdgeSampler.draw`'s ``(flat [len(dyna_ids), c], valid)``,
+        or None without Dyna members)."""
         self.real.append(real)
         if generated is not None:
             self.generated.append(generated)
@@ -308,8 +309,14 @@ class _PendingRows:
             return
         real = torch.stack(self.real, 1)  # [M, T]
         if self.generated:
-            steps = torch.cat([torch.stack(self.generated, 1), real[self.dyna_ids].unsqueeze(-1)], -1)
-            self.replay.add_blocks(self.dyna_ids, steps.reshape(steps.shape[0], -1))
+            flat, valid = zip(*self.generated)
+            n, T = self.dyna_ids.numel(), real.shape[1]
+            rows = torch.cat([torch.stack(flat, 1), real[self.dyna_ids].unsqueeze(-1)], -1).reshape(n, -1)
+            if valid[0] is None:
+                self.replay.add_blocks(self.dyna_ids, rows)
+            else:  # fewer leaf edges than dyna.num somewhere: the valid ones, still in order
+                keep = torch.cat([torch.stack(valid, 1), torch.ones(n, T, 1, dtype=torch.bool)], -1).reshape(n, -1)
+                self.replay.add_grouped(self.dyna_ids.unsqueeze(-1).expand_as(rows)[keep], rows[keep])
             if self.plain_ids.numel():
                 self.replay.add_blocks(self.plain_ids, real[self.plain_ids])
         else:
@@ -338,7 +345,13 @@ class _PendingNotebookRows:
             return
         self.replay.add_step_blocks(*(torch.stack(x, 1) for x in zip(*self.steps)))
         if self.generated:
-            self.replay.add_blocks(self.dyna_ids, torch.cat(self.generated, 1))
+            flat, valid = zip(*self.generated)
+            rows = torch.cat(flat, 1)
+            if valid[0] is None:
+                self.replay.add_blocks(self.dyna_ids, rows)
+            else:  # (see _PendingRows.flush)
+                keep = torch.cat(valid, 1)
+                self.replay.add_grouped(self.dyna_ids.unsqueeze(-1).expand_as(rows)[keep], rows[keep])
         self.steps, self.generated = [], []
 
 
@@ -376,10 +389,11 @@ def _run_table(setup: _Setup, progress, progress_queue):
     else:
         replay = IndexedEnsembleReplay(setup.capacities(per_step), (next_flat, reward_flat, term_flat), A, gen)
     notebook_replay = form["replay"] == "notebook"
+    # Dyna-Q's draws: dyna.num per member and step from its tree's leaf edges (all of them
+    # with dyna.num null: draw_leaf_edges, written as drawn); other rows held until a sample.
     sampler = LeafEdgeSampler(model, dyna_depth, num) if any_dyna and num is not None else None
-    blocks_each_step = sampler is not None and sampler.full  # else draw_leaf_edges' variable counts
     pending = None
-    if not any_dyna or blocks_each_step:  # (else draw_leaf_edges' variable counts, written as drawn)
+    if not any_dyna or sampler is not None:
         pending = _PendingNotebookRows(replay, dyna_ids) if notebook_replay else _PendingRows(replay, M, dyna_ids)
     planner_form = PlannerForm(form["planner_reward"], bool(form["planner_terminal_stop"]), form["planner_y_clamp"])
     tables = None if planner_form.is_model else LevelTables.from_layout(layout, planner_form, int(setup.depth.max()))
@@ -436,10 +450,8 @@ def _run_table(setup: _Setup, progress, progress_queue):
             setup.decisions += 1
         blocks = None
         if any_dyna:
-            if blocks_each_step:  # every tree has >= num leaf edges: `num` rows per member
-                blocks = sampler(idx[dyna_ids], gen)
-                if pending is None:
-                    replay.add_blocks(dyna_ids, blocks)
+            if sampler is not None:
+                blocks = sampler.draw(idx[dyna_ids], gen)
             else:
                 owner, s, a = draw_leaf_edges(model, idx[dyna_ids], dyna_depth, num, gen)
                 replay.add_grouped(dyna_ids[owner], s * A + a)

@@ -263,8 +263,8 @@ class LeafEdgeSampler:
     """:func:`draw_full_leaf_edges` bound once to fixed roots' depths ``depth`` ``[n]`` and
     ``num`` (Dyna-Q's members in the study): the table lookups done at construction, so a
     draw is one ``torch.rand(n, S * A)``, a mask and a ``topk`` (the same draw, to the bit).
-    ``full`` says whether every tree of these depths has ``num`` leaf edges; when it is
-    false, call :func:`draw_leaf_edges` instead."""
+    ``full`` says whether every tree of these depths has ``num`` leaf edges; :meth:`draw`
+    also covers trees with fewer (:func:`draw_leaf_edges`' draw, as blocks and a mask)."""
 
     def __init__(self, model: EnumeratedModel, depth: torch.Tensor, num: int):
         depth = torch.as_tensor(depth, dtype=torch.long).reshape(-1)
@@ -275,9 +275,18 @@ class LeafEdgeSampler:
         self.base, self.num = depth * S, int(num)
 
     def __call__(self, root: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Flat transitions ``[n, num]`` (row ``i`` for root ``i``); only when ``full``."""
+        return self.draw(root, generator)[0]
+
+    def draw(self, root: torch.Tensor, generator: torch.Generator | None = None):
+        """``(flat [n, num], valid)``: ``valid`` (bool ``[n, num]``) marks the draws that are
+        leaf edges, ``None`` when ``full`` (all are). ``flat[valid]`` in row order is
+        :func:`draw_leaf_edges`' draw from the same stream (owner: the row)."""
         keys = torch.rand(root.shape[0], self.blocked.shape[-1], generator=generator)
-        keys.masked_fill_(self.blocked.index_select(0, self.base + root), -1.0)
-        return keys.topk(self.num, -1).indices
+        blocked = self.blocked.index_select(0, self.base + root)
+        keys.masked_fill_(blocked, -1.0)
+        top = keys.topk(self.num, -1).indices
+        return top, (None if self.full else ~blocked.gather(1, top))
 
 
 def draw_leaf_edges(model: EnumeratedModel, root: torch.Tensor, depth: torch.Tensor, num: int | None,

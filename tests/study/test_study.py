@@ -359,9 +359,10 @@ def test_logger_progress_false_silences_the_study_bar(tmp_path, monkeypatch):
 @pytest.mark.parametrize("preset, agents, extra", [
     ("goldfish_study_quick", ["dqn", "gats-2+dyna"], ["buffer.size=300"]),  # rings that wrap, too
     ("goldfish_study_notebook", ["dqn", "gats-2"], []),
-    # (with rewards on departure a tree below the bucket has no leaf edges: Dyna-Q's draws
-    # then vary in number and are written as drawn)
     ("goldfish_study_notebook", ["dqn", "gats-2+dyna"], ["env.goldfish.reward_on=arrival"]),
+    # With rewards on departure a tree below the bucket has no leaf edges: fewer draws there.
+    ("goldfish_study_notebook", ["dqn", "gats-2+dyna"], []),
+    ("goldfish_study_quick", ["dqn", "gats-2+dyna"], ["env.goldfish.reward_on=departure"]),
 ])
 def test_the_table_engine_writes_its_replay_in_blocks_to_the_same_result_as_step_by_step(monkeypatch, preset, agents,
                                                                                           extra):
@@ -377,11 +378,20 @@ def test_the_table_engine_writes_its_replay_in_blocks_to_the_same_result_as_step
     blocks = study.run_agents(agents, cfg, seeds=[0, 1], progress=False)
     calls = []
 
+    def write_generated(pending, flat, valid):
+        if valid is None:
+            pending.replay.add_blocks(pending.dyna_ids, flat)
+        else:  # draw_leaf_edges' rows (owner, state * A + action)
+            pending.replay.add_grouped(pending.dyna_ids.unsqueeze(-1).expand_as(flat)[valid], flat[valid])
+            draws.append(int((~valid).sum()))
+
+    draws = []
+
     class EachStep(study._PendingRows):  # the writes of one step, as they come
         def add(self, real, generated=None):
             calls.append(generated is not None)
             if generated is not None:
-                self.replay.add_blocks(self.dyna_ids, generated)
+                write_generated(self, *generated)
             self.replay.add_each(real)
 
     class EachNotebookStep(study._PendingNotebookRows):
@@ -389,12 +399,14 @@ def test_the_table_engine_writes_its_replay_in_blocks_to_the_same_result_as_step
             calls.append(generated is not None)
             self.replay.add_steps(state, action, next_state, over)
             if generated is not None:
-                self.replay.add_blocks(self.dyna_ids, generated)
+                write_generated(self, *generated)
 
     monkeypatch.setattr(study, "_PendingRows", EachStep)
     monkeypatch.setattr(study, "_PendingNotebookRows", EachNotebookStep)
     each = study.run_agents(agents, cfg, seeds=[0, 1], progress=False)
     assert len(calls) == 1500 and all(calls) == any(a.dyna for a in agents)  # (the held rows were used)
+    departure = cfg["env"]["goldfish"]["reward_on"] == "departure"
+    assert (sum(draws) > 0) == (departure and any(a.dyna for a in agents))  # (short draws were met)
     for b, e in zip(blocks, each):
         assert b["episodes"] == e["episodes"] and len(b["episodes"][0]) > 5
         for key, value in b["params"].items(True, True):

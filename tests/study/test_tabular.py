@@ -152,6 +152,13 @@ def test_draw_leaf_edges_draws_from_the_trees_leaf_transitions():
         gen.set_state(state)  # ... and the sampler bound once to the depths: the same draw again
         assert torch.equal(LeafEdgeSampler(model, depth, 3)(root_rows, gen), blocks)
     assert LeafEdgeSampler(model, depth, 3).full and not LeafEdgeSampler(model, depth, 5).full
+    for _ in range(5):  # trees with fewer leaf edges than asked for: draw_leaf_edges' draw, as blocks and a mask
+        state = gen.get_state()
+        owner, s, a = draw_leaf_edges(model, root_rows, depth, 5, gen)
+        gen.set_state(state)
+        flat, valid = LeafEdgeSampler(model, depth, 5).draw(root_rows, gen)
+        assert torch.equal(flat[valid], s * 4 + a) and torch.equal(torch.arange(3).unsqueeze(-1).expand(3, 5)[valid], owner)
+        assert int((~valid).sum()) > 0
     # ... and None where a tree has fewer leaf edges than asked for (depth 1: the root's 4).
     assert draw_full_leaf_edges(model, root_rows, depth, 5, gen) is None
     assert draw_full_leaf_edges(model, root_rows, torch.tensor([0, 1, 1]), 3, gen) is None
