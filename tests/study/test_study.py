@@ -411,3 +411,57 @@ def test_the_table_engine_writes_its_replay_in_blocks_to_the_same_result_as_step
         assert b["episodes"] == e["episodes"] and len(b["episodes"][0]) > 5
         for key, value in b["params"].items(True, True):
             assert torch.equal(value, e["params"][key]), key
+
+
+@pytest.mark.parametrize("reward_on", ["arrival", "departure"])
+def test_a_shark_death_credited_to_the_planner_was_the_greedy_move_and_one_off_greedy_to_epsilon(monkeypatch, reward_on):
+    """Epsilon 0.5 and a fixed Q (no update), so the planner's move in each cell is known:
+    replaying the stored steps, the fatal move of every death credited to the planner is the
+    greedy action of its cell, and every fatal move that is not is credited to epsilon. With
+    rewards on departure the fatal move is the one before the last (the last only leaves)."""
+    from torch import nn
+
+    import gats_rl.study.engines as study
+    from gats_rl.envs.factory import goldfish_env
+    from gats_rl.study.ensemble import StackedEnsemble
+
+    memories = []
+
+    class KeptReplay(study.IndexedEnsembleReplay):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            memories.append(self)
+
+    monkeypatch.setattr(study, "IndexedEnsembleReplay", KeptReplay)
+    steps = 3000
+    cfg = load_config("goldfish_study_quick", [f"study.steps={steps}", "study.eval_every=0", "exploration.eps=0.5",
+                                               f"env.goldfish.reward_on={reward_on}", f"updates.learning_starts={steps + 1}"])
+    res = study.run_agents(parse_agents(["dqn"]), cfg, seeds=[0, 1], progress=False)[0]
+    (replay,) = memories
+    env = goldfish_env(cfg["env"]["goldfish"], cfg["loss"]["gamma"])
+    nets = []
+    for k in range(2):
+        net = nn.Sequential(nn.Linear(2, 50), nn.ReLU(), nn.Linear(50, 4))
+        res["params"][k].to_module(net)
+        nets.append(net)
+    greedy = StackedEnsemble(None, members=nets).all_members(
+        env.observation_from_position(env.layout.all_cells())).argmax(-1)  # [member, state row]
+    back = 1 if reward_on == "arrival" else 2
+    counted = {"planner": 0, "epsilon": 0, "off_greedy": 0}
+    for k in range(2):
+        rows = replay.flat[replay.offset[k]:replay.offset[k] + replay.size[k]].long()
+        for (end, _, outcome), explored in zip(res["episodes"][k], res["last_move_explored"][k]):
+            if outcome != -1:
+                continue
+            fatal = int(rows[end - back])
+            state, action = fatal // 4, fatal % 4
+            assert bool(replay.term_flat[fatal]) == (reward_on == "arrival")  # (the row is the step it claims)
+            if not explored:
+                assert action == int(greedy[k, state]), (k, end)
+                counted["planner"] += 1
+            else:
+                counted["epsilon"] += 1
+            if action != int(greedy[k, state]):
+                assert explored, (k, end)
+                counted["off_greedy"] += 1
+    assert min(counted.values()) > 0, counted  # deaths of both kinds, and off-greedy ones, were met
