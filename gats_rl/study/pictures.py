@@ -69,10 +69,13 @@ def planner_values(cfg: dict, depth: int, q_table: torch.Tensor) -> torch.Tensor
 
 
 def _arrows(ax, layout, best, color, offset):
-    for row, (x, y) in enumerate(layout.all_cells().tolist()):
-        dx, dy = MOVES[layout.action_order[int(best[row])]]
-        ax.arrow(x + offset, y + offset, 0.3 * dx, 0.3 * dy, head_width=0.15, head_length=0.12, color=color,
-                 length_includes_head=True, lw=1.2)
+    # One quiver per panel, not an ax.arrow per cell: 200 patches per panel made the
+    # report a fifth of the quick study's time.
+    cells = layout.all_cells().numpy()
+    deltas = np.array([MOVES[name] for name in layout.action_order], dtype=float)[np.asarray(best)]
+    ax.quiver(cells[:, 0] + offset - 0.18 * deltas[:, 0], cells[:, 1] + offset - 0.18 * deltas[:, 1],
+              0.36 * deltas[:, 0], 0.36 * deltas[:, 1], color=color, angles="xy", scale_units="xy", scale=1,
+              width=0.009, headwidth=3.5, headlength=3.5, headaxislength=3)
 
 
 def draw_states(out_dir: str | Path, cfg: dict, *, at=None, seed_index: int = 0) -> list[Path]:
@@ -135,7 +138,8 @@ def draw_states(out_dir: str | Path, cfg: dict, *, at=None, seed_index: int = 0)
                 ax.set_xticks(range(layout.width))
                 ax.set_yticks(range(layout.height))
                 ax.tick_params(labelsize=7)
-        fig.tight_layout()
+        # (fixed margins: tight_layout measured every tick label, 0.55 s per figure)
+        fig.subplots_adjust(left=0.04, right=0.93, bottom=0.03, top=1 - 0.2 / len(picks), wspace=0.32, hspace=0.28)
         target = out / f"states_{re.sub(r'[^A-Za-z0-9_.+-]', '_', name)}.png"
         fig.savefig(target, dpi=90)
         plt.close(fig)
