@@ -61,7 +61,7 @@ from gats_rl.study.tabular import (
 )
 from gats_rl.study.tabular_uct import table_uct
 
-__all__ = ["run_agent", "run_agents", "study_form", "ENGINES"]
+__all__ = ["run_agent", "run_agents", "check_study", "study_form", "ENGINES"]
 
 
 def _make_env(cfg: dict, batch: int) -> GoldfishEnv:
@@ -250,6 +250,30 @@ def _leaves_num(setup: _Setup):
     return name, (None if num is None and name == "leaves" else int(num or 4))
 
 
+def check_study(agents: list[StudyAgent], cfg: dict, engine: str | None = None) -> str:
+    """Every check :func:`run_agents` makes of its settings, without running anything (the
+    study's runner calls it before any process starts or any file is written); returns
+    the engine. Raises ``ValueError`` naming the bad value and what is allowed."""
+    from gats_rl.envs.factory import goldfish_layout
+
+    engine = engine or cfg["study"].get("engine") or "table"
+    if engine not in ENGINES:
+        raise ValueError(f"study.engine must be one of {ENGINES}, got {engine!r}")
+    form = study_form(cfg)
+    changed = _non_default_form(form)
+    if engine == "tree" and changed:
+        raise ValueError(f"study.form {changed} (the notebook's form) runs on study.engine: table only")
+    if form["replay"] == "notebook" and cfg["buffer"]["size"] != "all":
+        raise ValueError(f"study.form.replay: notebook keeps every step, as the notebook does: it needs "
+                         f"buffer.size: all, got {cfg['buffer']['size']!r}")
+    dyna = (cfg.get("dyna") or {}).get("strategy", "leaves")
+    if engine == "table" and any(a.dyna for a in agents) and dyna != "leaves":
+        raise ValueError(f"study.engine 'table' draws Dyna-Q's transitions from the leaves only; "
+                         f"dyna.strategy {dyna!r} needs study.engine: tree")
+    goldfish_layout(cfg["env"]["goldfish"], float(cfg["loss"]["gamma"]))  # (a bad layout raises here)
+    return engine
+
+
 def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = True,
                progress_queue=None, engine: str | None = None) -> list[dict]:
     """Trains every agent for every seed in one batch of ``len(agents) * len(seeds)``
@@ -261,12 +285,7 @@ def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = T
     by :func:`~gats_rl.study.tabular.table_search` over the true model's transition
     table, recomputed only when Q changes; ``"tree"`` is the reference, a
     :class:`TreeSearchPolicy` on ``TrueModelEnv`` and ``GoldfishEnv.step`` at every step."""
-    engine = engine or cfg["study"].get("engine") or "table"
-    if engine not in ENGINES:
-        raise ValueError(f"study.engine must be one of {ENGINES}, got {engine!r}")
-    changed = _non_default_form(study_form(cfg))
-    if engine == "tree" and changed:
-        raise ValueError(f"study.form {changed} (the notebook's form) runs on study.engine: table only")
+    engine = check_study(agents, cfg, engine)
     setup = _Setup(agents, cfg, seeds)
     run = _run_table if engine == "table" else _run_tree
     t0 = time.perf_counter()
@@ -361,10 +380,7 @@ def _run_table(setup: _Setup, progress, progress_queue):
     replay memory; all plain tensors."""
     M, gamma, gen, layout, env = setup.M, setup.gamma, setup.gen, setup.layout, setup.env
     name, num = _leaves_num(setup)
-    any_dyna = bool(setup.dyna_member.any())
-    if any_dyna and name != "leaves":
-        raise ValueError(f"study.engine 'table' draws Dyna-Q's transitions from the leaves only; "
-                         f"dyna.strategy {name!r} needs study.engine: tree")
+    any_dyna = bool(setup.dyna_member.any())  # (check_study has checked the settings)
     cells = layout.all_cells()
     obs_table = env.observation_from_position(cells).to(setup.dtype)  # what the Q network reads, per state row
     model = EnumeratedModel.from_env(TrueModelEnv.from_goldfish(GoldfishEnv(layout, observation=env.observation)),
@@ -380,9 +396,6 @@ def _run_table(setup: _Setup, progress, progress_queue):
     per_step = (S * A if num is None else num) if any_dyna else 0
     form = setup.form
     if form["replay"] == "notebook":
-        if setup.cfg["buffer"]["size"] != "all":
-            raise ValueError(f"study.form.replay: notebook keeps every step, as the notebook does: it needs "
-                             f"buffer.size: all, got {setup.cfg['buffer']['size']!r}")
         generated = [c - setup.steps for c in setup.capacities(per_step)]
         replay = NotebookReplay(setup.steps, S, A, start, gen, num_members=M, generated=generated,
                                 tables=(next_flat, reward_flat, term_flat))

@@ -5,15 +5,17 @@ the report (:mod:`gats_rl.study.report`)."""
 from __future__ import annotations
 
 import csv
+import pickle
 import time
 from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
 
+from gats_rl._processes import run_as_child
 from gats_rl.schema import validate_config
 from gats_rl.study.agents import StudyAgent, parse_agents
-from gats_rl.study.engines import run_agents
+from gats_rl.study.engines import check_study, run_agents
 from gats_rl.study.report import report_study, write_episodes, write_snapshots
 from gats_rl.trainers.run import RunFolder
 
@@ -42,10 +44,77 @@ def split_agents(agents: list[StudyAgent], workers: int, engine: str = "table") 
     return [g for g in groups if g]
 
 
-def _run_group(agents, cfg, seeds, progress_queue=None):
-    # Spawned workers: one thread each, so that two groups share 2 cores without contention.
+def _run_group(index, agents, cfg, seeds, progress_queue, results):
+    # A spawned worker (through gats_rl._processes.run_as_child, which ends it with the
+    # study): one thread, so that two groups share 2 cores without contention. It sends
+    # ("ok", index, result) or ("error", index, traceback) and ends.
+    import traceback
+
     torch.set_num_threads(1)
-    return run_agents(agents, cfg, seeds, progress=False, progress_queue=progress_queue)
+    try:
+        out = run_agents(pickle.loads(agents), cfg, seeds, progress=False, progress_queue=progress_queue)
+    except BaseException:  # (reported to the study, which stops the other groups)
+        results.put(("error", index, traceback.format_exc()))
+        raise SystemExit(1) from None
+    # As bytes by the plain pickler: multiprocessing's own would share the tensors' storage
+    # through file descriptors that vanish with this process, which ends right after.
+    results.put(("ok", index, pickle.dumps(out)))
+
+
+def _run_groups(groups, cfg, seeds, progress: bool, steps: int, label: str) -> list[list[dict]]:
+    """One spawned process per group; the parent draws one bar for all. A worker that dies
+    or fails ends the study within a second with its agents and its error named, and the
+    other workers are stopped: nothing hangs, nothing is left running."""
+    import multiprocessing as mp
+    import os
+    import queue
+
+    ctx = mp.get_context("spawn")
+    updates, results = ctx.Queue(), ctx.Queue()
+    # (the agents as bytes: unpickled only once the child's watchdog runs)
+    procs = [ctx.Process(target=run_as_child, args=(os.getpid(), "gats_rl.study.runner:_run_group", i, pickle.dumps(g),
+                                                    cfg, seeds, updates, results),
+                         name=f"goldfish-study-{i}", daemon=True) for i, g in enumerate(groups)]
+    names = [", ".join(a.name for a in g) for g in groups]
+    parts: dict[int, list[dict]] = {}
+    bar = tqdm(total=steps, desc=label, unit="step", disable=not progress, mininterval=1.0,
+               bar_format="{l_bar}{bar}| {n:.0f}/{total} [{elapsed}<{remaining}]")
+    try:
+        for p in procs:
+            p.start()
+        while len(parts) < len(procs):
+            try:
+                while True:  # steps per seed, averaged over the groups running side by side
+                    bar.update(updates.get_nowait() / len(procs))
+            except queue.Empty:
+                pass
+            try:
+                kind, i, payload = results.get(timeout=0.5)
+            except queue.Empty:
+                dead = [i for i, p in enumerate(procs) if i not in parts and p.exitcode is not None]
+                if dead:
+                    # (a result sent just before exiting may still be in the pipe)
+                    try:
+                        kind, i, payload = results.get(timeout=2.0)
+                    except queue.Empty:
+                        i = dead[0]
+                        raise RuntimeError(f"the study's worker for {names[i]} died (exit code {procs[i].exitcode}: "
+                                           f"killed, or out of memory?); the other groups were stopped") from None
+                else:
+                    continue
+            if kind == "error":
+                raise RuntimeError(f"the study's worker for {names[i]} failed; the other groups were stopped:\n{payload}")
+            parts[i] = pickle.loads(payload)  # (from our own worker, through its pipe: not from disk)
+    finally:
+        bar.close()
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.kill()
+    return [parts[i] for i in range(len(procs))]
 
 
 def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
@@ -54,39 +123,24 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True) -> dict:
     figures and summary under ``out_dir``."""
     validate_config(cfg)
     progress = progress and bool((cfg.get("logger") or {}).get("progress", True))  # logger.progress: false silences the bar
+    scfg = cfg["study"]
+    # Every setting checked before any process starts or any file is written.
+    agents = parse_agents(scfg["agents"])
+    engine = check_study(agents, cfg)
     run = RunFolder(out_dir, cfg)  # (a study writes no checkpoint, so it cannot resume yet)
     out = run.path
     # First, so that a study can be re-reported (`gats-rl goldfish --report`) from its files alone.
     run.write_config()
-    scfg = cfg["study"]
-    agents = parse_agents(scfg["agents"])
     seeds = list(range(int(cfg.get("seed", 0)), int(cfg.get("seed", 0)) + int(scfg["seeds"])))
     t0 = time.perf_counter()
-    groups = split_agents(agents, int(scfg.get("workers", 1)), scfg.get("engine") or "table")
+    groups = split_agents(agents, int(scfg.get("workers", 1)), engine)
     if len(groups) == 1:
         # All agents in one batch: one search per step serves every depth.
         results = run_agents(agents, cfg, seeds, progress=progress)
     else:
         # One process per group (each a batch of its agents), one thread each: the
         # machine's cores run groups side by side.
-        import multiprocessing as mp
-        import queue
-
-        ctx = mp.get_context("spawn")
-        with ctx.Manager() as manager, ctx.Pool(len(groups)) as pool:
-            updates = manager.Queue()
-            jobs = [pool.apply_async(_run_group, (g, cfg, seeds, updates)) for g in groups]
-            # Steps per seed, averaged over the groups running side by side.
-            bar = tqdm(total=int(scfg["steps"]), desc=f"{len(agents)} agents x {len(seeds)} seeds",
-                       unit="step", disable=not progress, mininterval=1.0,
-                       bar_format="{l_bar}{bar}| {n:.0f}/{total} [{elapsed}<{remaining}]")
-            while not all(j.ready() for j in jobs):
-                try:
-                    bar.update(updates.get(timeout=0.5) / len(groups))
-                except queue.Empty:
-                    pass
-            bar.close()
-            parts = [j.get() for j in jobs]
+        parts = _run_groups(groups, cfg, seeds, progress, int(scfg["steps"]), f"{len(agents)} agents x {len(seeds)} seeds")
         by_name = {r["agent"]: r for part in parts for r in part}
         results = [by_name[a.name] for a in agents]
     wall = time.perf_counter() - t0
