@@ -45,7 +45,14 @@ from gats_rl.checkpoint import (
 from gats_rl.config import migrate_config
 from gats_rl.schema import absent_values
 
-__all__ = ["RunFolder"]
+__all__ = ["RunFolder", "RunFolderBusy"]
+
+#: Run folders this process holds the lock of: resolved path -> the lock file's descriptor.
+_HELD: dict[str, int] = {}
+
+
+class RunFolderBusy(FileExistsError):
+    """Another process is running in this run folder."""
 
 
 class RunFolder:
@@ -72,6 +79,8 @@ class RunFolder:
         self.state: dict | None = None
         self._logger = None
         ckpt = self.checkpoint_path
+        if self.path.exists():  # (before anything in it is read, cleaned or cut back)
+            self.lock()
         if resume and require_checkpoint and not ckpt.exists():
             raise ValueError(f"--resume: {self.path} holds no checkpoint.pt")
         if not resume and ckpt.exists():
@@ -93,6 +102,34 @@ class RunFolder:
     @property
     def checkpoint_path(self) -> Path:
         return self.path / "checkpoint.pt"
+
+    def lock(self) -> None:
+        """One run per folder: an exclusive ``flock`` on ``RUN/.lock``, held until this
+        process ends (the kernel drops it with the process, so a killed run never leaves a
+        stale lock). A second process on the folder gets :class:`RunFolderBusy`, naming the
+        holder's pid. Taken when the folder exists at start and before the first file is
+        written; a process that holds it already (a run resumed in-process) keeps it."""
+        import os
+
+        try:
+            import fcntl
+        except ImportError:  # (not on Windows: no lock there)
+            return
+        key = str(self.path.resolve())
+        if key in _HELD:
+            return
+        self.path.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise RunFolderBusy(f"{self.path} is in use by another run (pid {holder}): wait for it to end, "
+                                f"or choose another run dir") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        _HELD[key] = fd
 
     # ------------------------------------------------------------------ RNG and resume
     def seed(self) -> int:
@@ -117,6 +154,7 @@ class RunFolder:
 
     def save(self, state: dict, folders: dict[str, Callable[[Path], None]] | None = None) -> None:
         """``checkpoint.pt`` holding ``state``, with ``folders`` (name -> writer) as one atomic state."""
+        self.lock()
         save_run_state(self.path, state, folders)
 
     # ------------------------------------------------------------------ files
@@ -124,11 +162,13 @@ class RunFolder:
         """``config.yaml`` (atomically: ``--resume`` reads it)."""
         import yaml
 
+        self.lock()
         atomic_write_text(self.path / "config.yaml", yaml.safe_dump(self.cfg, sort_keys=False))
 
     def write_json(self, name: str, record: dict, path_keys: Iterable[str] = ()) -> None:
         """``record`` as ``name``, its ``path_keys`` relative to the folder (committed results
         must not carry the absolute paths of the machine that made them)."""
+        self.lock()
         atomic_write_text(self.path / name, json.dumps(portable_paths(record, self.path, tuple(path_keys)), indent=2))
 
     # ------------------------------------------------------------------ logs
@@ -137,6 +177,7 @@ class RunFolder:
         """The ``torchrl.record.loggers`` logger of ``logger.backend`` under ``logs/`` (None: no logger)."""
         if self._logger is None:
             backend = self.cfg["logger"]["backend"]
+            self.lock()
             self._logger = get_logger(backend, logger_name=str(self.path), experiment_name="logs") if backend else None
         return self._logger
 

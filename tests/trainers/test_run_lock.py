@@ -1,0 +1,74 @@
+"""One run per folder: a second process on a busy run folder refuses; a killed run leaves no stale lock."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from gats_rl.trainers.run import RunFolder, RunFolderBusy
+
+fcntl = pytest.importorskip("fcntl")
+
+HOLDER = r"""
+import sys, time
+from gats_rl.trainers.run import RunFolder
+RunFolder(sys.argv[1], {"seed": 0}).write_config()
+print("holding", flush=True)
+time.sleep(600)
+"""
+
+
+def _hold(path) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-c", HOLDER, str(path)], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "holding"
+    return proc
+
+
+def test_a_second_process_on_a_busy_run_folder_refuses_naming_the_holder(tmp_path):
+    run = tmp_path / "run"
+    holder = _hold(run)
+    try:
+        before = (run / "config.yaml").read_text()
+        with pytest.raises(RunFolderBusy, match=rf"is in use by another run \(pid {holder.pid}\)"):
+            RunFolder(run, {"seed": 1}).write_config()
+        with pytest.raises(RunFolderBusy):  # (a resume too, before it cleans or cuts anything)
+            RunFolder(run, {"seed": 1}, resume=True)
+        assert (run / "config.yaml").read_text() == before  # nothing of the holder's was touched
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    # The kernel drops the lock with the killed process: no stale lock.
+    RunFolder(run, {"seed": 2}).write_config()
+    assert "seed: 2" in (run / "config.yaml").read_text()
+    assert (run / ".lock").read_text().strip() == str(os.getpid())
+
+
+def test_the_same_process_keeps_its_lock_across_run_folders_of_one_path(tmp_path):
+    first = RunFolder(tmp_path / "run", {"seed": 0})
+    first.write_config()
+    RunFolder(tmp_path / "run", {"seed": 0}, resume=True).write_config()  # (a run resumed in-process)
+
+
+def test_a_second_study_on_a_busy_folder_exits_2_and_leaves_the_first_alone(tmp_path):
+    cli = [sys.executable, "-c", "import sys; from gats_rl.cli import main; sys.exit(main())", "goldfish",
+           "--out", str(tmp_path / "study"), "study.agents=[dqn]", "study.seeds=1", "study.eval_every=0",
+           "study.workers=1", "logger.progress=false"]
+    first = subprocess.Popen([*cli, "study.steps=3000000"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while not (tmp_path / "study" / "config.yaml").exists():
+            assert time.time() < deadline and first.poll() is None, first.communicate()
+            time.sleep(0.3)
+        second = subprocess.run([*cli, "study.steps=1000"], capture_output=True, text=True, timeout=120)
+        assert second.returncode == 2, second.stderr
+        assert f"is in use by another run (pid {first.pid})" in second.stderr
+        assert first.poll() is None  # still running
+        assert "3000000" in (tmp_path / "study" / "config.yaml").read_text()
+    finally:
+        first.kill()
+        first.wait()
