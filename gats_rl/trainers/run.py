@@ -23,6 +23,7 @@ it, in order:
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -53,6 +54,22 @@ _HELD: dict[str, int] = {}
 
 class RunFolderBusy(FileExistsError):
     """Another process is running in this run folder."""
+
+
+def _drop_inherited_locks() -> None:
+    # A forked child (a collector worker) shares the lock's open file; closing its copy
+    # means the lock goes with the run's own process, even if a worker lingers after it.
+    # (Python opens the lock file non-inheritable, so an exec'd child never holds it.)
+    for fd in _HELD.values():
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+    _HELD.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_drop_inherited_locks)
 
 
 class RunFolder:
@@ -109,8 +126,6 @@ class RunFolder:
         stale lock). A second process on the folder gets :class:`RunFolderBusy`, naming the
         holder's pid. Taken when the folder exists at start and before the first file is
         written; a process that holds it already (a run resumed in-process) keeps it."""
-        import os
-
         try:
             import fcntl
         except ImportError:  # (not on Windows: no lock there)

@@ -72,3 +72,25 @@ def test_a_second_study_on_a_busy_folder_exits_2_and_leaves_the_first_alone(tmp_
     finally:
         first.kill()
         first.wait()
+
+
+def test_a_forked_child_that_outlives_the_run_does_not_keep_its_folder_locked(tmp_path):
+    # (a collector's forked worker that lingers after its run was killed)
+    code = r"""
+import multiprocessing as mp, sys, time
+from gats_rl.trainers.run import RunFolder
+RunFolder(sys.argv[1], {"seed": 0}).write_config()
+child = mp.get_context("fork").Process(target=time.sleep, args=(600,))
+child.start()
+print(child.pid, flush=True)
+time.sleep(600)
+"""
+    proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "run")], stdout=subprocess.PIPE, text=True)
+    child = int(proc.stdout.readline())
+    try:
+        proc.kill()  # the run dies; its forked child lives on
+        proc.wait()
+        os.kill(child, 0)  # (still alive)
+        RunFolder(tmp_path / "run", {"seed": 1}).write_config()
+    finally:
+        os.kill(child, signal.SIGKILL)
