@@ -12,6 +12,21 @@ from gats_rl.config import load_config
 from gats_rl.study import parse_agents, report_study, run_study
 
 
+def _keep_replays(monkeypatch) -> list:
+    """The table engine's ``IndexedEnsembleReplay`` memories, kept for a test to read after a run."""
+    import gats_rl.study.engines as study
+
+    memories = []
+
+    class KeptReplay(study.IndexedEnsembleReplay):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            memories.append(self)
+
+    monkeypatch.setattr(study, "IndexedEnsembleReplay", KeptReplay)
+    return memories
+
+
 def test_parse_agents():
     agents = parse_agents(["dqn", "gats-2", "GATS-1+dyna"])
     assert [(a.name, a.depth, a.dyna) for a in agents] == [("DQN", 0, False), ("GATS-2", 2, False), ("GATS-1+Dyna", 1, True)]
@@ -148,14 +163,7 @@ def test_the_table_engine_feeds_each_dyna_member_its_own_generated_transitions_o
     from gats_rl.envs.factory import goldfish_layout
     from gats_rl.study.tabular import leaf_edge_table
 
-    memories = []
-
-    class KeptReplay(study.IndexedEnsembleReplay):
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, **kwargs)
-            memories.append(self)
-
-    monkeypatch.setattr(study, "IndexedEnsembleReplay", KeptReplay)
+    memories = _keep_replays(monkeypatch)
     steps = 200
     cfg = load_config("goldfish_study_quick", [f"study.steps={steps}", "updates.learning_starts=100000", "study.eval_every=0",
                                                "env.goldfish.width=4", "env.goldfish.height=4",
@@ -323,8 +331,8 @@ def test_uct_agents_run_the_same_study_on_both_engines(tmp_path):
 @pytest.mark.parametrize("reward_on", ["arrival", "departure"])
 def test_deaths_are_credited_to_whoever_moved_the_fish_into_the_shark(reward_on):
     """With epsilon 1 every move is random, so every shark death is an epsilon move's; with
-    epsilon 0 none is. With rewards on departure the fatal move is the one before the last
-    (the last only leaves the shark row)."""
+    epsilon 0 none is; on both engines. (This cannot tell *which* move is credited, since all
+    moves are alike here: the test below, at epsilon 0.5, checks that.)"""
     import gats_rl.study.engines as study
     from gats_rl.study.report import shark_deaths
 
@@ -425,14 +433,7 @@ def test_a_shark_death_credited_to_the_planner_was_the_greedy_move_and_one_off_g
     from gats_rl.envs.factory import goldfish_env
     from gats_rl.study.ensemble import StackedEnsemble
 
-    memories = []
-
-    class KeptReplay(study.IndexedEnsembleReplay):
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, **kwargs)
-            memories.append(self)
-
-    monkeypatch.setattr(study, "IndexedEnsembleReplay", KeptReplay)
+    memories = _keep_replays(monkeypatch)
     steps = 3000
     cfg = load_config("goldfish_study_quick", [f"study.steps={steps}", "study.eval_every=0", "exploration.eps=0.5",
                                                f"env.goldfish.reward_on={reward_on}", f"updates.learning_starts={steps + 1}"])
