@@ -300,6 +300,15 @@ def _tick(step, bar, progress_queue):
             progress_queue.put(1000)
 
 
+def _write_rows(replay, members: torch.Tensor, rows: torch.Tensor, keep: torch.Tensor | None) -> None:
+    """``rows[i]`` to member ``members[i]`` (ascending), in order; with ``keep`` only the kept
+    ones (a tree with fewer leaf edges than ``dyna.num``)."""
+    if keep is None:
+        replay.add_blocks(members, rows)
+    else:
+        replay.add_grouped(members.unsqueeze(-1).expand_as(rows)[keep], rows[keep])
+
+
 class _PendingRows:
     """Rows for an :class:`IndexedEnsembleReplay`, held until the next sample and then
     written with one ``add_blocks`` per member group: each member gets the same rows in
@@ -331,11 +340,9 @@ class _PendingRows:
             flat, valid = zip(*self.generated)
             n, T = self.dyna_ids.numel(), real.shape[1]
             rows = torch.cat([torch.stack(flat, 1), real[self.dyna_ids].unsqueeze(-1)], -1).reshape(n, -1)
-            if valid[0] is None:
-                self.replay.add_blocks(self.dyna_ids, rows)
-            else:  # fewer leaf edges than dyna.num somewhere: the valid ones, still in order
-                keep = torch.cat([torch.stack(valid, 1), torch.ones(n, T, 1, dtype=torch.bool)], -1).reshape(n, -1)
-                self.replay.add_grouped(self.dyna_ids.unsqueeze(-1).expand_as(rows)[keep], rows[keep])
+            keep = None if valid[0] is None else \
+                torch.cat([torch.stack(valid, 1), torch.ones(n, T, 1, dtype=torch.bool)], -1).reshape(n, -1)
+            _write_rows(self.replay, self.dyna_ids, rows, keep)
             if self.plain_ids.numel():
                 self.replay.add_blocks(self.plain_ids, real[self.plain_ids])
         else:
@@ -365,12 +372,7 @@ class _PendingNotebookRows:
         self.replay.add_step_blocks(*(torch.stack(x, 1) for x in zip(*self.steps)))
         if self.generated:
             flat, valid = zip(*self.generated)
-            rows = torch.cat(flat, 1)
-            if valid[0] is None:
-                self.replay.add_blocks(self.dyna_ids, rows)
-            else:  # (see _PendingRows.flush)
-                keep = torch.cat(valid, 1)
-                self.replay.add_grouped(self.dyna_ids.unsqueeze(-1).expand_as(rows)[keep], rows[keep])
+            _write_rows(self.replay, self.dyna_ids, torch.cat(flat, 1), None if valid[0] is None else torch.cat(valid, 1))
         self.steps, self.generated = [], []
 
 
