@@ -138,14 +138,15 @@ LEGACY_FOLDERS = ("buffer", "buffer.old", "buffer.tmp", "generated_buffer", "gen
                   "generated_buffer.tmp")
 
 
-def load_checkpoint(path: str | Path) -> dict:
+def load_checkpoint(path: str | Path, *, mmap: bool = False) -> dict:
     """``torch.load(path, weights_only=True)``: tensors and plain data only, nothing is
-    unpickled. A damaged, foreign or malicious file raises :class:`CheckpointError`."""
+    unpickled. A damaged, foreign or malicious file raises :class:`CheckpointError`.
+    ``mmap``: the tensors are mapped from the file, read only where used."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except Exception as err:  # torch raises UnpicklingError, RuntimeError, EOFError, ... on a bad file
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise CheckpointError(

@@ -65,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "without Dyna-Q, several seeds each trained as one batch; writes the return curves, a table, "
                        "raw CSVs and the e_Q / Proposition 1 plot.")
     p.add_argument("--full", action="store_true", help="the full study (preset goldfish_study) instead of the quick one")
+    p.add_argument("--resume", metavar="RUN", default=None,
+                   help="continue the study in RUN from its groups' checkpoints (its own settings; overrides of "
+                   "study.checkpoint_every and logger.progress only); a finished study's outputs are rewritten")
     p.add_argument("--report", metavar="DIR", default=None,
                    help="redraw the table and figures of a finished study in DIR from its CSV files, without running")
     p.add_argument("--at", type=int, nargs="+", default=None, metavar="STEP",
@@ -187,6 +190,16 @@ def _cmd_goldfish(args) -> int:
     if args.report:
         return _report_goldfish(Path(args.report), at=args.at, seed_index=args.seed_index)
     preset = args.preset or ("goldfish_study" if args.full else "goldfish_study_quick")
+    if args.resume:
+        given = [f for f, v in (("--preset", args.preset), ("--full", args.full), ("--depths", args.depths),
+                                ("--dyna-depths", args.dyna_depths), ("--seeds", args.seeds), ("--steps", args.steps),
+                                ("--out", args.out)) if v not in (None, False)]
+        if given:
+            raise ValueError(f"--resume continues a study with its own settings: drop {', '.join(given)}")
+        args.out = args.resume
+        preset = Path(args.resume) / "config.yaml"
+        if not preset.is_file():
+            raise ValueError(f"--resume {args.resume}: no config.yaml there; is it a Goldfish study's folder?")
     cfg = load_config(preset, args.overrides)
     scfg = cfg["study"]
     agents = [a if isinstance(a, dict) else str(a).lower() for a in scfg["agents"]]
@@ -214,9 +227,16 @@ def _cmd_goldfish(args) -> int:
 
     # Small networks: intra-op threads only add synchronisation (and thrash on a shared machine).
     torch.set_num_threads(1)
+    from gats_rl.study.engines import StudyInterrupted
+
     out = Path(args.out or Path("runs") / f"{Path(preset).stem}-{time.strftime('%Y%m%d-%H%M%S')}")
     print(f"gats-rl goldfish: {len(agents)} agents x {scfg['seeds']} seeds x {scfg['steps']} steps -> {out}", flush=True)
-    result = run_study(cfg, out)
+    try:
+        result = run_study(cfg, out, resume=bool(args.resume))
+    except StudyInterrupted as stop:
+        how = f"resume with: gats-rl goldfish --resume {out}" if stop.saved else "no checkpoint (study.engine: tree)"
+        print(f"gats-rl goldfish: interrupted at step {stop.step:,}; {how}", file=sys.stderr)
+        return 130
     print(result["console_table"])
     print(f"wall time: {result['summary']['wall_s']:.0f} s")
     _print_goldfish_files(out)
@@ -370,6 +390,9 @@ def main(argv: list[str] | None = None) -> int:
                 "collect": _cmd_collect, "gdm": _cmd_gdm, "goldfish": _cmd_goldfish}
     try:
         return commands[args.command](args)
+    except KeyboardInterrupt:
+        print(f"gats-rl {args.command}: interrupted", file=sys.stderr)
+        return 130
     except (ValueError, FileExistsError) as err:
         print(f"gats-rl {args.command}: error: {err}", file=sys.stderr)
         return 2

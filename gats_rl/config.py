@@ -271,12 +271,15 @@ def check_keys(own: dict, base: dict, where: str, extra_keys=()) -> None:
 
 def apply_overrides(cfg: dict, overrides: Iterable[str]) -> dict:
     """Returns a copy of ``cfg`` with ``dotted.key=value`` overrides applied."""
+    from gats_rl.schema import SCHEMA
+
     cfg = copy.deepcopy(cfg)
     for item in overrides:
         if "=" not in item:
             raise ValueError(f"override {item!r} must look like key.sub=value")
         key, raw = item.split("=", 1)
-        add = key.startswith("+")
+        # (a key the schema knows may be set where the preset leaves it to its default)
+        add = key.startswith("+") or key.lstrip("+") in SCHEMA
         parts = key.lstrip("+").split(".")
         node = cfg
         for i, part in enumerate(parts[:-1]):

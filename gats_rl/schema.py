@@ -262,7 +262,10 @@ SCHEMA: dict[str, Any] = {
     "guard.max_abs_critic_loss": Number(0, open_low=True, nullable=True), "guard.max_rollbacks": NONNEG_INT,
     "guard.lr_factor": POS,
     "study.agents": Items(AnyOf((Text(), Mapping()))), "study.seeds": POS_INT, "study.steps": POS_INT, "study.eval_every": NONNEG_INT,
-    "study.smooth": POS_INT, "study.workers": POS_INT, "study.engine": Choice(("table", "tree")),
+    "study.smooth": POS_INT, "study.workers": POS_INT,
+    # Each process group's checkpoint (RUN/checkpoints/group-<i>.pt) every this many steps, and
+    # always at the end (0: at the end only); `gats-rl goldfish --resume RUN` continues from it.
+    "study.checkpoint_every": _d(NONNEG_INT, 250000), "study.engine": Choice(("table", "tree")),
     "study.early_steps": Number(1, integer=True, nullable=True),
     # The authors' notebook's differences from the study's form, one key each (docs/goldfish.md,
     # "The notebook's form"); the first value is the study's, the second the notebook's.

@@ -2,7 +2,7 @@
 authors' notebook's at a time, in both directions, for DQN, GATS-2 and GATS-10.
 
     python tools/goldfish_ablation.py list                       # the runs and their overrides
-    python tools/goldfish_ablation.py run NAME [--steps N] [--out DIR]   # one run (resumable by name)
+    python tools/goldfish_ablation.py run NAME [--steps N] [--out DIR]   # one run (a killed one resumes)
     python tools/goldfish_ablation.py run all  [--steps N] [--out DIR]   # every run not done yet
     python tools/goldfish_ablation.py run NAME --set study.workers=1    # extra overrides for every run
     python tools/goldfish_ablation.py table [--out DIR]          # the table of which difference moves which claim
@@ -54,9 +54,12 @@ def run_one(name: str, out: Path, steps: int | None, extra: list[str] = ()) -> N
     if (folder / "summary.json").exists():
         print(f"{name}: done already ({folder})")
         return
-    cmd = ["gats-rl", "goldfish", "--preset", preset, "--out", str(folder), *overrides]
-    if steps:
-        cmd += ["--steps", str(steps)]
+    if (folder / "config.yaml").exists():  # a killed run: on from its checkpoints, with its own settings
+        cmd = ["gats-rl", "goldfish", "--resume", str(folder)]
+    else:
+        cmd = ["gats-rl", "goldfish", "--preset", preset, "--out", str(folder), *overrides]
+        if steps:
+            cmd += ["--steps", str(steps)]
     print("+", " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True)
 

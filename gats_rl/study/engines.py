@@ -47,7 +47,7 @@ from gats_rl.planners.uct import UCTSettings
 from gats_rl.schema import defaults
 from gats_rl.study.agents import StudyAgent
 from gats_rl.study.ensemble import EnsembleQValues, StackedEnsemble
-from gats_rl.study.ensemble_dqn import EnsembleDQN
+from gats_rl.study.ensemble_dqn import EnsembleDQN, flat_params, load_flat_params
 from gats_rl.study.replay import EnsembleReplay, IndexedEnsembleReplay, NotebookReplay
 from gats_rl.study.tabular import (
     EnumeratedModel,
@@ -61,7 +61,32 @@ from gats_rl.study.tabular import (
 )
 from gats_rl.study.tabular_uct import table_uct
 
-__all__ = ["run_agent", "run_agents", "check_study", "study_form", "ENGINES"]
+__all__ = ["run_agent", "run_agents", "check_study", "study_form", "ENGINES", "StudyInterrupted",
+           "request_stop", "CHECKPOINT_FORMAT"]
+
+#: The version of a study group's checkpoint (:meth:`_Setup.state_dict` and the table
+#: engine's loop state); a checkpoint of another version is refused, not misread.
+CHECKPOINT_FORMAT = 1
+
+
+class StudyInterrupted(KeyboardInterrupt):
+    """The study stopped at a step's end on request (SIGINT), after its checkpoint."""
+
+    def __init__(self, step: int, saved: bool):
+        super().__init__(f"interrupted at step {step}" + (" (checkpoint written)" if saved else ""))
+        self.step, self.saved = step, saved
+
+
+class _Stop:
+    # Set by a SIGINT handler (request_stop), read once per step by the table engine: the
+    # loop stops at a step's end, where its state is whole, writes its checkpoint and raises.
+    asked = False
+
+
+def request_stop(asked: bool = True) -> None:
+    """Asks the running table engine (in this process) to stop at the end of its step,
+    write its checkpoint and raise :class:`StudyInterrupted` (``False``: withdraw it)."""
+    _Stop.asked = asked
 
 
 def _make_env(cfg: dict, batch: int) -> GoldfishEnv:
@@ -159,6 +184,9 @@ class _Setup:
         self.eval_every = int(cfg["study"].get("eval_every", 0) or 0)
         self.batch_size = int(cfg["buffer"]["batch_size"])
         self.eps = float(cfg["exploration"]["eps"])
+        every = cfg["study"].get("checkpoint_every")
+        self.checkpoint_every = int(defaults()["study.checkpoint_every"] if every is None else every)
+        self.wall_before = 0.0  # seconds run before a resume
         cells = self.layout.live_cells()
         self.cells = cells
         q_star = self.layout.q_star(self.gamma)
@@ -170,6 +198,35 @@ class _Setup:
         # At each eval: (step, the members' parameters, their state-visit counts so far [M, S]).
         self.snapshots = []
         self.visits = torch.zeros(self.M * self.layout.num_states, dtype=torch.int64)
+
+    def state_dict(self) -> dict:
+        """The run's state but the engine's loop (plain tensors, lists and numbers): the
+        random streams, the members' and the learner's parameters, and the logs so far."""
+        ends = [torch.cat(x) for x in zip(*self.ends)] if self.ends else None
+        return {"torch_rng": torch.get_rng_state(), "generator": self.gen.get_state(),
+                "params": flat_params(self.ensemble.params), "learner": self.learner.state_dict(),
+                "errors": list(self.errors), "ends": ends,
+                "snapshots": [(st, flat_params(p), v) for st, p, v in self.snapshots],
+                "visits": self.visits.clone(), "model_calls": self.model_calls.clone(), "decisions": self.decisions}
+
+    def load_state_dict(self, state: dict) -> None:
+        torch.set_rng_state(state["torch_rng"])
+        self.gen.set_state(state["generator"])
+        load_flat_params(self.ensemble.params, state["params"])
+        self.learner.load_state_dict(state["learner"])
+        self.errors = [(int(st), list(a), list(b)) for st, a, b in state["errors"]]
+        self.ends = [] if state["ends"] is None else [tuple(state["ends"])]
+        self.snapshots = []
+        for st, flat, visits in state["snapshots"]:
+            params = self.ensemble.frozen_params()
+            load_flat_params(params, flat)
+            self.snapshots.append((int(st), params, visits))
+        if state["visits"].shape != self.visits.shape:
+            raise ValueError(f"saved state-visit counts of shape {tuple(state['visits'].shape)}, "
+                             f"expected {tuple(self.visits.shape)}")
+        self.visits.copy_(state["visits"])
+        self.model_calls.copy_(state["model_calls"])
+        self.decisions = int(state["decisions"])
 
     def uct_settings(self) -> UCTSettings:
         """The UCT agents' settings, bound once: ``planner.uct``'s exploration, c, prior
@@ -275,7 +332,8 @@ def check_study(agents: list[StudyAgent], cfg: dict, engine: str | None = None) 
 
 
 def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = True,
-               progress_queue=None, engine: str | None = None) -> list[dict]:
+               progress_queue=None, engine: str | None = None, resume: dict | None = None,
+               checkpoint=None) -> list[dict]:
     """Trains every agent for every seed in one batch of ``len(agents) * len(seeds)``
     members (member ``m`` is agent ``m // K``, seed ``seeds[m % K]``; the same seed
     gives every agent the same initial Q). One search per step plans for all members,
@@ -284,13 +342,35 @@ def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = T
     ``engine`` (default ``cfg["study"]["engine"]``, else ``"table"``): ``"table"`` plans
     by :func:`~gats_rl.study.tabular.table_search` over the true model's transition
     table, recomputed only when Q changes; ``"tree"`` is the reference, a
-    :class:`TreeSearchPolicy` on ``TrueModelEnv`` and ``GoldfishEnv.step`` at every step."""
+    :class:`TreeSearchPolicy` on ``TrueModelEnv`` and ``GoldfishEnv.step`` at every step.
+
+    ``checkpoint``: a callable the table engine gives its whole state (a dict of plain
+    tensors, lists and numbers) every ``study.checkpoint_every`` steps, at the end, and when
+    stopped by :func:`request_stop`; ``resume``: such a state, to continue from (the result
+    is the uninterrupted run's, bit for bit). The tree engine writes no checkpoints."""
     engine = check_study(agents, cfg, engine)
+    if resume is not None and engine != "table":
+        raise ValueError("a study resumes on study.engine: table only (the tree engine writes no checkpoints)")
     setup = _Setup(agents, cfg, seeds)
-    run = _run_table if engine == "table" else _run_tree
-    t0 = time.perf_counter()
-    run(setup, progress, progress_queue)
-    return setup.results(time.perf_counter() - t0)
+    setup.t0 = time.perf_counter()
+    if engine == "table":
+        _run_table(setup, progress, progress_queue, resume, checkpoint)
+    else:
+        _run_tree(setup, progress, progress_queue)
+    return setup.results(setup.wall_before + time.perf_counter() - setup.t0)
+
+
+def _check_resume_state(state: dict, setup: _Setup) -> None:
+    if state.get("format") != CHECKPOINT_FORMAT or state.get("engine") != "table":
+        raise ValueError(f"a study checkpoint of format {state.get('format')!r} / engine {state.get('engine')!r}; "
+                         f"this version reads format {CHECKPOINT_FORMAT} / engine 'table'")
+    step = state.get("step")
+    if not isinstance(step, int) or not 0 <= step <= setup.steps:
+        raise ValueError(f"a study checkpoint at step {step!r}, outside this run's 0..{setup.steps}")
+    for key, value in state["loop"].items():
+        if value.shape != (setup.M,):
+            raise ValueError(f"a study checkpoint whose {key} has shape {tuple(value.shape)}: it was written "
+                             f"for another number of members than {setup.M}")
 
 
 def _tick(step, bar, progress_queue):
@@ -376,7 +456,7 @@ class _PendingNotebookRows:
         self.steps, self.generated = [], []
 
 
-def _run_table(setup: _Setup, progress, progress_queue):
+def _run_table(setup: _Setup, progress, progress_queue, resume=None, checkpoint=None):
     """The fast engine: the true model as a table, the plan of every state and member
     as one table of Xi, the real env stepped through the same table, and a compact
     replay memory; all plain tensors."""
@@ -452,9 +532,33 @@ def _run_table(setup: _Setup, progress, progress_queue):
 
     visits, visit_base, ones = setup.visits, member * S, torch.ones(M, dtype=torch.int64)
     arrival, last_explore = layout.reward_on == "arrival", torch.zeros(M, dtype=torch.bool)
+    done_steps = 0
+
+    def save(step):
+        # Pending rows first: flushed early they land where they would have (_PendingRows).
+        if pending is not None:
+            pending.flush()
+        checkpoint({"format": CHECKPOINT_FORMAT, "engine": "table", "step": step, "finished": step == setup.steps,
+                    "wall_s": setup.wall_before + time.perf_counter() - setup.t0, "setup": setup.state_dict(),
+                    "replay": replay.state_dict(),
+                    "loop": {"idx": idx, "ep_len": ep_len, "running": running, "last_explore": last_explore}})
+
+    if resume is not None:
+        _check_resume_state(resume, setup)
+        setup.load_state_dict(resume["setup"])
+        replay.load_state_dict(resume["replay"])
+        loop = resume["loop"]
+        idx, ep_len = loop["idx"].clone(), loop["ep_len"].clone()
+        running, last_explore = loop["running"].clone(), loop["last_explore"].clone()
+        done_steps, setup.wall_before = resume["step"], float(resume["wall_s"])
+    every = setup.checkpoint_every if checkpoint is not None else 0
     bar = setup.bar(progress)
-    plan()
-    for step in range(1, setup.steps + 1):
+    if done_steps:
+        bar.update(done_steps - done_steps % 1000)
+        if progress_queue is not None:
+            progress_queue.put(done_steps - done_steps % 1000)
+    plan()  # (after a resume: the plan of the restored Q, which the last update left)
+    for step in range(done_steps + 1, setup.steps + 1):
         action = greedy[member, idx]
         if random_ties:  # among the exactly tied best actions (full-tree members)
             action = torch.where(full_tree, random_among_ties(xi[member, idx], gen), action)
@@ -511,8 +615,17 @@ def _run_table(setup: _Setup, progress, progress_queue):
             measure(step)
             setup.snapshot(step)
         _tick(step, bar, progress_queue)
+        if _Stop.asked:
+            if checkpoint is not None:
+                save(step)
+            bar.close()
+            raise StudyInterrupted(step, checkpoint is not None)
+        if every and step % every == 0 and step < setup.steps:
+            save(step)
     if pending is not None:
         pending.flush()
+    if checkpoint is not None and (resume is None or not resume["finished"]):
+        save(setup.steps)
     bar.close()
 
 

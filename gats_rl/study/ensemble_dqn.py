@@ -9,7 +9,7 @@ from torch import nn
 
 from gats_rl.study.ensemble import StackedEnsemble
 
-__all__ = ["EnsembleDQN"]
+__all__ = ["EnsembleDQN", "flat_params", "load_flat_params"]
 
 
 class EnsembleDQN:
@@ -140,3 +140,36 @@ class EnsembleDQN:
 
     def sync_target(self) -> None:
         self.target = self.ensemble.frozen_params()
+
+    def state_dict(self) -> dict:
+        """The learner's state as plain tensors (``torch.load(weights_only=True)`` reads it):
+        the target's parameters, the hand-written step's momentum and the optimiser's state.
+        The members' own parameters are the ensemble's (:func:`flat_params`)."""
+        return {"target": flat_params(self.target), "momentum": None if self._bufs is None else
+                [b.clone() for b in self._bufs], "optim": self.opt.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        target = self.ensemble.frozen_params()  # (the structure; the values are the saved ones)
+        load_flat_params(target, state["target"])
+        self.target = target
+        self._bufs = None if state["momentum"] is None else [b.clone() for b in state["momentum"]]
+        self.opt.load_state_dict(state["optim"])
+
+
+def flat_params(params) -> dict:
+    """``{"<layer>.<name>": tensor}``: a stacked parameter tensordict as plain tensors."""
+    return {".".join(k): v.detach().clone() for k, v in params.items(True, True)}
+
+
+@torch.no_grad()
+def load_flat_params(params, flat: dict) -> None:
+    """:func:`flat_params`'s tensors copied into ``params`` in place (whose leaves stay the same
+    tensors: the ensemble's cached views of them stay valid); every key and shape must match."""
+    own = {".".join(k): v for k, v in params.items(True, True)}
+    if set(own) != set(flat):
+        raise ValueError(f"saved parameters {sorted(flat)} do not match the network's {sorted(own)}")
+    for key, value in flat.items():
+        if own[key].shape != value.shape:
+            raise ValueError(f"saved parameter {key} has shape {tuple(value.shape)}, the network's is "
+                             f"{tuple(own[key].shape)}")
+        own[key].copy_(value)

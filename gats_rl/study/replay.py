@@ -112,6 +112,26 @@ class IndexedEnsembleReplay:
         self.ptr[member] = (self.ptr[member] + c) % self.capacity[member]
         self.size[member] = torch.minimum(self.size[member] + c, self.capacity[member])
 
+    def state_dict(self) -> dict:
+        """What is stored (each member's first ``size`` rows of its region: a region fills
+        from its start and wraps only once full), with the pointers; a checkpoint early in a
+        run is small."""
+        idx = torch.cat([torch.arange(int(o), int(o) + int(n)) for o, n in zip(self.offset, self.size)])
+        return {"capacity": self.capacity.clone(), "rows": self.flat[idx].clone(), "ptr": self.ptr.clone(),
+                "size": self.size.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if not torch.equal(state["capacity"], self.capacity):
+            raise ValueError(f"saved replay capacities {state['capacity'].tolist()} differ from "
+                             f"{self.capacity.tolist()}")
+        size = state["size"]
+        if int(size.sum()) != state["rows"].numel() or bool((size > self.capacity).any()):
+            raise ValueError("saved replay is inconsistent: its sizes do not match its rows")
+        idx = torch.cat([torch.arange(int(o), int(o) + int(n)) for o, n in zip(self.offset, size)])
+        self.flat.zero_()
+        self.flat[idx] = state["rows"].to(self.flat.dtype)
+        self.ptr, self.size = state["ptr"].clone(), size.clone()
+
     def rows(self, idx):
         """``(state, action, next_state, reward, terminated)`` of stored rows ``idx``."""
         f = self.flat[idx].long()
@@ -171,6 +191,30 @@ class NotebookReplay:
     def nbytes(self) -> int:
         extra = self.generated.nbytes if self.generated is not None else 0
         return self.states.numel() * self.states.element_size() + self.flat.numel() * self.flat.element_size() + extra
+
+    def state_dict(self) -> dict:
+        """What is stored so far (the filled columns of ``states`` and of the step rows), with
+        the generated store's own."""
+        rows, steps = int(self.num_rows.max()), int(self.size.max())
+        return {"states": self.states[:, :rows].clone(), "steps": self.flat[:, :steps].clone(),
+                "num_rows": self.num_rows.clone(), "size": self.size.clone(),
+                "generated": None if self.generated is None else self.generated.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if (state["generated"] is None) != (self.generated is None):
+            raise ValueError("saved replay and this one differ in holding generated transitions")
+        rows, steps = state["states"].shape[1], state["steps"].shape[1]
+        if state["states"].shape[0] != self.K or rows > self.state_cap or steps > self.flat.shape[1]:
+            raise ValueError(f"saved replay of shape {tuple(state['states'].shape)} does not fit "
+                             f"{self.K} members x {self.steps} steps")
+        self.states.zero_()
+        self.states[:, 0] = self.start_row
+        self.states[:, :rows] = state["states"].to(self.states.dtype)
+        self.flat.zero_()
+        self.flat[:, :steps] = state["steps"].to(self.flat.dtype)
+        self.num_rows, self.size = state["num_rows"].clone(), state["size"].clone()
+        if self.generated is not None:
+            self.generated.load_state_dict(state["generated"])
 
     def add_steps(self, state, action, next_state, episode_over) -> None:
         """One real step per member (``[K]`` each): its true state row and action, the row of

@@ -7,8 +7,8 @@ folders (one atomic state: :func:`gats_rl.checkpoint.save_run_state`), the logge
 files under ``logs/`` and the job's outputs. :class:`RunFolder` is what a job does with
 it, in order:
 
-1. ``RunFolder(path, cfg, resume=...)``: a new run refuses a folder that holds a
-   checkpoint; a resumed one loads ``checkpoint.pt`` (``weights_only=True``), removes
+1. ``RunFolder(path, cfg, resume=...)``: a new run refuses a folder that holds
+   anything (a checkpoint, a config, logs); a resumed one loads ``checkpoint.pt`` (``weights_only=True``), removes
    what a killed save left behind, brings the checkpoint's config up to the current
    schema and refuses settings that changed, except ``mutable`` ones
    (:attr:`RunFolder.state`);
@@ -102,6 +102,13 @@ class RunFolder:
             raise ValueError(f"--resume: {self.path} holds no checkpoint.pt")
         if not resume and ckpt.exists():
             raise FileExistsError(f"{self.path} already holds a checkpoint; resume it or choose another run dir")
+        used = sorted(p.name for p in self.path.iterdir() if p.name != ".lock") if self.path.is_dir() else []
+        if not resume and used:
+            # A new run into an old folder would log its steps after the old ones, and mix its
+            # outputs with theirs.
+            shown = ", ".join(used[:4]) + (f" and {len(used) - 4} more" if len(used) > 4 else "")
+            raise FileExistsError(f"{self.path} is a used run folder (it holds {shown}): resume that run, "
+                                  f"or choose another run dir (or empty this one)")
         if resume and ckpt.exists():
             state = load_checkpoint(ckpt)
             clean_run_dir(self.path, keep=state.get("folders"))  # what a killed save left behind

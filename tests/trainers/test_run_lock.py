@@ -42,10 +42,28 @@ def test_a_second_process_on_a_busy_run_folder_refuses_naming_the_holder(tmp_pat
     finally:
         holder.send_signal(signal.SIGKILL)
         holder.wait()
-    # The kernel drops the lock with the killed process: no stale lock.
-    RunFolder(run, {"seed": 2}).write_config()
+    # The kernel drops the lock with the killed process: no stale lock (the used folder is
+    # resumed: a new run refuses it).
+    with pytest.raises(FileExistsError, match="is a used run folder"):
+        RunFolder(run, {"seed": 2})
+    RunFolder(run, {"seed": 2}, resume=True).write_config()
     assert "seed: 2" in (run / "config.yaml").read_text()
     assert (run / ".lock").read_text().strip() == str(os.getpid())
+
+
+def test_a_new_run_refuses_a_used_folder_and_leaves_it_as_it_was(tmp_path):
+    # A run killed before its first checkpoint: a config and logs, no checkpoint.pt.
+    run = tmp_path / "run"
+    RunFolder(run, {"seed": 0}).write_config()
+    (run / "logs").mkdir()
+    (run / "logs" / "reward.csv").write_text("1,0.5\n2,0.25\n")
+    before = {p.name: p.read_bytes() for p in run.rglob("*") if p.is_file() and p.name != ".lock"}
+    with pytest.raises(FileExistsError, match=r"is a used run folder \(it holds config.yaml, logs\): resume"):
+        RunFolder(run, {"seed": 1})
+    assert {p.name: p.read_bytes() for p in run.rglob("*") if p.is_file() and p.name != ".lock"} == before
+    RunFolder(tmp_path / "empty", {"seed": 1}).write_config()  # (an empty folder is not a used one)
+    (tmp_path / "empty2").mkdir()
+    RunFolder(tmp_path / "empty2", {"seed": 1}).write_config()
 
 
 def test_the_same_process_keeps_its_lock_across_run_folders_of_one_path(tmp_path):
@@ -91,6 +109,6 @@ time.sleep(600)
         proc.kill()  # the run dies; its forked child lives on
         proc.wait()
         os.kill(child, 0)  # (still alive)
-        RunFolder(tmp_path / "run", {"seed": 1}).write_config()
+        RunFolder(tmp_path / "run", {"seed": 1}, resume=True).write_config()
     finally:
         os.kill(child, signal.SIGKILL)
