@@ -41,6 +41,8 @@ __all__ = [
     "truncate_scalar_logs",
     "crash_point",
     "portable_paths",
+    "check_inside",
+    "check_state_folders",
 ]
 
 
@@ -98,6 +100,7 @@ def atomic_save(obj: Any, path: str | Path) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    _fsync_dir(path.parent)  # (the rename itself on disk: a power cut keeps the new file)
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
@@ -133,6 +136,39 @@ def state_folder(run_dir: str | Path, state: dict, name: str) -> Path | None:
     return path
 
 
+def check_inside(run_dir: str | Path) -> None:
+    """Raises :class:`CheckpointError` if anything in the run folder ``run_dir`` is a symbolic
+    link: a resume deletes stale state versions and cuts logs back, and must only ever touch
+    the run's own files, never a link's target. Called before anything is read, cleaned or cut."""
+    run = Path(run_dir)
+    if not run.is_dir():
+        return
+    for root, dirs, files in os.walk(run, followlinks=False):
+        for name in [*dirs, *files]:
+            path = Path(root) / name
+            if path.is_symlink():
+                raise CheckpointError(f"{path} is a symbolic link (to {os.readlink(path)}): every part of a run "
+                                      f"folder must lie inside it, since a resume deletes and cuts back its own "
+                                      f"files; put the folder itself there instead of the link")
+
+
+def check_state_folders(run_dir: str | Path, state: dict) -> None:
+    """Every folder a checkpoint names is a version folder inside ``RUN/state/`` that exists,
+    checked before any cleanup (which keeps only the named versions): a crafted or damaged
+    checkpoint is refused before it can get the real state deleted."""
+    run = Path(run_dir)
+    folders = state.get("folders") or {}
+    if not isinstance(folders, dict):
+        raise CheckpointError(f"checkpoint {run / 'checkpoint.pt'} is damaged: its folders are a "
+                              f"{type(folders).__name__}, not a mapping")
+    for name in folders:
+        path = state_folder(run, state, name)
+        rel = Path(str(folders[name]))
+        if len(rel.parts) != 3 or not path.exists():
+            raise CheckpointError(f"checkpoint {run / 'checkpoint.pt'} names {str(rel)!r} for its {name}, which is not "
+                                  f"an existing {STATE_DIR}/<version>/{name}; nothing was removed")
+
+
 #: Folders of runs written before checkpoints had versions (removed by the first new save).
 LEGACY_FOLDERS = ("buffer", "buffer.old", "buffer.tmp", "generated_buffer", "generated_buffer.old",
                   "generated_buffer.tmp")
@@ -143,6 +179,9 @@ def load_checkpoint(path: str | Path, *, mmap: bool = False) -> dict:
     unpickled. A damaged, foreign or malicious file raises :class:`CheckpointError`.
     ``mmap``: the tensors are mapped from the file, read only where used."""
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a folder, not a checkpoint file (a run folder's is "
+                              f"RUN/checkpoint.pt)")
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
@@ -173,12 +212,24 @@ def save_run_state(run_dir: str | Path, state: dict, folders: dict | None = None
             crash_point(f"before_folder:{name}")
             write(version / name)
             written[name] = f"{STATE_DIR}/{tag}/{name}"
-        _fsync_dir(version)
+        _fsync_tree(version)  # every file and folder of the new version on disk ...
+        _fsync_dir(version.parent)
     crash_point("before_checkpoint")
     atomic_save({**state, "folders": written}, run / "checkpoint.pt")
     crash_point("after_checkpoint")
-    clean_run_dir(run, keep=written)
+    clean_run_dir(run, keep=written)  # ... and the checkpoint naming it, before the old one goes
     return written
+
+
+def _fsync_tree(folder: Path) -> None:
+    for root, _dirs, files in os.walk(folder):
+        for name in files:
+            fd = os.open(os.path.join(root, name), os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        _fsync_dir(Path(root))
 
 
 def _fsync_dir(path: Path) -> None:

@@ -84,6 +84,45 @@ def test_save_run_state_keeps_one_complete_version_and_cleans_leftovers(tmp_path
     assert [p.name for p in (run / "state").iterdir()] == [versions[0].name]
 
 
+def test_a_save_is_on_disk_before_the_old_version_goes(tmp_path, monkeypatch):
+    # Every file and folder of the new version, the checkpoint and the run folder's entry
+    # for it are fsynced before the old version is removed (a power cut then keeps one
+    # complete state, not a checkpoint naming unwritten files).
+    import shutil
+
+    import gats_rl.checkpoint as ckpt
+
+    run = tmp_path / "run"
+    save_run_state(run, {"i": 0}, {"buffer": lambda d: (d.mkdir(), (d / "x.json").write_text("0"))})
+    old = next((run / "state").iterdir())
+    events = []
+    real_fsync, real_rmtree = os.fsync, shutil.rmtree
+    monkeypatch.setattr(os, "fsync", lambda fd: (events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}"))),
+                                                 real_fsync(fd))[1])
+    monkeypatch.setattr(ckpt.shutil, "rmtree", lambda p, **kw: (events.append(("rmtree", str(p))), real_rmtree(p, **kw))[1])
+
+    def write(d):
+        d.mkdir()
+        (d / "a.memmap").write_bytes(b"1" * 8)
+        (d / "sub").mkdir()
+        (d / "sub" / "b.json").write_text("{}")
+
+    folders = save_run_state(run, {"i": 1}, {"buffer": write})
+    new = run / folders["buffer"]
+    removed = events.index(("rmtree", str(old)))
+    synced = {path for kind, path in events[:removed] if kind == "fsync"}
+    for path in (new / "a.memmap", new / "sub" / "b.json", new / "sub", new, new.parent, run):
+        assert str(path.resolve()) in synced, path
+    # (the checkpoint is synced as its temporary file, before the rename that makes it checkpoint.pt)
+    assert any(p.startswith(str((run / "checkpoint.pt.").resolve())) and p.endswith(".tmp") for p in synced)
+
+
+def test_a_checkpoint_that_is_a_folder_is_named_as_one(tmp_path):
+    (tmp_path / "ckpt").mkdir()
+    with pytest.raises(CheckpointError, match="is a folder, not a checkpoint file"):
+        load_checkpoint(tmp_path / "ckpt")
+
+
 def test_truncate_scalar_logs_drops_rows_past_the_step(tmp_path):
     log = tmp_path / "logs" / "scalars" / "train" / "loss.csv"
     log.parent.mkdir(parents=True)

@@ -34,6 +34,8 @@ from torchrl.record.loggers import get_logger
 from gats_rl.checkpoint import (
     atomic_write_text,
     check_config_compatible,
+    check_inside,
+    check_state_folders,
     clean_run_dir,
     load_checkpoint,
     portable_paths,
@@ -98,6 +100,7 @@ class RunFolder:
         ckpt = self.checkpoint_path
         if self.path.exists():  # (before anything in it is read, cleaned or cut back)
             self.lock()
+            check_inside(self.path)
         if resume and require_checkpoint and not ckpt.exists():
             raise ValueError(f"--resume: {self.path} holds no checkpoint.pt")
         if not resume and ckpt.exists():
@@ -111,6 +114,7 @@ class RunFolder:
                                   f"or choose another run dir (or empty this one)")
         if resume and ckpt.exists():
             state = load_checkpoint(ckpt)
+            check_state_folders(self.path, state)
             clean_run_dir(self.path, keep=state.get("folders"))  # what a killed save left behind
             state["config"] = migrate_config(state["config"])
             check_config_compatible(state["config"], cfg, mutable=tuple(mutable), added=absent_values())
@@ -177,6 +181,7 @@ class RunFolder:
     def save(self, state: dict, folders: dict[str, Callable[[Path], None]] | None = None) -> None:
         """``checkpoint.pt`` holding ``state``, with ``folders`` (name -> writer) as one atomic state."""
         self.lock()
+        check_inside(self.path)  # (a link planted while the run ran: its old versions are not removed through it)
         save_run_state(self.path, state, folders)
 
     # ------------------------------------------------------------------ files
