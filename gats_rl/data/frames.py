@@ -16,7 +16,7 @@ from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_type
 from tqdm.auto import tqdm
 
-from gats_rl.data.persist import load_buffer, save_buffer
+from gats_rl.data.persist import check_memmaps, check_plain_data, load_buffer, save_buffer
 from gats_rl.data.replay import make_replay_buffer
 
 __all__ = ["collect_frames", "load_frame_buffer", "STORED_KEYS"]
@@ -177,6 +177,32 @@ def _read_metadata(data_dir: Path) -> dict:
     return meta
 
 
+def _check_frame_files(data_dir: Path, meta: dict, what: str) -> None:
+    """The frames' memmaps against ``metadata.json``: as many rows as its ``frames``, frames
+    as uint8 and actions as int64, and every stored action below its ``num_actions`` (read
+    through a read-only map). Raises ``ValueError``; nothing is written."""
+    import numpy as np
+    import torch
+
+    storage = data_dir / BUFFER_DIR / "storage"
+    if not storage.is_dir():
+        raise ValueError(f"{what}: no {BUFFER_DIR}/storage folder; is it a `gats-rl collect` folder?")
+    found = check_memmaps(storage, what, dtypes={"pixels": torch.uint8, "next/pixels_newest": torch.uint8,
+                                                 "action": torch.int64})
+    if "action" not in found:
+        raise ValueError(f"{what}: its buffer stores no actions")
+    shape, _, file = found["action"]
+    if shape[0] != int(meta["frames"]):
+        raise ValueError(f"{what}: its buffer has room for {shape[0]} transitions, metadata.json says "
+                         f"frames: {meta['frames']}")
+    actions = np.memmap(file, dtype=np.int64, mode="r", shape=tuple(shape))
+    low, high = (int(actions.min()), int(actions.max())) if actions.size else (0, 0)
+    del actions
+    if low < 0 or high >= int(meta["num_actions"]):
+        raise ValueError(f"{what}: it stores actions {low}..{high}, but metadata.json says num_actions: "
+                         f"{meta['num_actions']} (actions 0..{int(meta['num_actions']) - 1})")
+
+
 def load_frame_buffer(data_dir: str | Path, batch_size: int = 1):
     """Reopens what :func:`collect_frames` wrote: ``(replay_buffer, metadata)``.
 
@@ -187,8 +213,12 @@ def load_frame_buffer(data_dir: str | Path, batch_size: int = 1):
     meta = _read_metadata(data_dir)
     rb = make_replay_buffer(int(meta["frames"]), batch_size, storage="memmap",
                             scratch_dir=data_dir / BUFFER_DIR / "storage", pixel_key="pixels")
-    # Plain data only: memmaps and JSON, checked before anything is read.
-    load_buffer(rb, data_dir / BUFFER_DIR, f"the frames in data folder {str(data_dir)!r}")
+    # Plain data only: memmaps and JSON, checked before anything is read; then every memmap
+    # against its metadata and the folder's, before TorchRL's loader maps them.
+    what = f"the frames in data folder {str(data_dir)!r}"
+    check_plain_data(data_dir / BUFFER_DIR, what)
+    _check_frame_files(data_dir, meta, what)
+    load_buffer(rb, data_dir / BUFFER_DIR, what)
     if len(rb) != int(meta["frames"]):
         raise ValueError(f"{data_dir}: the buffer holds {len(rb)} transitions, metadata says {meta['frames']}")
     return rb, meta

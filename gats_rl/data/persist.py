@@ -17,7 +17,7 @@ from pathlib import Path
 
 from torchrl.data import ReplayBuffer
 
-__all__ = ["UnsafeDataError", "check_plain_data", "save_buffer", "load_buffer", "PLAIN_SUFFIXES"]
+__all__ = ["UnsafeDataError", "check_plain_data", "check_memmaps", "save_buffer", "load_buffer", "PLAIN_SUFFIXES"]
 
 #: The only kinds of file read from a buffer folder.
 PLAIN_SUFFIXES = (".memmap", ".json")
@@ -54,6 +54,54 @@ def check_plain_data(path: str | Path, what: str = "buffer folder") -> Path:
     return path
 
 
+def check_memmaps(storage_dir: str | Path, what: str = "buffer folder", dtypes: dict | None = None) -> dict:
+    """Checks every tensor a saved storage's ``meta.json`` files describe against its
+    ``.memmap`` file before anything maps it: a known torch dtype, the same leading size
+    for all, and a file of exactly ``prod(shape) * itemsize`` bytes. TorchRL's loader maps
+    the files read-write at the size the metadata says, so a truncated file (or an edited
+    dtype or shape) would be grown on disk and read as zeros; here it is a ``ValueError``
+    naming the file, and the file is left byte for byte as it was. ``dtypes``: required
+    dtypes by key (``"next/pixels"``). Returns ``{key: (shape, dtype, file)}``."""
+    import math
+
+    import torch
+
+    root = Path(storage_dir)
+    found, rows = {}, set()
+    for meta_file in sorted(root.rglob("meta.json")):
+        try:
+            meta = json.loads(meta_file.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise ValueError(f"{what}: {meta_file} is not readable JSON ({err})") from None
+        if not isinstance(meta, dict):
+            raise ValueError(f"{what}: {meta_file} is not a tensordict's metadata")
+        for key, entry in meta.items():
+            if not isinstance(entry, dict) or "dtype" not in entry:
+                continue
+            rel = (meta_file.parent / key).relative_to(root).as_posix()
+            name = str(entry.get("dtype"))
+            dtype = getattr(torch, name.removeprefix("torch."), None) if name.startswith("torch.") else None
+            shape = entry.get("shape")
+            if not isinstance(dtype, torch.dtype) or not isinstance(shape, list) or not all(
+                    isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape) or not shape:
+                raise ValueError(f"{what}: {meta_file} describes {key!r} as {name} of shape {shape!r}, which is not "
+                                 f"a tensor a replay buffer stores")
+            if dtypes and rel in dtypes and dtype != dtypes[rel]:
+                raise ValueError(f"{what}: {meta_file} says {key!r} is {name}; it must be {dtypes[rel]}")
+            file = meta_file.parent / f"{key}.memmap"
+            expected = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+            size = file.stat().st_size if file.is_file() else None
+            if size != expected:
+                has = "missing" if size is None else f"{size:,} bytes"
+                raise ValueError(f"{what}: {file} is {has}, but {meta_file} says {key!r} is {name} of shape {shape} "
+                                 f"({expected:,} bytes); the file was left as it is")
+            rows.add(shape[0])
+            found[rel] = (shape, dtype, file)
+    if len(rows) > 1:
+        raise ValueError(f"{what}: its tensors have different numbers of rows {sorted(rows)} in their metadata")
+    return found
+
+
 def save_buffer(buffer: ReplayBuffer, path: str | Path) -> None:
     """TorchRL's ``dumps`` of ``buffer`` to ``path``, left as plain data only."""
     path = Path(path)
@@ -74,6 +122,7 @@ def load_buffer(buffer: ReplayBuffer, path: str | Path, what: str = "buffer fold
         raise ValueError(f"{what} {str(path)!r} is not a saved replay buffer (no storage/storage_metadata.json "
                          f"and buffer_metadata.json)")
     path = path.absolute()
+    check_memmaps(path / "storage", what)  # (before TorchRL's loader maps, and may resize, the files)
     # The components' own loaders read only JSON and memmaps (no pickle file can exist here).
     buffer._storage.loads(path / "storage")
     if (path / "sampler").exists():
