@@ -384,14 +384,26 @@ def _cmd_gdm(args) -> int:
     return 0
 
 
+def _resume_command(args, run_dir, argv) -> str:
+    if args.command == "gdm":  # (the data folders again, and --resume)
+        return " ".join(["gats-rl", *[a for a in argv if a != "--resume"], "--resume"])
+    return f"gats-rl {args.command} --resume {run_dir}"
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     commands = {"dqn": _cmd_dqn, "gats": _cmd_gats, "presets": _cmd_presets, "atari-info": _cmd_atari_info,
                 "collect": _cmd_collect, "gdm": _cmd_gdm, "goldfish": _cmd_goldfish}
     try:
         return commands[args.command](args)
-    except KeyboardInterrupt:
-        print(f"gats-rl {args.command}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as stop:
+        from gats_rl.trainers.run import RunInterrupted
+
+        if isinstance(stop, RunInterrupted):
+            print(f"gats-rl {args.command}: interrupted at {stop.at}; checkpoint written; resume with: "
+                  f"{_resume_command(args, stop.run_dir, sys.argv[1:] if argv is None else argv)}", file=sys.stderr)
+        else:
+            print(f"gats-rl {args.command}: interrupted", file=sys.stderr)
         return 130
     except (ValueError, FileExistsError) as err:
         print(f"gats-rl {args.command}: error: {err}", file=sys.stderr)

@@ -302,3 +302,34 @@ def test_state_folder_and_recover_dir(tmp_path):
     (run / "buf.old").mkdir()
     recover_dir(run / "buf")
     assert (run / "buf.old").is_dir()  # both exist: the current one wins, the old one stays for clean-up
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX signals")
+def test_sigint_stops_a_run_with_a_checkpoint_and_a_resume_line(tmp_path):
+    """SIGINT in the middle of a `gats-rl dqn` run: a checkpoint at the batch's end, one line
+    naming the resume command, exit status 130, no traceback; the run then resumes from it."""
+    import signal
+    import time
+
+    run = tmp_path / "run"
+    args = [a for a in KILL_RUN if not a.startswith("collector.total_frames")] + ["collector.total_frames=10000000"]
+    proc = subprocess.Popen([sys.executable, "-m", "gats_rl.cli", "dqn", "--run-dir", str(run), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.time() + 120
+    while time.time() < deadline and not list((run / "logs").rglob("*.csv")):
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.1)
+    time.sleep(1.0)  # (training, past its first batches)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "Traceback" not in err
+    line = [x for x in err.splitlines() if "interrupted at frame" in x]
+    assert len(line) == 1 and line[0].endswith(f"checkpoint written; resume with: gats-rl dqn --resume {run}"), err
+    frames = load_checkpoint(run / "checkpoint.pt")["counters"]["frames"]
+    assert f"interrupted at frame {frames:,};" in line[0] and frames > 0
+    # On from that checkpoint to a nearby end (the total may be extended or cut at a resume).
+    res = _cli(["dqn", "--resume", str(run), f"collector.total_frames={frames + 128}"])
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert load_checkpoint(run / "checkpoint.pt")["counters"]["frames"] == frames + 128

@@ -11,6 +11,7 @@ in :mod:`gats_rl.world_model.evaluate`.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import sys
 import time
@@ -31,7 +32,7 @@ from gats_rl.models import (
     gdm_rollout,
 )
 from gats_rl.schema import validate_config
-from gats_rl.trainers.run import RunFolder
+from gats_rl.trainers.run import RunFolder, RunInterrupted, stop_on_sigint
 from gats_rl.world_model.learner import WorldModelLearner
 from gats_rl.world_model.plots import plot_training_curves, real_fake_grid
 
@@ -274,7 +275,9 @@ class GDMTrainer:
                    disable=not lg.get("progress", True), mininterval=0.1 if sys.stderr.isatty() else 30.0)
         acc: dict[str, list[float]] = {}
         t0, wall0 = time.time(), self.counters["wall_time"]
+        scope = contextlib.ExitStack()
         try:
+            stop = scope.enter_context(stop_on_sigint())
             while self.counters["iteration"] < total:
                 t_it = time.time()
                 out, rp_out, reason = self.train_step()
@@ -309,7 +312,11 @@ class GDMTrainer:
                     self.save()
                     self.good = self.snapshot()
                     self.counters["last_good_iteration"] = it
+                if stop.asked:  # SIGINT: a checkpoint at this iteration's end, then stop
+                    self.save()
+                    raise RunInterrupted(self.run_dir, f"iteration {it:,}")
         finally:
+            scope.close()
             bar.close()
         summary = self.summary()
         self.run.write_json("summary.json", summary, ("run_dir", "data", "test_data"))

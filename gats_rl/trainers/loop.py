@@ -47,6 +47,7 @@ step is ``frame_skip`` = 4 emulator frames).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import sys
 import time
@@ -88,7 +89,7 @@ from gats_rl.trainers.collectors import (
     label_workers,
     make_collector,
 )
-from gats_rl.trainers.run import RunFolder
+from gats_rl.trainers.run import RunFolder, RunInterrupted, stop_on_sigint
 from gats_rl.value.dqn import DQNLearner, make_q_network
 
 __all__ = ["GATSParts", "build_parts", "GATSTrainer", "DQNTrainer", "train", "TrainingInterrupted",
@@ -471,7 +472,9 @@ class GATSTrainer:
                    mininterval=0.1 if sys.stderr.isatty() else 30.0, disable=not logger_cfg["progress"],
                    desc=logger_cfg.get("exp_name", "dqn"))
         t_start, wall0 = time.time(), self.counters["wall_time"]
+        scope = contextlib.ExitStack()
         try:
+            stop = scope.enter_context(stop_on_sigint())
             t_batch = time.time()
             for data in collector:                          # 1. collect
                 data = self.store(data)                     # 2. store
@@ -490,9 +493,13 @@ class GATSTrainer:
                     bar.set_postfix(eval_return=f"{ret:.3f}", refresh=False)
                 self.checkpoint_if_due()                    # 7. checkpoint
                 bar.update(n)
+                if stop.asked:  # SIGINT: a checkpoint here, at a batch's end, then stop
+                    self.save()
+                    raise RunInterrupted(self.run.path, f"frame {self.counters['frames']:,}")
                 if self.stop_hook is not None:
                     self.stop_hook(self.counters)
         finally:
+            scope.close()
             bar.close()
             collector.shutdown()
         return self.finish()

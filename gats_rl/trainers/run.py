@@ -22,8 +22,11 @@ it, in order:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
+import threading
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -48,7 +51,7 @@ from gats_rl.checkpoint import (
 from gats_rl.config import migrate_config
 from gats_rl.schema import absent_values
 
-__all__ = ["RunFolder", "RunFolderBusy"]
+__all__ = ["RunFolder", "RunFolderBusy", "RunInterrupted", "stop_on_sigint"]
 
 #: Run folders this process holds the lock of: resolved path -> the lock file's descriptor.
 _HELD: dict[str, int] = {}
@@ -56,6 +59,43 @@ _HELD: dict[str, int] = {}
 
 class RunFolderBusy(FileExistsError):
     """Another process is running in this run folder."""
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """A run stopped by SIGINT at a step's end, after writing its checkpoint."""
+
+    def __init__(self, run_dir, at: str):
+        super().__init__(f"interrupted at {at}; checkpoint written in {run_dir}")
+        self.run_dir, self.at = Path(run_dir), at
+
+
+class _StopFlag:
+    asked = False
+
+
+@contextlib.contextmanager
+def stop_on_sigint():
+    """Within it, SIGINT sets ``flag.asked`` instead of raising where the run happens to be
+    (in the middle of an update, or of a save): the run checks the flag at a step's end,
+    writes its checkpoint and raises :class:`RunInterrupted`. A second SIGINT raises
+    ``KeyboardInterrupt`` at once (the checkpoints are atomic, so even that loses nothing
+    but the steps since the last one). Outside the main thread, a plain flag that stays
+    unset."""
+    flag = _StopFlag()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+
+    def on_sigint(*_):
+        if flag.asked:
+            raise KeyboardInterrupt
+        flag.asked = True
+
+    old = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def _drop_inherited_locks() -> None:
