@@ -96,6 +96,21 @@ class Text:
 
 
 @dataclass(frozen=True)
+class Name:
+    """A name that becomes part of a file name: 1 to ``max_len`` characters, no path
+    separator, no NUL, not ``.`` or ``..`` (a file system's limit is 255 bytes per name)."""
+
+    max_len: int = 100
+
+    def describe(self) -> str:
+        return f"a name of 1 to {self.max_len} characters without '/' (it becomes part of a folder's name)"
+
+    def ok(self, v: Any) -> bool:
+        return (isinstance(v, str) and 0 < len(v) <= self.max_len and len(v.encode()) <= 200
+                and not any(c in v for c in "/\\\0") and v not in (".", ".."))
+
+
+@dataclass(frozen=True)
 class Items:
     """A non-empty list whose items satisfy ``item`` (or null with ``nullable``)."""
 
@@ -241,7 +256,7 @@ SCHEMA: dict[str, Any] = {
     "updates.max_grad_norm": _d(Number(0, open_low=True, nullable=True), None),
     "eval.every_frames": _d(NONNEG_INT, 0), "eval.episodes": _d(POS_INT, 5), "eval.eps": _d(PROB, 0.0), "eval.max_steps": _d(POS_INT, 10_000),
     "logger.backend": _d(Choice((None, "csv", "tensorboard", "wandb", "mlflow")), "csv"), "logger.progress": _d(Flag(), True),
-    "logger.log_dir": Text(), "logger.exp_name": Text(), "logger.log_interval": POS_INT,
+    "logger.log_dir": Text(), "logger.exp_name": Name(), "logger.log_interval": POS_INT,
     "logger.image_interval": NONNEG_INT, "logger.test_sequences": POS_INT, "logger.image_sequences": POS_INT,
     "checkpoint.every_frames": NONNEG_INT, "checkpoint.every_iterations": NONNEG_INT, "checkpoint.save_buffer": Flag(),
     "planner.depth": NONNEG_INT, "planner.model": _d(Choice(("exact", "gdm")), "exact"), "planner.start_frames": _d(NONNEG_INT, 0),
@@ -303,7 +318,8 @@ def validate_config(cfg: dict) -> dict:
     for key, spec in SCHEMA.items():
         found, value = _get(cfg, key)
         if found and not spec.ok(value):
-            raise ConfigError(f"{key} = {value!r} is not allowed: it must be {spec.describe()}")
+            shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
+            raise ConfigError(f"{key} = {shown} is not allowed: it must be {spec.describe()}")
     return fill_missing(cfg, defaults())
 
 

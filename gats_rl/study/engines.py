@@ -327,8 +327,38 @@ def check_study(agents: list[StudyAgent], cfg: dict, engine: str | None = None) 
     if engine == "table" and any(a.dyna for a in agents) and dyna != "leaves":
         raise ValueError(f"study.engine 'table' draws Dyna-Q's transitions from the leaves only; "
                          f"dyna.strategy {dyna!r} needs study.engine: tree")
-    goldfish_layout(cfg["env"]["goldfish"], float(cfg["loss"]["gamma"]))  # (a bad layout raises here)
+    layout = goldfish_layout(cfg["env"]["goldfish"], float(cfg["loss"]["gamma"]))  # (a bad layout raises here)
+    _check_study_room(agents, cfg, layout, form)
     return engine
+
+
+def _check_study_room(agents, cfg, layout, form) -> None:
+    """The study's largest allocations, estimated from its settings, against this machine's
+    memory (a study of 10^12 steps, or of 10^8 seeds, is refused at once, not after its
+    first allocation fails): the members' networks and snapshots, the replay memories, the
+    state-visit counts and the planner's tables."""
+    from gats_rl.machine import check_room
+
+    scfg = cfg["study"]
+    M, steps = len(agents) * int(scfg["seeds"]), int(scfg["steps"])
+    S, A = layout.num_states, 4
+    width, params = 2, 0
+    for h in cfg["network"]["num_cells"]:
+        params += (width + 1) * h
+        width = h
+    params += (width + 1) * A
+    item = 8 if scfg.get("dtype") == "float64" else 4
+    evals = steps // int(scfg["eval_every"]) + 1 if scfg.get("eval_every") else 0
+    size = cfg["buffer"]["size"]
+    per_step = 1 + (int((cfg.get("dyna") or {}).get("num") or S * A) if any(a.dyna for a in agents) else 0)
+    rows = M * (steps * per_step if size == "all" else int(size))
+    need = {  # (bytes, per cause)
+        "networks": M * (4 * params * item + S * 8 + S * A * item * (2 + max(a.full_depth for a in agents))),
+        "replay": rows * 4 + (M * (2 * steps + 1) * 2 if form["replay"] == "notebook" else 0),
+        "snapshots": evals * M * (params * item + S * 8),
+    }
+    check_room(sum(need.values()), "study.seeds x study.steps", f"{scfg['seeds']} x {steps:,}",
+               hint=f"{len(agents)} agents, buffer.size: {size}; fewer seeds or steps, or a smaller buffer.size")
 
 
 def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = True,

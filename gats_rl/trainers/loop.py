@@ -79,6 +79,7 @@ from gats_rl.trainers.builders import (
     make_planner,
     make_q_prime,
     make_world_model,
+    pixel_key,
     sample_batch,
     update_bonus_network,
     updates_earned,
@@ -232,6 +233,7 @@ class GATSTrainer:
         self.eval_every = int(cfg["eval"]["every_frames"] or 0)
         self.ckpt_every = int(cfg["checkpoint"].get("every_frames", 0) or 0)
         self.save_buffers = bool(cfg["checkpoint"].get("save_buffer", False))
+        self._room_checked = False  # (the buffers' room, at the first batch: check_buffer_room)
         self.counters = {"frames": 0, "updates": 0, "episodes": 0, "update_credit": 0.0, "evals": 0,
                          "last_eval_frames": 0, "last_ckpt_frames": 0, "wall_time": 0.0, "batches": 0,
                          "weight_syncs": 0, "traj_id_offset": 0}
@@ -276,7 +278,14 @@ class GATSTrainer:
         data = data.reshape(-1)
         n = data.numel()
         self.counters["batches"] += 1
-        self.buffer.extend(data.exclude(*POLICY_OUTPUT_KEYS))
+        batch = data.exclude(*POLICY_OUTPUT_KEYS)
+        if not self._room_checked:  # (TorchRL's storages allocate their whole capacity at the first write)
+            self._room_checked = True
+            check_buffer_room(self.buffer, batch, "buffer.size", self.cfg["buffer"]["size"], pixel_key(self.cfg))
+            if self.generated is not None:
+                check_buffer_room(self.generated, batch, "dyna.buffer_size", self.cfg["dyna"]["buffer_size"],
+                                  pixel_key(self.cfg))
+        self.buffer.extend(batch)
         self.counters["frames"] += n
         self.update_switch()
         self.greedy.step(n)
@@ -543,6 +552,30 @@ class GATSTrainer:
 
 #: DQN / Double DQN is the same loop, on a preset without a ``planner`` section.
 DQNTrainer = GATSTrainer
+
+
+def check_buffer_room(buffer, batch: TensorDictBase, key: str, value, pixel_key: str | None) -> None:
+    """Refuses a replay buffer whose capacity, at ``batch``'s bytes per transition, does not
+    fit this machine: in memory for a tensor storage, on disk for a memmap one. Before its
+    first write (TorchRL's lazy storages then allocate every row at once); a storage filled
+    already (a resume) was checked when it was made."""
+    from gats_rl.machine import check_room
+
+    storage = buffer._storage  # (the storage's own capacity and state: the buffer has no public accessor)
+    if getattr(storage, "initialized", True) or not len(batch):
+        return
+    row = batch[:1]
+    per = row.bytes()
+    if pixel_key is not None and ("next", pixel_key) in row.keys(True):
+        # Stored compactly: the next stack is rebuilt from the stack and its newest frame.
+        nxt = row["next", pixel_key]
+        per += nxt[..., -1, :, :].numel() * nxt.element_size() - nxt.numel() * nxt.element_size()
+    need = per * storage.max_size
+    scratch = getattr(storage, "scratch_dir", None)
+    if scratch is not None:
+        check_room(need, key, value, where="disk", path=scratch, hint="use a smaller size")
+    else:
+        check_room(need, key, value, hint="use a smaller size, or buffer.storage: memmap (on disk)")
 
 
 def plot_returns(episode_log, eval_log, path, title="") -> None:

@@ -49,6 +49,7 @@ from gats_rl.checkpoint import (
     truncate_scalar_logs,
 )
 from gats_rl.config import migrate_config
+from gats_rl.machine import check_machine
 from gats_rl.schema import absent_values
 
 __all__ = ["RunFolder", "RunFolderBusy", "RunInterrupted", "stop_on_sigint"]
@@ -134,6 +135,7 @@ class RunFolder:
 
     def __init__(self, path: str | Path, cfg: dict, *, resume: bool = False, mutable: Iterable[str] = (),
                  require_checkpoint: bool = False):
+        check_machine(cfg)  # its device and logger package, before anything in the folder is touched
         self.path, self.cfg = Path(path), cfg
         self.state: dict | None = None
         self._logger = None

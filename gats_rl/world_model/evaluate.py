@@ -75,6 +75,18 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
     steps = int(steps)
     if steps < 1:
         raise ValueError(f"--steps must be >= 1, got {steps}")
+    if int(sequences) < 1:
+        raise ValueError(f"--sequences must be >= 1, got {sequences}")
+    # The windows first: settings the data cannot serve fail before anything is written.
+    hist, g = gen.action_seq_len - 1, torch.Generator().manual_seed(seed)
+    no_window = (f"--steps {steps}: {data_dir} has no {steps + hist} consecutive steps without an episode end "
+                 f"({hist} of history + {steps}; it holds {len(buffer)} steps); use fewer steps")
+    if steps + hist > len(buffer):
+        raise ValueError(no_window)
+    try:
+        seqs = sample_sequences(buffer, int(sequences), steps + hist, generator=g)
+    except RuntimeError:  # (the sampler's: no window that long between episode ends)
+        raise ValueError(no_window) from None
     out_dir = Path(out_dir) if out_dir is not None else Path(run_dir) / "eval"
     out_dir.mkdir(parents=True, exist_ok=True)
     q = None
@@ -84,8 +96,6 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
         if n_q != gen.num_actions:
             raise ValueError(f"the DQN has {n_q} actions, the data {gen.num_actions}")
     hist, nf = gen.action_seq_len - 1, gen.frames
-    g = torch.Generator().manual_seed(seed)
-    seqs = sample_sequences(buffer, int(sequences), steps + hist, generator=g)
     l1 = torch.zeros(steps, dtype=torch.float64)
     l2, b_l1, b_l2 = l1.clone(), l1.clone(), l1.clone()
     # changed pixels: counts and sums per step (true changes; GDM / copy-last changes, hits, errors)

@@ -160,3 +160,17 @@ def test_changed_pixel_metrics_equal_a_hand_computation_and_paths_are_relative(t
     assert not os.path.isabs(res["run_dir"]) and not os.path.isabs(res["data"])
     assert (out / res["run_dir"]).resolve() == run.resolve()
     assert (out / res["data"]).resolve() == data["test"].resolve()
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--steps", "100000"], r"--steps 100000: .* has no \d+ consecutive steps without an episode end .*it holds 200 steps"),
+    (["--sequences", "0"], "--sequences must be >= 1, got 0"),
+    (["--steps", "0"], "--steps must be >= 1, got 0"),
+])
+def test_eval_outside_its_data_is_a_user_error(trained, data, tmp_path, capsys, args, message):
+    import re
+
+    assert main(["gdm", "eval", "--run-dir", str(trained[0]), "--data", str(data["test"]), "--out",
+                 str(tmp_path / "eval"), *args]) == 2
+    assert re.search(message, capsys.readouterr().err)
+    assert not (tmp_path / "eval").exists()
