@@ -384,6 +384,15 @@ def _cmd_gdm(args) -> int:
     return 0
 
 
+def _disk_full(err: BaseException) -> bool:
+    """An OSError ENOSPC / EDQUOT, or torch's writer's RuntimeError for one (it does not keep the errno)."""
+    import errno
+
+    if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    return isinstance(err, RuntimeError) and "No space left on device" in str(err)
+
+
 def _resume_command(args, run_dir, argv) -> str:
     if args.command == "gdm":  # (the data folders again, and --resume)
         return " ".join(["gats-rl", *[a for a in argv if a != "--resume"], "--resume"])
@@ -411,6 +420,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyError as err:  # a preset of the user's that lacks a setting the command reads
         print(f"gats-rl {args.command}: error: the config lacks the setting {err}; compare it with "
               f"`gats-rl presets NAME`", file=sys.stderr)
+        return 2
+    except (OSError, RuntimeError) as err:
+        if not _disk_full(err):
+            raise
+        where = f" ({err.filename})" if getattr(err, "filename", None) else ""
+        print(f"gats-rl {args.command}: error: the disk is full{where}: free some space, then resume the run "
+              f"(its last checkpoint is whole: checkpoints are written to a temporary file and renamed)",
+              file=sys.stderr)
         return 2
 
 

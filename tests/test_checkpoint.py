@@ -333,3 +333,29 @@ def test_sigint_stops_a_run_with_a_checkpoint_and_a_resume_line(tmp_path):
     res = _cli(["dqn", "--resume", str(run), f"collector.total_frames={frames + 128}"])
     assert res.returncode == 0, res.stderr[-2000:]
     assert load_checkpoint(run / "checkpoint.pt")["counters"]["frames"] == frames + 128
+
+
+@pytest.mark.parametrize("kind", ["oserror", "torch_writer"])
+def test_a_full_disk_is_a_clear_error_and_the_last_checkpoint_stays_whole(tmp_path, monkeypatch, capsys, kind):
+    import errno
+
+    calls = []
+    real_save = torch.save
+
+    def save(obj, f, *args, **kwargs):  # the 2nd checkpoint's write runs out of space
+        calls.append(1)
+        if len(calls) == 2:
+            if kind == "oserror":
+                raise OSError(errno.ENOSPC, "No space left on device", str(getattr(f, "name", f)))
+            raise RuntimeError("[enforce fail at inline_container.cc:626] . PytorchStreamWriter failed writing "
+                               "file data/0: file write failed (No space left on device)")
+        return real_save(obj, f, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "save", save)
+    run = tmp_path / "run"
+    args = [a for a in KILL_RUN if not a.startswith("checkpoint.save_buffer")] + ["checkpoint.save_buffer=false"]
+    assert main(["dqn", "--run-dir", str(run), *args]) == 2
+    err = capsys.readouterr().err
+    assert "error: the disk is full" in err and "then resume the run" in err, err
+    assert load_checkpoint(run / "checkpoint.pt")["counters"]["frames"] == 1024  # the first checkpoint, whole
+    assert not list(run.glob("*.tmp"))
