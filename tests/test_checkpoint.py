@@ -359,3 +359,20 @@ def test_a_full_disk_is_a_clear_error_and_the_last_checkpoint_stays_whole(tmp_pa
     assert "error: the disk is full" in err and "then resume the run" in err, err
     assert load_checkpoint(run / "checkpoint.pt")["counters"]["frames"] == 1024  # the first checkpoint, whole
     assert not list(run.glob("*.tmp"))
+
+
+def test_a_finished_run_resumed_rewrites_its_outputs_and_names_only_files_it_wrote(tmp_path, capsys):
+    # Killed after its final save (or its outputs deleted): --resume writes them again.
+    run = tmp_path / "run"
+    short = [a for a in KILL_RUN if not a.startswith("collector.total_frames")] + ["collector.total_frames=1024"]
+    assert main(["dqn", "--run-dir", str(run), *short]) == 0
+    written = {name: (run / name).read_bytes() for name in ("episode_returns.csv", "eval_returns.csv")}
+    for name in ("episode_returns.csv", "eval_returns.csv", "summary.json", "returns.png"):
+        (run / name).unlink()
+    capsys.readouterr()
+    assert main(["dqn", "--resume", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert f"returns plot: {run / 'returns.png'}" in out
+    for name in ("summary.json", "returns.png"):
+        assert (run / name).exists(), name
+    assert {name: (run / name).read_bytes() for name in written} == written

@@ -473,6 +473,9 @@ class GATSTrainer:
     def train(self) -> dict:
         """Runs the phases for every batch up to ``collector.total_frames``; returns :meth:`summary`."""
         if self.counters["frames"] >= self.total:
+            # A finished run resumed (killed after its last save, or before its outputs):
+            # its outputs again, from the checkpoint, so that every file it names exists.
+            self.write_outputs()
             return self.summary()
         collector = self.make_collector()
         logger_cfg = self.cfg["logger"]
