@@ -151,7 +151,7 @@ def _cmd_dqn(args, trainer: str = "dqn") -> int:
         run_dir = Path(args.resume)
         cfg_path = run_dir / "config.yaml"
         if not cfg_path.exists():
-            raise SystemExit(f"gats-rl: --resume {run_dir}: no config.yaml there; is it a run folder?")
+            raise ValueError(f"--resume {run_dir}: no config.yaml there; is it a run folder?")
         cfg = load_config(cfg_path, args.overrides)
     else:
         cfg = load_config(args.preset, args.overrides)

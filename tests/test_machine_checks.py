@@ -46,3 +46,9 @@ def test_a_study_larger_than_memory_is_refused_before_anything_starts(tmp_path, 
     assert main(["goldfish", "--out", str(out), "study.agents=[dqn, gats-2]", override]) == 2
     assert "study.seeds x study.steps" in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["dqn", "gats"])
+def test_resume_of_a_folder_that_is_no_run_exits_2(tmp_path, capsys, command):
+    assert main([command, "--resume", str(tmp_path / "nowhere")]) == 2
+    assert "no config.yaml there; is it a run folder?" in capsys.readouterr().err
