@@ -1,6 +1,7 @@
 """Values this machine cannot honour are user errors (exit status 2, the key named) before a
 run writes anything or allocates: a device it lacks, a logger whose package is missing,
-a buffer or a study larger than its memory, a name no folder can carry."""
+a buffer or a study larger than its memory, a name no folder can carry; and a --resume of
+a folder that holds no run."""
 
 from __future__ import annotations
 
