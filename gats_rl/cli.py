@@ -421,7 +421,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"gats-rl {args.command}: error: the config lacks the setting {err}; compare it with "
               f"`gats-rl presets NAME`", file=sys.stderr)
         return 2
+    except MemoryError:
+        print(f"gats-rl {args.command}: error: out of memory: a setting asks for more memory than this machine "
+              f"has; lower the batch, buffer or network sizes", file=sys.stderr)
+        return 2
     except (OSError, RuntimeError) as err:
+        if isinstance(err, RuntimeError) and "can't allocate memory" in str(err):
+            # torch's allocator refusing one allocation (its message has the size asked for)
+            tried = str(err).split("you tried to allocate", 1)[-1].split(".")[0].strip()
+            print(f"gats-rl {args.command}: error: out of memory: a setting asks torch to allocate {tried}, more than "
+                  f"this machine has; lower the batch, buffer or network sizes", file=sys.stderr)
+            return 2
         if not _disk_full(err):
             raise
         where = f" ({err.filename})" if getattr(err, "filename", None) else ""

@@ -53,3 +53,10 @@ def test_a_study_larger_than_memory_is_refused_before_anything_starts(tmp_path, 
 def test_resume_of_a_folder_that_is_no_run_exits_2(tmp_path, capsys, command):
     assert main([command, "--resume", str(tmp_path / "nowhere")]) == 2
     assert "no config.yaml there; is it a run folder?" in capsys.readouterr().err
+
+
+def test_a_network_too_large_for_memory_is_a_user_error(tmp_path, capsys):
+    # (caught where torch's allocator refuses it: no estimate is made for network sizes)
+    assert main(["dqn", "--run-dir", str(tmp_path / "run"), "network.num_cells=[100000000000]", *TINY]) == 2
+    err = capsys.readouterr().err
+    assert "out of memory: a setting asks torch to allocate" in err and "bytes" in err, err
