@@ -130,6 +130,7 @@ def test_a_study_killed_after_a_checkpoint_resumes_to_the_uninterrupted_result(t
     _same_outputs(run, uninterrupted)
 
 
+@pytest.mark.slow  # (~40 s; SIGINT's checkpoint and exit 130 are also tested on gats-rl dqn in the default run)
 @pytest.mark.skipif(not hasattr(signal, "SIGINT") or os.name != "posix", reason="POSIX signals")
 def test_sigint_writes_checkpoints_exits_130_and_the_study_resumes(tmp_path, uninterrupted):
     run = tmp_path / "run"
