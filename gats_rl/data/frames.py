@@ -16,7 +16,7 @@ from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_type
 from tqdm.auto import tqdm
 
-from gats_rl.data.persist import check_memmaps, check_plain_data, load_buffer, save_buffer
+from gats_rl.data.persist import check_memmaps, check_plain_data, save_buffer
 from gats_rl.data.replay import make_replay_buffer
 
 __all__ = ["collect_frames", "load_frame_buffer", "STORED_KEYS"]
@@ -201,24 +201,55 @@ def _check_frame_files(data_dir: Path, meta: dict, what: str) -> None:
     if low < 0 or high >= int(meta["num_actions"]):
         raise ValueError(f"{what}: it stores actions {low}..{high}, but metadata.json says num_actions: "
                          f"{meta['num_actions']} (actions 0..{int(meta['num_actions']) - 1})")
+    return found
+
+
+def _load_read_only(rb, buffer_dir: Path, found: dict, what: str) -> None:
+    """Fills ``rb`` (a tensor storage) with the checked memmaps ``found`` mapped read-only
+    (``numpy.memmap(mode="r")``): nothing is copied to RAM, and no write can reach the
+    files. The writer's cursor and the length come from their JSON files."""
+    import warnings
+
+    import numpy as np
+    from tensordict import TensorDict
+
+    rows = next(iter(found.values()))[0][0]
+    data = TensorDict(batch_size=[rows])
+    for rel, (shape, dtype, file) in found.items():
+        arr = np.memmap(file, dtype=torch.empty((), dtype=dtype).numpy().dtype, mode="r", shape=tuple(shape))
+        with warnings.catch_warnings():  # (torch warns that the array is not writable: the point)
+            warnings.simplefilter("ignore", UserWarning)
+            data.set(tuple(rel.split("/")), torch.from_numpy(arr))
+    try:
+        length = json.loads((buffer_dir / "storage" / "storage_metadata.json").read_text())["len"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{what}: storage_metadata.json is not a saved storage's metadata ({err})") from None
+    if not isinstance(length, int) or not 0 <= length <= rows:
+        raise ValueError(f"{what}: storage_metadata.json says len {length!r}, for {rows} rows")
+    storage = rb._storage  # (TorchRL's storage; its loader would map the files read-write)
+    storage._storage, storage.initialized = data, True
+    storage._len = length
+    if (buffer_dir / "writer").exists():
+        rb._writer.loads(buffer_dir / "writer")
 
 
 def load_frame_buffer(data_dir: str | Path, batch_size: int = 1):
     """Reopens what :func:`collect_frames` wrote: ``(replay_buffer, metadata)``.
 
-    The buffer's storage is memory-mapped in place (nothing is copied to RAM) and its
-    ``CompactNextFrames`` transform rebuilds ``("next", "pixels")`` on sampling.
+    The buffer's storage is memory-mapped in place, read-only (nothing is copied to RAM,
+    and nothing can write to the folder), and its ``CompactNextFrames`` transform rebuilds
+    ``("next", "pixels")`` on sampling.
     """
     data_dir = _resolve_dir(data_dir, "data folder")
     meta = _read_metadata(data_dir)
-    rb = make_replay_buffer(int(meta["frames"]), batch_size, storage="memmap",
-                            scratch_dir=data_dir / BUFFER_DIR / "storage", pixel_key="pixels")
+    rb = make_replay_buffer(int(meta["frames"]), batch_size, storage="tensor", pixel_key="pixels")
     # Plain data only: memmaps and JSON, checked before anything is read; then every memmap
-    # against its metadata and the folder's, before TorchRL's loader maps them.
+    # against its metadata and the folder's; then mapped read-only (an input is never
+    # written: TorchRL's own loader maps the files read-write).
     what = f"the frames in data folder {str(data_dir)!r}"
     check_plain_data(data_dir / BUFFER_DIR, what)
-    _check_frame_files(data_dir, meta, what)
-    load_buffer(rb, data_dir / BUFFER_DIR, what)
+    found = _check_frame_files(data_dir, meta, what)
+    _load_read_only(rb, data_dir / BUFFER_DIR, found, what)
     if len(rb) != int(meta["frames"]):
         raise ValueError(f"{data_dir}: the buffer holds {len(rb)} transitions, metadata says {meta['frames']}")
     return rb, meta

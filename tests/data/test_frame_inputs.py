@@ -89,3 +89,19 @@ def test_a_sound_data_folder_read_and_sampled_is_left_as_it_was(frames, tmp_path
     assert batch["pixels"].shape == (8, 4, 84, 84) and int(batch["action"].max()) < meta["num_actions"]
     del rb, batch
     assert _digest(folder) == before
+
+
+def test_a_data_folder_is_mapped_read_only_by_the_os(frames, tmp_path):
+    # A write into a loaded data buffer cannot reach the folder: the files are mapped
+    # read-only, so the write faults (the process dies by SIGSEGV) and the file is unchanged.
+    import subprocess
+    import sys
+
+    folder = tmp_path / "data"
+    shutil.copytree(frames, folder)
+    before = _digest(folder)
+    code = ("import sys; from gats_rl.data.frames import load_frame_buffer; rb, _ = load_frame_buffer(sys.argv[1]); "
+            "rb._storage._storage['action'][0] = 5; print('written')")
+    res = subprocess.run([sys.executable, "-c", code, str(folder)], capture_output=True, text=True, timeout=120)
+    assert res.returncode != 0 and "written" not in res.stdout, (res.returncode, res.stdout, res.stderr[-500:])
+    assert _digest(folder) == before
