@@ -29,9 +29,9 @@ from gats_rl.checkpoint import (
 )
 from gats_rl.schema import absent_values, validate_config
 from gats_rl.study.agents import StudyAgent, parse_agents
-from gats_rl.study.engines import StudyInterrupted, check_study, request_stop, run_agents
+from gats_rl.study.engines import StudyInterrupted, _Stop, check_study, request_stop, run_agents
 from gats_rl.study.report import report_study, write_episodes, write_snapshots
-from gats_rl.trainers.run import RunFolder
+from gats_rl.trainers.run import RunFolder, stop_on_sigint
 
 __all__ = ["run_study", "split_agents", "RESUMABLE_CHANGES", "group_checkpoint"]
 
@@ -132,8 +132,6 @@ def _run_groups(groups, cfg, seeds, progress: bool, steps: int, label: str, stat
     import queue
     import signal
 
-    from gats_rl.study.engines import _Stop
-
     ctx = mp.get_context("spawn")
     updates, results = ctx.Queue(), ctx.Queue()
     state_paths = state_paths or [None] * len(groups)
@@ -197,36 +195,6 @@ def _run_groups(groups, cfg, seeds, progress: bool, steps: int, label: str, stat
     return [parts[i] for i in range(len(procs))]
 
 
-def _sigint_stops():
-    """A context in which SIGINT asks the study to stop after its checkpoints
-    (:func:`request_stop`); a second SIGINT interrupts at once."""
-    import contextlib
-    import signal
-    import threading
-
-    from gats_rl.study.engines import _Stop
-
-    @contextlib.contextmanager
-    def scope():
-        if threading.current_thread() is not threading.main_thread():
-            yield
-            return
-
-        def on_sigint(*_):
-            if _Stop.asked:
-                raise KeyboardInterrupt
-            request_stop()
-
-        old = signal.signal(signal.SIGINT, on_sigint)
-        try:
-            yield
-        finally:
-            signal.signal(signal.SIGINT, old)
-            request_stop(False)
-
-    return scope()
-
-
 def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True, resume: bool = False) -> dict:
     """Runs every agent of ``cfg["study"]["agents"]`` over ``cfg["study"]["seeds"]`` seeds and writes
     ``returns.csv`` (every episode), ``errors.csv``, and :func:`report_study`'s table,
@@ -270,7 +238,7 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True, resume: 
             for r in run_agents(group, cfg, seeds, progress=False, resume=load_checkpoint(path, mmap=True)):
                 by_name[r["agent"]] = r
     todo = [i for i, start in enumerate(starts) if start < steps]
-    with _sigint_stops():
+    with stop_on_sigint(_Stop):  # (the flag the table engine reads at every step's end)
         if len(groups) == 1 and todo:
             # All agents in one batch: one search per step serves every depth.
             kwargs = {}

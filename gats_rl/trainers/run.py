@@ -75,14 +75,15 @@ class _StopFlag:
 
 
 @contextlib.contextmanager
-def stop_on_sigint():
+def stop_on_sigint(flag=None):
     """Within it, SIGINT sets ``flag.asked`` instead of raising where the run happens to be
     (in the middle of an update, or of a save): the run checks the flag at a step's end,
     writes its checkpoint and raises :class:`RunInterrupted`. A second SIGINT raises
     ``KeyboardInterrupt`` at once (the checkpoints are atomic, so even that loses nothing
-    but the steps since the last one). Outside the main thread, a plain flag that stays
-    unset."""
-    flag = _StopFlag()
+    but the steps since the last one). ``flag``: any object with an ``asked`` attribute
+    (default a new one; the Goldfish study passes the flag its engine reads), unset again
+    on leaving. Outside the main thread, the flag is left to others."""
+    flag = _StopFlag() if flag is None else flag
     if threading.current_thread() is not threading.main_thread():
         yield flag
         return
@@ -97,6 +98,7 @@ def stop_on_sigint():
         yield flag
     finally:
         signal.signal(signal.SIGINT, old)
+        flag.asked = False
 
 
 def _drop_inherited_locks() -> None:
