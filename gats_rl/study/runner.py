@@ -212,6 +212,8 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True, resume: 
     engine = check_study(agents, cfg)
     seeds = list(range(int(cfg.get("seed", 0)), int(cfg.get("seed", 0)) + int(scfg["seeds"])))
     groups = split_agents(agents, int(scfg.get("workers", 1)), engine)
+    if len(groups) == 1:  # one batch in the config's order (member m is agent m // seeds), as it
+        groups = [list(agents)]  # always ran: its checkpoint and its resume see the same order
     run = RunFolder(out_dir, cfg, resume=resume, mutable=RESUMABLE_CHANGES)
     out = run.path
     # The table engine checkpoints each group; the tree engine (the reference) does not.
@@ -243,10 +245,10 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True, resume: 
             # All agents in one batch: one search per step serves every depth.
             kwargs = {}
             if paths[0] is not None:
-                kwargs["checkpoint"] = _group_checkpoint_writer(paths[0], cfg, [a.name for a in agents], seeds)
+                kwargs["checkpoint"] = _group_checkpoint_writer(paths[0], cfg, [a.name for a in groups[0]], seeds)
                 if starts[0]:
                     kwargs["resume"] = load_checkpoint(paths[0], mmap=True)
-            by_name.update((r["agent"], r) for r in run_agents(agents, cfg, seeds, progress=progress, **kwargs))
+            by_name.update((r["agent"], r) for r in run_agents(groups[0], cfg, seeds, progress=progress, **kwargs))
         elif todo:
             # One process per group (each a batch of its agents), one thread each: the
             # machine's cores run groups side by side.

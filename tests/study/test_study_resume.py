@@ -130,6 +130,22 @@ def test_a_study_killed_after_a_checkpoint_resumes_to_the_uninterrupted_result(t
     _same_outputs(run, uninterrupted)
 
 
+def test_a_one_process_study_killed_after_a_checkpoint_resumes(tmp_path):
+    # study.workers=1: all agents in one batch in the config's order, which is not the order
+    # the study's groups are sorted in (a Dyna-Q agent first): the checkpoint must still match.
+    args = [*SMALL, "study.workers=1", "study.steps=3000"]
+    ref = tmp_path / "ref"
+    run_study(load_config("goldfish_study", args), ref)
+    run = tmp_path / "run"
+    killed = _cli("--preset", "goldfish_study", "--out", str(run), *args, env={"GATS_RL_CRASH_AT": "study_group_saved:2"})
+    assert killed.returncode != 0 and not (run / "summary.json").exists()
+    assert group_checkpoint(run, 0).exists() and not group_checkpoint(run, 1).exists()
+    resumed = _cli("--resume", str(run))
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "dqn, gats-2, gats-1+dyna: resumed at step 2,000" in resumed.stdout.lower()
+    _same_outputs(run, ref)
+
+
 @pytest.mark.slow  # (~40 s; SIGINT's checkpoint and exit 130 are also tested on gats-rl dqn in the default run)
 @pytest.mark.skipif(not hasattr(signal, "SIGINT") or os.name != "posix", reason="POSIX signals")
 def test_sigint_writes_checkpoints_exits_130_and_the_study_resumes(tmp_path, uninterrupted):
