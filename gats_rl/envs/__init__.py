@@ -1,6 +1,7 @@
 """Environments: the real ones (Atari with DQN preprocessing, the Goldfish gridworld)
 and the two model envs the planner searches on (:class:`TrueModelEnv`, any exact
-deterministic model; :class:`GATSWorldModelEnv`, the learned GDM + RP)."""
+deterministic model, and :class:`AtariTrueModelEnv`, the Atari emulator itself;
+:class:`GATSWorldModelEnv`, the learned GDM + RP)."""
 
 from gats_rl import _tensordict_compat  # noqa: F401  (installs from_any's tensor fast path)
 from gats_rl.envs.atari import (
@@ -10,6 +11,7 @@ from gats_rl.envs.atari import (
     available_games,
     make_atari_env,
 )
+from gats_rl.envs.atari_true_model import AtariEmulatorModel, AtariTrueModelEnv
 from gats_rl.envs.gdm_env import GATSWorldModelEnv
 from gats_rl.envs.goldfish import ACTION_DELTAS, ACTION_NAMES, GoldfishEnv, GoldfishLayout
 from gats_rl.envs.true_model import GoldfishTrueModel, TrueModelEnv
@@ -27,4 +29,6 @@ __all__ = [
     "TrueModelEnv",
     "GoldfishTrueModel",
     "GATSWorldModelEnv",
+    "AtariTrueModelEnv",
+    "AtariEmulatorModel",
 ]

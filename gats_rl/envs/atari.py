@@ -38,7 +38,9 @@ from torchrl.envs import EnvBase
 from gats_rl.conversions import decode_actions
 from gats_rl.envs.specs import done_spec
 
-__all__ = ["AtariEnv", "make_atari_env", "atari_game_info", "available_games", "REDUCED_ACTION_SETS"]
+__all__ = ["AtariEnv", "make_atari_env", "atari_game_info", "available_games", "REDUCED_ACTION_SETS",
+           "ale_state_size", "encode_ale_state", "decode_ale_state", "skipped_step", "pooled_frame", "load_game",
+           "check_mode_difficulty", "resolve_actions"]
 
 #: Reduced action sets by game, as ALE action names. Pong's is the paper's stay/up/down.
 REDUCED_ACTION_SETS: dict[str, tuple[str, ...]] = {
@@ -93,6 +95,78 @@ def _new_ale(seed: int | None = None):
     return ale
 
 
+#: Bytes kept per ALE state beyond the game's reset state: a state's serialised length
+#: varies by a few dozen bytes with the random generator's state.
+_STATE_SLACK = 1024
+
+
+@cache
+def ale_state_size(rom: str, include_rng: bool = False) -> int:
+    """Bytes of the uint8 row that holds one ALE state of ``rom`` (:func:`encode_ale_state`):
+    a 4-byte length, then ``ALEState.serialize()`` of up to the reset state's length plus
+    a slack. The same for the real env and the model env of one game."""
+    from ale_py import roms
+
+    ale = _new_ale(0)
+    ale.loadROM(roms.get_rom_path(rom))
+    n = 4 + len(ale.cloneState(include_rng=include_rng).serialize()) + _STATE_SLACK
+    return -(-n // 64) * 64
+
+
+def encode_ale_state(state, row: np.ndarray) -> None:
+    """Writes ``state`` (an ``ale_py.ALEState``) into the uint8 ``row``: its length as 4
+    little-endian bytes, its bytes, zeros after, so that equal states are equal rows (a
+    transposition key). Raises a ValueError when it does not fit."""
+    data = state.serialize()
+    if len(data) + 4 > row.size:
+        raise ValueError(f"an ALE state of {len(data)} bytes does not fit a state row of {row.size} bytes "
+                         f"(ale_state_size's slack is {_STATE_SLACK} bytes beyond the reset state)")
+    row[:4] = np.frombuffer(len(data).to_bytes(4, "little"), dtype=np.uint8)
+    row[4:4 + len(data)] = np.frombuffer(data, dtype=np.uint8)
+    row[4 + len(data):] = 0
+
+
+def decode_ale_state(row: np.ndarray):
+    """The ``ale_py.ALEState`` held by a row of :func:`encode_ale_state`."""
+    import ale_py
+
+    n = int.from_bytes(row[:4].tobytes(), "little")
+    if not 0 < n <= row.size - 4:
+        raise ValueError(f"this row does not hold an ALE state (its length field says {n} bytes, the row has "
+                         f"{row.size}); rows come from an AtariEnv built with ale_state=True or an AtariTrueModelEnv")
+    return ale_py.ALEState(row[4:4 + n].tobytes())
+
+
+def skipped_step(ale, action, frame_skip: int, pool: np.ndarray) -> tuple[float, bool]:
+    """One agent step on ``ale``: ``action`` repeated ``frame_skip`` times, stopping when the
+    game ends; returns the summed reward and whether the game is over. The step's last two
+    screens go into ``pool`` (``[2, h, w]``), whose max is the step's frame. When the step
+    shows fewer than two screens (``frame_skip=1``, or a game that ends on its first
+    frame) both rows hold its last screen, so that the frame depends on this step alone:
+    what lets :class:`~gats_rl.envs.atari_true_model.AtariTrueModelEnv` step any state."""
+    reward, taken = 0.0, 0
+    for k in range(frame_skip):
+        reward += ale.act(action)
+        if k >= frame_skip - 2:
+            ale.getScreenGrayscale(pool[taken])
+            taken += 1
+        if ale.game_over():
+            break
+    if taken == 0:
+        ale.getScreenGrayscale(pool[0])
+    if taken < 2:
+        pool[1] = pool[0]
+    return reward, ale.game_over()
+
+
+def pooled_frame(pool: np.ndarray) -> np.ndarray:
+    """The 84x84 frame of a step: the max of its last two screens, resized (cv2's area
+    interpolation, as in Mnih et al.'s preprocessing)."""
+    import cv2
+
+    return cv2.resize(np.maximum(pool[0], pool[1]), (_FRAME, _FRAME), interpolation=cv2.INTER_AREA)
+
+
 @cache
 def atari_game_info(game: str) -> dict:
     """Modes, difficulties and action sets of a game, read from ALE."""
@@ -110,8 +184,37 @@ def atari_game_info(game: str) -> dict:
     }
 
 
-def _resolve_actions(info: dict, action_set) -> tuple[tuple[str, ...], bool]:
-    """Returns (action names, whether the full 18-action set is needed)."""
+def load_game(rom: str, *, mode=None, difficulty=None, sticky: float = 0.0, max_frames: int = 0, seed=None):
+    """An ``ALEInterface`` with ``rom`` loaded as the ``"ale"`` backend plays it: one frame
+    per ``act``, the given sticky-action probability, mode and difficulty, and episode
+    frame limit (0: none)."""
+    from ale_py import roms
+
+    ale = _new_ale(seed)
+    ale.setFloat("repeat_action_probability", float(sticky))
+    ale.setInt("frame_skip", 1)
+    ale.setInt("max_num_frames_per_episode", int(max_frames))
+    ale.loadROM(roms.get_rom_path(rom))
+    if mode is not None:
+        ale.setMode(int(mode))
+    if difficulty is not None:
+        ale.setDifficulty(int(difficulty))
+    return ale
+
+
+def check_mode_difficulty(info: dict, mode, difficulty) -> None:
+    """Raises a ValueError naming a mode or difficulty the game (:func:`atari_game_info`)
+    lacks, and those it offers."""
+    for what, value, allowed in (("mode", mode, info["modes"]), ("difficulty", difficulty, info["difficulties"])):
+        if value is not None and int(value) not in allowed:
+            raise ValueError(f"{what} {value!r} is not available for {info['rom']!r}; it offers {what} values "
+                             f"{list(allowed)}")
+
+
+def resolve_actions(info: dict, action_set) -> tuple[tuple[str, ...], bool]:
+    """The action names ``action_set`` (``"minimal"``, ``"full"``, ``"reduced"`` or a list of
+    names or ALE indices) stands for in the game of ``info``, and whether any is outside
+    the minimal set. Raises a ValueError naming a bad value and what is allowed."""
     minimal, legal = info["minimal_actions"], info["legal_actions"]
     if action_set in (None, "minimal"):
         return minimal, False
@@ -207,9 +310,8 @@ class _ALEBackend:
     def __init__(self, rom, num_envs, action_names, full_action_space, *, mode, difficulty, noop_max, sticky,
                  fire_reset, max_frames, frame_skip, seed=None):
         import ale_py
-        from ale_py import roms
 
-        self.rom_path = roms.get_rom_path(rom)
+        self.rom = rom
         self.num_envs = num_envs
         self.mode, self.difficulty = mode, difficulty
         self.noop_max, self.sticky, self.fire_reset = noop_max, sticky, fire_reset
@@ -222,16 +324,8 @@ class _ALEBackend:
         self.rng = np.random.default_rng(seed)
         self.ales = []
         for i in range(self.num_envs):
-            ale = _new_ale(None if seed is None else seed + i)
-            ale.setFloat("repeat_action_probability", float(self.sticky))
-            ale.setInt("frame_skip", 1)
-            ale.setInt("max_num_frames_per_episode", int(self.max_frames))
-            ale.loadROM(self.rom_path)
-            if self.mode is not None:
-                ale.setMode(int(self.mode))
-            if self.difficulty is not None:
-                ale.setDifficulty(int(self.difficulty))
-            self.ales.append(ale)
+            self.ales.append(load_game(self.rom, mode=self.mode, difficulty=self.difficulty, sticky=self.sticky,
+                                       max_frames=self.max_frames, seed=None if seed is None else seed + i))
         h, w = self.ales[0].getScreenDims()
         self._pool = np.zeros((self.num_envs, 2, h, w), dtype=np.uint8)
         self.stack = np.zeros((self.num_envs, _STACK, _FRAME, _FRAME), dtype=np.uint8)
@@ -239,10 +333,14 @@ class _ALEBackend:
         self._fire_id = self.all_actions[1]
 
     def _frame(self, i):
-        import cv2
+        return pooled_frame(self._pool[i])
 
-        frame = np.maximum(self._pool[i, 0], self._pool[i, 1])
-        return cv2.resize(frame, (_FRAME, _FRAME), interpolation=cv2.INTER_AREA)
+    def states(self, include_rng: bool) -> np.ndarray:
+        """Every env's ALE state as a uint8 row (:func:`encode_ale_state`), ``[N, S]``."""
+        out = np.zeros((self.num_envs, ale_state_size(self.rom, include_rng)), dtype=np.uint8)
+        for i, ale in enumerate(self.ales):
+            encode_ale_state(ale.cloneState(include_rng=include_rng), out[i])
+        return out
 
     def _reset_one(self, i):
         ale = self.ales[i]
@@ -273,14 +371,8 @@ class _ALEBackend:
         trunc = np.zeros(n, dtype=bool)
         skip = self.frame_skip
         for i in range(n):
-            ale, act = self.ales[i], self.action_ids[int(actions[i])]
-            for k in range(skip):
-                reward[i] += ale.act(act)
-                if k >= skip - 2:
-                    ale.getScreenGrayscale(self._pool[i, k - (skip - 2)])
-                if ale.game_over():
-                    break
-            term[i] = ale.game_over()
+            ale = self.ales[i]
+            reward[i], term[i] = skipped_step(ale, self.action_ids[int(actions[i])], skip, self._pool[i])
             trunc[i] = not term[i] and ale.getEpisodeFrameNumber() >= self.max_frames
             self.stack[i, :-1] = self.stack[i, 1:]
             self.stack[i, -1] = self._frame(i)
@@ -293,7 +385,9 @@ class AtariEnv(EnvBase):
     Reads ``"action"`` (categorical int64, or one-hot with ``action_encoding="one_hot"``)
     indexing ``self.action_names``.
     Writes ``"pixels"`` (uint8 ``[N, 4, 84, 84]``: the 4 most recent max-pooled 84x84
-    grayscale frames, oldest first), ``"reward"`` (float32 ``[N, 1]``, clipped to
+    grayscale frames, oldest first), with ``ale_state=True`` ``"ale_state"`` (uint8
+    ``[N, S]``: each game's emulator state, :func:`encode_ale_state`, what
+    :class:`~gats_rl.envs.atari_true_model.AtariTrueModelEnv` plans from; ``"ale"`` backend only), ``"reward"`` (float32 ``[N, 1]``, clipped to
     {-1, 0, 1} when ``clip_rewards``), ``"reward_raw"`` (the unclipped game reward),
     ``"episode_reward"`` and ``"episode_reward_raw"`` (running returns of the current
     episode, for logging), and ``"done"``/``"terminated"``/``"truncated"``.
@@ -306,6 +400,10 @@ class AtariEnv(EnvBase):
     the 2-core VM of ``docs/benchmarks.md`` ran at 0.84 of ale-py's own loop (pinned too),
     against 0.69 unpinned; leave it off where other jobs pin their threads to the same cores.
     """
+
+    # The frame skip happens in the backends: TorchRL's EnvBase would otherwise wrap an env
+    # with a ``frame_skip`` attribute above 1 in a FrameSkipTransform, skipping twice.
+    _has_frame_skip = True
 
     def __init__(
         self,
@@ -325,15 +423,12 @@ class AtariEnv(EnvBase):
         backend: str = "auto",
         num_threads: int | None = None,
         pin_threads: bool = False,
+        ale_state: bool = False,
         device: torch.device | str = "cpu",
     ):
         info = atari_game_info(game)
         self.game, self.rom = game, info["rom"]
-        for what, value, allowed in (("mode", mode, info["modes"]), ("difficulty", difficulty, info["difficulties"])):
-            if value is not None and int(value) not in allowed:
-                raise ValueError(
-                    f"{what} {value!r} is not available for {self.rom!r}; it offers {what} values {list(allowed)}"
-                )
+        check_mode_difficulty(info, mode, difficulty)
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         if not 0.0 <= sticky_actions <= 1.0:
@@ -349,7 +444,10 @@ class AtariEnv(EnvBase):
         if pin_threads and not hasattr(os, "sched_getaffinity"):
             raise ValueError("pin_threads needs os.sched_getaffinity (Linux); leave it off here")
         if backend == "auto":
-            backend = "vector" if mode is None and difficulty is None and num_envs > 1 else "ale"
+            backend = "vector" if mode is None and difficulty is None and num_envs > 1 and not ale_state else "ale"
+        if ale_state and backend != "ale":
+            raise ValueError(f"ale_state=True writes each game's emulator state, which only the 'ale' backend can "
+                             f"read; got backend={backend!r} (use 'ale' or 'auto')")
         if backend not in ("vector", "ale"):
             raise ValueError(f"backend must be 'auto', 'vector' or 'ale', got {backend!r}")
         if backend == "vector" and (mode is not None or difficulty is not None):
@@ -359,10 +457,14 @@ class AtariEnv(EnvBase):
         self.num_threads = threads if backend == "vector" else None
         self.pin_threads = bool(pin_threads) and backend == "vector"
         self.mode, self.difficulty = mode, difficulty
-        self.action_names, full = _resolve_actions(info, action_set)
+        self.action_names, full = resolve_actions(info, action_set)
         self.action_encoding = action_encoding
         self.clip_rewards = clip_rewards
         self.backend_name = backend
+        self.frame_skip, self.sticky_actions = int(frame_skip), float(sticky_actions)
+        # With sticky actions the emulator's random generator is part of what a step does.
+        self.ale_state = bool(ale_state)
+        self._state_rng = self.sticky_actions > 0
         self._backend_kwargs = dict(
             noop_max=noop_max, sticky=sticky_actions, fire_reset=fire_reset, max_frames=max_episode_frames,
             frame_skip=frame_skip,
@@ -408,6 +510,9 @@ class AtariEnv(EnvBase):
             shape=(n,),
             device=dev,
         )
+        if self.ale_state:
+            size = ale_state_size(self.rom, self._state_rng)
+            self.observation_spec["ale_state"] = Bounded(0, 255, shape=(n, size), dtype=torch.uint8, device=dev)
         self.reward_spec = Composite(
             reward=Unbounded(shape=(n, 1), dtype=torch.float32, device=dev),
             reward_raw=Unbounded(shape=(n, 1), dtype=torch.float32, device=dev),
@@ -435,16 +540,17 @@ class AtariEnv(EnvBase):
             self._episode_reward_raw[mask] = 0.0
         n = self.batch_size[0]
         done = torch.zeros(n, 1, dtype=torch.bool)
-        return self._as_tensordict(
-            {
-                "pixels": torch.from_numpy(obs),
-                "episode_reward": torch.from_numpy(self._episode_reward.copy()),
-                "episode_reward_raw": torch.from_numpy(self._episode_reward_raw.copy()),
-                "done": done,
-                "terminated": done.clone(),
-                "truncated": done.clone(),
-            }
-        )
+        entries = {
+            "pixels": torch.from_numpy(obs),
+            "episode_reward": torch.from_numpy(self._episode_reward.copy()),
+            "episode_reward_raw": torch.from_numpy(self._episode_reward_raw.copy()),
+            "done": done,
+            "terminated": done.clone(),
+            "truncated": done.clone(),
+        }
+        if self.ale_state:
+            entries["ale_state"] = torch.from_numpy(self._backend.states(self._state_rng))
+        return self._as_tensordict(entries)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._as_tensordict(self._step_entries(tensordict)[0])
@@ -474,6 +580,8 @@ class AtariEnv(EnvBase):
             "terminated": torch.from_numpy(terminated),
             "truncated": torch.from_numpy(truncated),
         }
+        if self.ale_state:
+            entries["ale_state"] = torch.from_numpy(self._backend.states(self._state_rng))
         return entries, np.count_nonzero(done) > 0  # (count_nonzero: a third of any()'s call cost)
 
     def _step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:

@@ -120,6 +120,8 @@ class TreeSearchPolicy(TensorDictModuleBase):
         spec = getattr(self.value_module, "spec", None)
         if spec is None or "action" not in getattr(spec, "keys", lambda: ())():
             return
+        if spec["action"] is None:  # (a QValueActor built without a spec: nothing to check)
+            return
         n = int(spec["action"].space.n)
         if n != self.num_actions:
             raise ValueError(
