@@ -126,6 +126,20 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--rp-transitions", type=int, default=None, help="transitions for the RP (default: all)")
     g.add_argument("--out", default=None, help="output folder (default: RUN_DIR/eval)")
     g.add_argument("--seed", type=int, default=0)
+    g = gsub.add_parser("tree-error", help="the planner's tree on the GDM + RP against the real emulator "
+                        "(Proposition 1 on Atari)",
+                        description="Expands the depth-H tree from real states on the GDM + RP and on the real "
+                        "game (AtariTrueModelEnv), with one Q at the leaves: frame and reward errors per level, "
+                        "|Xi_GDM - Xi_true| and Proposition 1's model term.")
+    g.add_argument("--run-dir", required=True, help="a `gats-rl gdm train` run dir")
+    g.add_argument("--dqn", default=None, help="a `gats-rl dqn` run dir for the leaves' Q (default: a Nature CNN "
+                   "at its seeded initialisation)")
+    g.add_argument("--states", type=int, default=200, help="real root states (default: 200)")
+    g.add_argument("--depths", type=int, nargs="+", default=[1, 2, 3], help="tree depths H (default: 1 2 3)")
+    g.add_argument("--gamma", type=float, default=0.99, help="discount (default: 0.99)")
+    g.add_argument("--out", default=None, help="output folder (default: RUN_DIR/tree_error)")
+    g.add_argument("--seed", type=int, default=1000, help="the roots' episodes and the default Q (default: 1000, "
+                   "not a collection seed)")
     g = gsub.add_parser("rollouts", help="PNG of random action sequences unrolled from one test state")
     g.add_argument("--run-dir", required=True, help="a `gats-rl gdm train` run dir")
     g.add_argument("--data", required=True, help="held-out frames (a `gats-rl collect` folder)")
@@ -375,6 +389,15 @@ def _cmd_gdm(args) -> int:
                                                ("ball_error_px", "copy_last_ball_error_px", "ball_drawn")}}))
         print(json.dumps(res["reward_predictor"]))
         print(f"written: {out / 'eval.json'}, {out / 'l1_l2.png'}, {out / 'confusion.png'}")
+        return 0
+    if args.gdm_command == "tree-error":
+        from gats_rl.world_model.tree_error import measure_tree_errors
+
+        res = measure_tree_errors(args.run_dir, depths=args.depths, states=args.states, dqn=args.dqn,
+                                  gamma=args.gamma, seed=args.seed, out_dir=args.out)
+        out = Path(args.out) if args.out else Path(args.run_dir) / "tree_error"
+        print((out / "tree_error.md").read_text())
+        print(f"written: {out / 'tree_error.json'}, {out / 'tree_error.md'} ({res['states']} states)")
         return 0
     from gats_rl.world_model import plot_rollouts
 

@@ -174,3 +174,22 @@ def test_eval_outside_its_data_is_a_user_error(trained, data, tmp_path, capsys, 
                  str(tmp_path / "eval"), *args]) == 2
     assert re.search(message, capsys.readouterr().err)
     assert not (tmp_path / "eval").exists()
+
+
+def test_tree_error_cli_writes_the_table_and_json_without_paths(trained, dqn_run, tmp_path, capsys):
+    run, out = trained[0], tmp_path / "tree"
+    assert main(["gdm", "tree-error", "--run-dir", str(run), "--dqn", str(dqn_run[0]), "--states", "3",
+                 "--depths", "1", "2", "--out", str(out)]) == 0
+    text = (out / "tree_error.json").read_text()
+    assert str(tmp_path) not in text and str(run) not in text
+    res = json.loads(text)
+    assert [r["depth"] for r in res["depths"]] == [1, 2] and res["states"] == 3
+    assert res["q"].startswith("the greedy Q of")
+    two = res["depths"][1]
+    assert [lv["transitions"] for lv in two["levels"]] == [3 * 6, 3 * 36]  # (Pong's minimal set: 6 actions)
+    assert 0 <= two["levels"][0]["exact_frames"] <= 1 and two["xi_abs_error"]["max"] >= two["xi_abs_error"]["mean"]
+    assert "| 2 | 2 | 108 |" in (out / "tree_error.md").read_text()
+    capsys.readouterr()
+    assert main(["gdm", "tree-error", "--run-dir", str(run), "--depths", "0", "--out", str(tmp_path / "x")]) == 2
+    assert "--depths must be >= 1, got [0]" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
