@@ -213,6 +213,7 @@ _WORLD_MODEL = {
     "sampler.power": _d(Number(0, open_low=True, nullable=True), None), "sampler.uniform_mix": _d(PROB, 0.0),
     "batch_size": POS_INT, "rp_transitions": _d(Choice(("all", "first")), "all"),
     "rp_class_shares": _d(Items(Number(0), nullable=True, min_len=3), None), "rp_prior_correction": _d(Flag(), False), "autocast": _d(Choice((None, "bfloat16")), None),
+    "memory_format": _d(Choice(("contiguous", "channels_last")), "contiguous"),
     "update_every": POS, "learning_starts": NONNEG_INT,
 }
 

@@ -107,8 +107,9 @@ class WorldModelLearner:
     on as many transitions of its own, drawn with those shares of the reward classes by
     :class:`~gats_rl.data.RewardClassSampler`), ``rp_prior_correction`` (with shares: the
     RP's loss adds the resampling's log prior ratio to its logits, so its predictions keep
-    the data's class priors) and ``autocast`` (``null`` or ``bfloat16``:
-    the losses' forward runs under ``torch.autocast``).
+    the data's class priors), ``autocast`` (``null`` or ``bfloat16``:
+    the losses' forward runs under ``torch.autocast``) and ``memory_format``
+    (``contiguous`` | ``channels_last``: the networks' weight layout; the same arithmetic).
 
     * :meth:`sample` draws ``batch_size`` windows of ``rollout_steps + action_seq_len - 1``
       consecutive transitions from a replay buffer that holds one env's transitions in
@@ -156,8 +157,12 @@ class WorldModelLearner:
         shares = self.cfg["rp_class_shares"]
         # Validated here, by the sampler that will use them.
         self.rp_class_shares = None if shares is None else RewardClassSampler(shares).shares.tolist()
+        layout = self.cfg["memory_format"]
+        if layout not in ("contiguous", "channels_last"):
+            raise ValueError(f"memory_format must be 'contiguous' or 'channels_last', got {layout!r}")
         self.generator, self.critic, self.reward_predictor = (
-            m.to(device) for m in build_world_model(self.cfg, num_actions))
+            m.to(device, memory_format=getattr(torch, f"{layout}_format" if layout == "contiguous" else layout))
+            for m in build_world_model(self.cfg, num_actions))
         lcfg, o = self.cfg["loss"], self.cfg["optim"]
         if lcfg["change_mask"] == "either" and lcfg["ghost_weight"] is not None:
             # The Pong preset sets ghost_weight, so `change_mask=either` alone would meet

@@ -278,3 +278,42 @@ def test_a_run_that_fails_its_own_checks_leaves_no_run_folder(tmp_path):
     with pytest.raises(ValueError, match="no training data"):
         GDMTrainer(gdm_train_cfg(), run)
     assert not run.exists()
+
+
+def test_channels_last_is_the_same_step_in_another_weight_layout():
+    """``world_model.memory_format``: channels_last (the Pong preset's) stores every conv weight
+    in oneDNN's layout; a step from the same weights on the same batch gives the same losses
+    and weights as the contiguous layout, to float rounding."""
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from gats_rl.world_model.learner import WorldModelLearner
+    from tests.helpers import NA, collect
+
+    wm = gdm_train_cfg()["world_model"]
+    assert wm["memory_format"] == "channels_last"
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(300), batch_size=8)
+    buffer.extend(collect(300, seed=0))
+    learners = {}
+    for layout in ("contiguous", "channels_last"):
+        torch.manual_seed(0)
+        learners[layout] = WorldModelLearner({**wm, "memory_format": layout}, NA)
+    a, b = learners["contiguous"], learners["channels_last"]
+    convs = [p for p in b.generator.parameters() if p.dim() == 4]
+    assert convs and all(p.is_contiguous(memory_format=torch.channels_last) for p in convs)
+    assert not all(p.is_contiguous(memory_format=torch.channels_last) for p in a.generator.parameters() if p.dim() == 4)
+    batch = a.sample(buffer, generator=torch.Generator().manual_seed(1))
+    (gdm_a, rp_a, veto_a), (gdm_b, rp_b, veto_b) = a.step(batch.clone()), b.step(batch.clone())
+    assert veto_a is None and veto_b is None
+    for x, y in ((gdm_a, gdm_b), (rp_a, rp_b)):
+        for key in ("loss_generator", "loss_critic", "loss_reward"):
+            if key in x.keys():
+                # (the critic's loss is a difference of two means of its outputs: absolute rounding)
+                torch.testing.assert_close(y[key], x[key], rtol=1e-4, atol=1e-4)
+    assert {"loss_generator", "loss_critic"} <= set(gdm_a.keys()) and "loss_reward" in rp_a.keys()
+    # Adam's first step moves a weight by about lr whatever its gradient's size, so a gradient
+    # near 0 whose rounding differs may move it the other way: 2 lr apart at most.
+    lr = float(wm["optim"]["generator"]["lr"])
+    for (name, pa), pb in zip(a.generator.named_parameters(), b.generator.parameters()):
+        assert (pb - pa).abs().max() <= 2.5 * lr, name
+    with pytest.raises(ValueError, match="memory_format"):
+        WorldModelLearner({**wm, "memory_format": "nhwc"}, NA)
