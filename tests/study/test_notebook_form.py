@@ -199,6 +199,7 @@ def test_the_notebook_form_is_the_notebook_in_float64_actions_and_weights(depth,
     _check_same_run(depth, 20_000, 3, "float64", monkeypatch, 1e-6)
 
 
+@pytest.mark.slow  # (~40 s; the float64 runs above check the transcription at depths 0, 1 and 2)
 def test_the_notebook_form_takes_the_notebooks_actions_in_float32(monkeypatch):
     """The study's own dtype: the same actions for 20k steps at depth 2, the weights as close
     as float32 rounding lets them be."""

@@ -292,6 +292,7 @@ def test_parse_uct_agents():
         parse_agents(["uct-20-10"])
 
 
+@pytest.mark.slow  # (~40 s; tests/study/test_tabular_uct.py checks table UCT against UCTSearchPolicy)
 def test_uct_agents_run_the_same_study_on_both_engines(tmp_path):
     """UCT by table (compiled, or plain Python without numba) and UCTSearchPolicy on
     TrueModelEnv: the same episodes, e_Q, planner errors, model calls and final weights,

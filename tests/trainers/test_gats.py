@@ -30,7 +30,9 @@ SMALL = [
 UCT = ["planner.type=uct", "planner.uct.num_simulations=20", "planner.uct.max_depth=6"]
 
 
-@pytest.mark.parametrize("extra", [[], ["dyna.enabled=true", "dyna.strategy=leaves"], UCT])
+# (UCT's: ~70 s, `slow`; UCT's search is checked in tests/planners/test_uct.py)
+@pytest.mark.parametrize("extra", [[], ["dyna.enabled=true", "dyna.strategy=leaves"],
+                                   pytest.param(UCT, marks=pytest.mark.slow, id="uct")])
 def test_gats_with_the_true_model_improves_its_return(tmp_path, extra):
     cfg = load_config("gats_goldfish", [*SMALL, "collector.total_frames=12288", *extra])
     trainer = GATSTrainer(cfg, tmp_path / "run")

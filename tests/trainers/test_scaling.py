@@ -86,8 +86,9 @@ def test_gats2_planner_on_two_workers_plans_with_the_synced_weights(tmp_path, ba
     assert all(trainer.planned)  # every batch came from the workers' planners (their Xi is in it)
 
 
+# (Ray's: ~50 s, `slow`; the default run keeps the process backend's, and a Ray test below)
 @pytest.mark.parametrize("backend, trainer_cls", [("process", DQNTrainer), ("process", GATSTrainer),
-                                                  pytest.param("ray", DQNTrainer, marks=needs_ray)])
+                                                  pytest.param("ray", DQNTrainer, marks=[needs_ray, pytest.mark.slow])])
 def test_a_killed_multi_worker_run_resumes_its_counters_and_new_trajectory_ids(tmp_path, backend, trainer_cls):
     args = [*RUN, f"collector.backend={backend}", "checkpoint.every_frames=256", "checkpoint.save_buffer=true"]
     preset = "gats_goldfish" if trainer_cls is GATSTrainer else "dqn_goldfish"
@@ -235,8 +236,8 @@ def test_worker_cores_give_each_worker_its_own_cores_round_robin():
 
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
                     reason="needs Linux and 2 usable cores")
-@pytest.mark.parametrize("backend, pin", [("process", True), ("process", False),
-                                          pytest.param("ray", True, marks=needs_ray)])
+@pytest.mark.parametrize("backend, pin", [("process", True), ("process", False),  # (Ray's: `slow`, ~25 s)
+                                          pytest.param("ray", True, marks=[needs_ray, pytest.mark.slow])])
 def test_pinned_workers_each_act_on_their_own_core(backend, pin):
     """``collector.pin_workers``: each worker (process or Ray actor) pins itself before it
     builds its env, so the thread that steps the env and runs the policy is on its core alone."""
