@@ -201,7 +201,7 @@ _WORLD_MODEL = {
     "model.critic_power_iterations": POS_INT, "model.rp_num_cells": Items(POS_INT), "model.rp_hidden": Items(POS_INT),
     "loss.rollout_steps": POS_INT, "loss.lambda_l1": Number(0), "loss.lambda_l2": Number(0),
     "loss.lambda_adv": _d(Number(0), 1.0), "loss.detach_rollout": _d(Flag(), False),
-    "model.generator_output": _d(Choice(("frame", "residual")), "frame"), "loss.change_weight": _d(Number(0), 1.0),
+    "model.generator_output": _d(Choice(("frame", "residual", "gated")), "frame"), "loss.change_weight": _d(Number(0), 1.0),
     "loss.change_threshold": _d(Number(0, 2), 0.05), "loss.pixel_clip": _d(Number(0, nullable=True), None),
     "loss.change_mask": _d(Choice(("target", "either")), "target"), "loss.ghost_weight": _d(Number(0, nullable=True), None),
     "loss.rp_class_weights": _d(Items(Number(0), nullable=True, min_len=3), None),

@@ -56,7 +56,7 @@ def _conv_out(size: int, k: int, s: int, p: int) -> int:
 
 # ----------------------------------------------------------------------- generator
 #: ``GDMGenerator(output=...)``: the paper's next frame, or the change to the last frame.
-GENERATOR_OUTPUTS = ("frame", "residual")
+GENERATOR_OUTPUTS = ("frame", "residual", "gated")
 
 
 class GDMGenerator(nn.Module):
@@ -106,7 +106,11 @@ class GDMGenerator(nn.Module):
             zero-initialised so that an untrained generator is exactly copy-last, as the
             change-predicting models of DIAMOND and Delta-IRIS start; a residual head
             with the default init starts as noise and was measured 10-100x worse than
-            copy-last over 8 steps, docs/gdm.md).
+            copy-last over 8 steps, docs/gdm.md), or ``"gated"`` (beyond the paper: the
+            last deconv draws a change ``d`` and a per-pixel gate logit ``g``, the output
+            is ``clamp(last + sigmoid(g) 2 tanh(d), -1, 1)``, zero-initialised like the
+            residual head; a gate near 0 keeps a pixel at copy-last, so that grain on
+            pixels that do not change can be switched off rather than drawn to zero).
 
     ``forward(frames, action, noise=None)``: ``frames`` ``[*B, frames, H, W]`` (uint8
     or float in [-1, 1]); ``action`` categorical ``[*B]``/``[*B, L]`` or one-hot
@@ -183,7 +187,7 @@ class GDMGenerator(nn.Module):
                 c_in = channels[i] + channels[i] + cond  # previous deconv + skip + noise + actions
             else:  # the last layer: no noise/action; the first encoder layer's skip if final_skip
                 c_in = channels[0] * (2 if final_skip else 1)
-            c_out = channels[i - 1] if i > 0 else 1
+            c_out = channels[i - 1] if i > 0 else (2 if output == "gated" else 1)
             base = (sizes[i + 1] - 1) * s - 2 * p + k
             out_pad = sizes[i] - base
             if out_pad < 0 or (out_pad > 0 and out_pad >= s):
@@ -192,10 +196,11 @@ class GDMGenerator(nn.Module):
             if i > 0:
                 self.decoder.append(nn.Sequential(deconv, nn.BatchNorm2d(c_out), nn.ReLU()))
             else:
-                if output == "residual":  # starts as "no change": exactly copy-last
+                if output in ("residual", "gated"):  # starts as "no change": exactly copy-last
                     nn.init.zeros_(deconv.weight)
                     nn.init.zeros_(deconv.bias)
-                self.decoder.append(nn.Sequential(deconv, nn.Tanh()))
+                # (gated: its two channels, the change and the gate's logit, are read in forward)
+                self.decoder.append(nn.Sequential(deconv) if output == "gated" else nn.Sequential(deconv, nn.Tanh()))
 
     def sample_noise(self, batch_shape, device=None) -> torch.Tensor:
         return torch.randn(*batch_shape, self.noise_dim, device=device)
@@ -230,7 +235,10 @@ class GDMGenerator(nn.Module):
             elif self.final_skip:
                 x = torch.cat([x, skips[0]], 1)
             x = layer(x)
-        if self.output == "residual":
+        if self.output == "gated":  # last + gate * change, the gate per pixel in (0, 1)
+            x = stack[:, -1:] + torch.sigmoid(x[:, 1:2]) * 2 * torch.tanh(x[:, :1])
+            x = x + (x.clamp(-1, 1) - x).detach()
+        elif self.output == "residual":
             x = stack[:, -1:] + 2 * x
             # Clamped to the frame range forward, straight through backward: a wrong pixel
             # pushed past +-1 still gets the gradient of its error.

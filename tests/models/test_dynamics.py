@@ -225,8 +225,41 @@ def test_residual_generator_starts_as_copy_last_and_then_learns_a_change():
     assert not torch.equal(g(frames, torch.tensor([0, 1, 2])), last)
     out = g(frames, torch.tensor([0, 1, 2]))
     assert out.min() >= -1 and out.max() <= 1  # last + change, clamped to the frame range
-    with pytest.raises(ValueError, match=r"unknown generator output 'delta'; choose one of \['frame', 'residual'\]"):
+    with pytest.raises(ValueError, match=r"unknown generator output 'delta'; choose one of \['frame', 'residual', 'gated'\]"):
         GDMGenerator(NA, output="delta", **SMALL_G)
+
+
+def test_gated_generator_starts_as_copy_last_and_its_gate_switches_a_change_off():
+    """output='gated': untrained it is exactly copy-last; its output is last + sigmoid(gate)
+    2 tanh(change) per pixel, so a gate driven low keeps those pixels at copy-last (to uint8)
+    while pixels whose gate is open change; two Adam steps give every layer a gradient."""
+    torch.manual_seed(0)
+    g = GDMGenerator(NA, output="gated", **SMALL_G)
+    frames = torch.randint(0, 256, (3, 4, 84, 84), dtype=torch.uint8)
+    acts = torch.tensor([0, 1, 2])
+    last = frames_to_gdm(frames)[:, -1]
+    for mode in (g.train, g.eval):
+        mode()
+        torch.testing.assert_close(g(frames, acts), last, rtol=0, atol=0)
+    head = g.decoder[-1][0]
+    assert head.out_channels == 2
+    g.eval()
+    with torch.no_grad():
+        head.bias.copy_(torch.tensor([0.2, -12.0]))  # a change of 2 tanh(0.2) everywhere, gate shut
+        shut = g(frames, acts)
+        head.bias[1] = 12.0  # gate open
+        open_ = g(frames, acts)
+    assert torch.equal(frames_from_gdm(shut), frames[:, -1])  # shut: copy-last to the pixel
+    torch.testing.assert_close(open_, (last + 2 * torch.tanh(torch.tensor(0.2))).clamp(-1, 1), rtol=1e-4, atol=1e-4)
+    with torch.no_grad():
+        head.bias.zero_()
+    g.train()
+    opt = torch.optim.Adam(g.parameters(), lr=1e-3)
+    for _ in range(2):
+        opt.zero_grad()
+        (g(frames, acts) - last.flip(-1)).pow(2).mean().backward()
+        opt.step()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in g.parameters())
 
 
 def test_residual_clamp_passes_the_gradient_of_a_pixel_pushed_past_the_range():

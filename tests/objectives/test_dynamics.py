@@ -298,14 +298,15 @@ def test_clipped_loss_sends_no_gradient_through_pixels_already_within_the_clip()
         GDMLoss(g, c, change_weight=-1.0)
 
 
-def test_residual_change_weighted_gdm_puts_the_ball_in_place_where_copy_last_does_not(game_buffers):
+@pytest.mark.parametrize("output", ["residual", "gated"])
+def test_residual_change_weighted_gdm_puts_the_ball_in_place_where_copy_last_does_not(game_buffers, output):
     """The synthetic ball game (a 6x6 ball moving 3 px a step diagonally): after 150
-    iterations of batch 8, the residual generator with the change-weighted loss (w = 3)
+    iterations of batch 8, the residual (or gated) generator with the change-weighted loss (w = 3)
     draws the ball within 1 pixel of its true centre on held-out frames (median), in
     nearly every frame; copy-last is off by the ball's whole move (3 sqrt 2 px)."""
     train, test = game_buffers
     torch.manual_seed(0)
-    g, c = GDMGenerator(NA, output="residual", **SMALL_G), GDMCritic(NA, **SMALL_C)
+    g, c = GDMGenerator(NA, output=output, **SMALL_G), GDMCritic(NA, **SMALL_C)
     loss = GDMLoss(g, c, rollout_steps=1, change_weight=3.0)
     train_gdm_on(loss, train, 150)
     held = gdm_batch_from_sequences(sample_sequences(test, 64, 1, generator=torch.Generator().manual_seed(3)))

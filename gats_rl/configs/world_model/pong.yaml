@@ -7,7 +7,7 @@
 model:
   generator_channels: [32, 32, 64, 128, 256, 512, 512]  # A: encoder widths (decoder mirrors them); tests use [8, 8, 16, 16, 32, 32, 32]
   generator_final_skip: false  # A: "the last layer of decoder is not concatenated"; true = pix2pix's outermost skip (42x42) too
-  generator_output: residual     # beyond A (issue 12 ablation, docs/gdm.md): the change added to the last frame, zero-initialised, so it starts as copy-last (DIAMOND, Delta-IRIS); A draws the frame itself: `frame`, or world_model=pong_paper
+  generator_output: residual     # beyond A (issue 12 ablation, docs/gdm.md): the change added to the last frame, zero-initialised, so it starts as copy-last (DIAMOND, Delta-IRIS); A draws the frame itself: `frame`, or world_model=pong_paper; `gated` (issue 28, not yet trained on Pong): last + a per-pixel gate x the change
   noise_dim: 100                 # A: Gaussian noise of dimension 100
   action_seq_len: 1              # choice: A conditions on "the action sequence" without its length; 1 = the action at the last frame
   critic_channels: [64, 128, 256, 16]  # A: SN-conv widths, kernels 8, 4, 4, 3
