@@ -145,6 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--data", required=True, help="held-out frames (a `gats-rl collect` folder)")
     g.add_argument("--sequences", type=int, default=8, help="action sequences = rows (default: 8)")
     g.add_argument("--length", type=int, default=5, help="actions per sequence = steps (default: 5)")
+    g.add_argument("--truth", action="store_true", help="held-out windows on their own actions, each GDM row "
+                   "with the true frames under it (default: random actions from one state)")
     g.add_argument("--out", required=True, help="PNG path")
     g.add_argument("--seed", type=int, default=0)
 
@@ -402,7 +404,7 @@ def _cmd_gdm(args) -> int:
     from gats_rl.world_model import plot_rollouts
 
     res = plot_rollouts(args.run_dir, args.data, args.out, sequences=args.sequences, length=args.length,
-                        seed=args.seed)
+                        seed=args.seed, truth=args.truth)
     print(f"written: {res['path']}")
     return 0
 

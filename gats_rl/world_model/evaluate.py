@@ -28,7 +28,7 @@ from gats_rl.value.dqn import load_dqn_policy
 from gats_rl.world_model.learner import load_world_model
 from gats_rl.world_model.plots import plot_eval, pyplot
 
-__all__ = ["evaluate_gdm", "plot_rollouts", "rollout_grid_size"]
+__all__ = ["evaluate_gdm", "plot_rollouts", "rollout_grid_size", "near_perfect", "NEAR_PERFECT"]
 
 
 def _q_values(q, frames_uint8: torch.Tensor) -> torch.Tensor:
@@ -164,6 +164,7 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
     }
     if is_pong:
         result["pong_objects"] = _object_errors(objects)
+    result["near_perfect"] = near_perfect(result)
     if q is not None:
         cat = {k: torch.cat(v, 1) for k, v in qd.items()}  # [steps, N * A]
         result["q_relative_deviation"] = {
@@ -205,19 +206,61 @@ def _object_errors(objects: dict) -> dict:
     out = {"frames_with_ball": true["ball_seen"].sum(0).tolist()}
     for name, label in (("gdm", ""), ("copy", "copy_last_")):
         pred = cat[name]
-        ball_err, drawn, paddle_err = [], [], []
+        ball_err, drawn, paddle_err, ball_1px, paddle_1px = [], [], [], [], []
         for t in range(true["ball_seen"].shape[1]):
             both = true["ball_seen"][:, t] & pred["ball_seen"][:, t]
-            err = (pred["ball"][:, t] - true["ball"][:, t]).norm(dim=-1)[both]
+            dist = (pred["ball"][:, t] - true["ball"][:, t]).norm(dim=-1)
+            err = dist[both]
             ball_err.append(float(err.median()) if err.numel() else None)
             n_true = int(true["ball_seen"][:, t].sum())
             drawn.append(int(both.sum()) / n_true if n_true else None)
+            # Every frame with a true ball counts: a ball not drawn is a miss, not a skip.
+            ball_1px.append(int((both & (dist <= 1.0)).sum()) / n_true if n_true else None)
             ok = true["paddle_seen"][:, t] & pred["paddle_seen"][:, t]
-            perr = (pred["paddle"][:, t] - true["paddle"][:, t]).abs()[ok]
+            pdist = (pred["paddle"][:, t] - true["paddle"][:, t]).abs()
+            perr = pdist[ok]
             paddle_err.append(float(perr.median()) if perr.numel() else None)
+            n_paddle = int(true["paddle_seen"][:, t].sum())
+            paddle_1px.append(int((ok & (pdist <= 1.0)).sum()) / n_paddle if n_paddle else None)
         out[f"{label}ball_error_px"] = ball_err
         out[f"{label}ball_drawn"] = drawn
+        out[f"{label}ball_within_1px"] = ball_1px
         out[f"{label}paddle_error_px"] = paddle_err
+        out[f"{label}paddle_within_1px"] = paddle_1px
+    return out
+
+
+#: Issue 28's "near-perfect" targets, each per rollout step (the paper's own test, made exact).
+NEAR_PERFECT = {
+    "l1_below_copy_last": "whole-frame L1 below copy-last's",
+    "l2_below_copy_last": "whole-frame L2 below copy-last's",
+    "change_precision_0.5": "change precision >= 0.5",
+    "ball_drawn_0.95": "the ball drawn in >= 95% of the frames that show one",
+    "ball_within_1px": "the ball within 1 px in every frame that shows one (median over them; a missing ball a miss)",
+    "paddle_within_1px": "the agent's paddle within 1 px (median error)",
+}
+
+
+def near_perfect(result: dict) -> dict:
+    """Per step, whether :func:`evaluate_gdm`'s ``result`` meets each target of
+    :data:`NEAR_PERFECT` (``None`` where a target needs Pong's objects and the data is not
+    Pong's), and ``"all"`` per step."""
+    steps = int(result["steps"])
+    obj = result.get("pong_objects")
+
+    def at(key, t):
+        return None if obj is None or obj[key][t] is None else obj[key][t]
+
+    out = {k: [] for k in NEAR_PERFECT}
+    for t in range(steps):
+        out["l1_below_copy_last"].append(result["l1"][t] < result["copy_last_l1"][t])
+        out["l2_below_copy_last"].append(result["l2"][t] < result["copy_last_l2"][t])
+        out["change_precision_0.5"].append(result["changed"]["precision"][t] >= 0.5)
+        drawn, within, paddle = at("ball_drawn", t), at("ball_within_1px", t), at("paddle_error_px", t)
+        out["ball_drawn_0.95"].append(None if drawn is None else drawn >= 0.95)
+        out["ball_within_1px"].append(None if within is None else within >= 0.5)
+        out["paddle_within_1px"].append(None if paddle is None else paddle <= 1.0)
+    out["all"] = [all(v[t] is not False for v in out.values()) for t in range(steps)]
     return out
 
 
@@ -235,15 +278,22 @@ def rollout_grid_size(sequences: int, length: int) -> tuple[int, int]:
 
 @torch.no_grad()
 def plot_rollouts(run_dir: str | Path, data_dir: str | Path, out: str | Path, *, sequences: int = 8,
-                  length: int = 5, seed: int = 0) -> dict:
-    """From one held-out state, ``sequences`` random action sequences of ``length``
-    actions unrolled by the generator (eval mode), drawn as one PNG grid: rows =
-    sequences, column 0 = the start frame, column ``t`` = the frame after ``t``
-    actions, titled with the action taken. Size: :func:`rollout_grid_size`.
-    On Pong data the start state shows the ball (the first of 64 seeded draws that does),
-    so that the grid shows whether the GDM moves it. Returns ``{"path", "actions",
-    "action_names", "start_has_ball"`` (``None`` for other games), ``"start_frame"`` (its
-    newest frame, uint8 ``[84, 84]``)``}``.
+                  length: int = 5, seed: int = 0, truth: bool = False) -> dict:
+    """The generator's rollouts (eval mode) drawn as one PNG grid: column 0 = the start
+    frame, column ``t`` = the frame after ``t`` actions, titled with the action taken.
+    Size: :func:`rollout_grid_size` of its rows.
+
+    * Default: from one held-out state, ``sequences`` random action sequences of ``length``
+      actions, one row each. On Pong data the start state shows the ball (the first of 64
+      seeded draws that does), so that the grid shows whether the GDM moves it.
+    * ``truth=True``: ``sequences`` held-out windows of ``length`` steps, each unrolled on
+      its own recorded actions, two rows each: the GDM's frames, then the true ones under
+      them (on Pong, windows whose start shows the ball).
+
+    Returns ``{"path", "actions", "action_names", "start_has_ball"`` (``None`` for other
+    games), ``"start_frame"`` (the first row's newest start frame, uint8 ``[84, 84]``),
+    ``"rows"``, and with ``truth`` ``"frames"`` and ``"true_frames"`` (uint8
+    ``[sequences, length, 84, 84]``)``}``.
     """
     gen, _, _, state = load_world_model(run_dir)
     buffer, meta = load_frame_buffer(data_dir)
@@ -253,43 +303,70 @@ def plot_rollouts(run_dir: str | Path, data_dir: str | Path, out: str | Path, *,
         raise ValueError("--sequences and --length must be >= 1")
     g = torch.Generator().manual_seed(seed)
     hist = gen.action_seq_len - 1
-    # On Pong, a start state without the ball (between points) shows nothing of what the
-    # GDM must learn: take the first of up to 64 seeded draws whose newest frame has one.
-    candidates = sample_sequences(buffer, 64 if str(meta.get("game", "")).lower() == "pong" else 1, hist + 1,
-                                  generator=g)
-    pick, has_ball = 0, None
-    if len(candidates) > 1:
-        seen = read_pong(candidates["pixels"][:, hist, -1])["ball_seen"]
-        pick, has_ball = (int(seen.nonzero()[0, 0]), True) if seen.any() else (0, False)
-    start = candidates[pick]
-    stack = start["pixels"][hist].unsqueeze(0).expand(sequences, -1, -1, -1)
-    actions = torch.randint(gen.num_actions, (sequences, length), generator=g)
-    past = start["action"][:hist].unsqueeze(0).expand(sequences, -1) if hist else None
+    is_pong = str(meta.get("game", "")).lower() == "pong"
+    names = state["data"]["action_names"]
+    true_frames = None
+    if truth:
+        try:
+            seqs = sample_sequences(buffer, max(64, 8 * sequences), hist + length, generator=g)
+        except RuntimeError:  # (the sampler's: no window that long between episode ends)
+            raise ValueError(f"--length {length}: {data_dir} has no {hist + length} consecutive steps without an "
+                             f"episode end; use a shorter length") from None
+        batch = gdm_batch_from_sequences(seqs, history=hist)
+        has_ball = None
+        order = torch.arange(batch.shape[0])
+        if is_pong:  # windows whose start shows the ball first
+            seen = read_pong(batch["pixels_seq"][:, gen.frames - 1])["ball_seen"]
+            order = torch.cat([order[seen], order[~seen]])
+            has_ball = bool(seen[order[:sequences]].all())
+        batch = batch[order[:sequences]]
+        stack = batch["pixels_seq"][:, :gen.frames]
+        actions = batch["action_seq"][:, hist:hist + length]
+        past = batch["action_seq"][:, :hist] if hist else None
+        true_frames = batch["pixels_seq"][:, gen.frames:gen.frames + length]
+    else:
+        # On Pong, a start state without the ball (between points) shows nothing of what the
+        # GDM must learn: take the first of up to 64 seeded draws whose newest frame has one.
+        candidates = sample_sequences(buffer, 64 if is_pong else 1, hist + 1, generator=g)
+        pick, has_ball = 0, None
+        if len(candidates) > 1:
+            seen = read_pong(candidates["pixels"][:, hist, -1])["ball_seen"]
+            pick, has_ball = (int(seen.nonzero()[0, 0]), True) if seen.any() else (0, False)
+        start = candidates[pick]
+        stack = start["pixels"][hist].unsqueeze(0).expand(sequences, -1, -1, -1)
+        actions = torch.randint(gen.num_actions, (sequences, length), generator=g)
+        past = start["action"][:hist].unsqueeze(0).expand(sequences, -1) if hist else None
     noise = torch.randn(sequences, length, gen.noise_dim, generator=g)
     frames = frames_from_gdm(gdm_rollout(gen, stack, actions, noise=noise, past_actions=past))
-    names = state["data"]["action_names"]
+    rows = []  # (label, start frame, frames, the action of each column)
+    for i in range(sequences):
+        rows.append((f"seq {i + 1}" if not truth else f"{i + 1}: GDM", stack[i, -1], frames[i], actions[i]))
+        if truth:
+            rows.append((f"{i + 1}: true", stack[i, -1], true_frames[i], actions[i]))
 
     plt = pyplot()
-    w, h = rollout_grid_size(sequences, length)
+    w, h = rollout_grid_size(len(rows), length)
     fig = plt.figure(figsize=(w / 100, h / 100), dpi=100)
-    for i in range(sequences):
+    for r, (label, first, imgs, acts) in enumerate(rows):
         for t in range(length + 1):
             x0 = (_LABEL_W + t * _CELL + 4) / w
-            y0 = 1 - (_TITLE_H + (i + 1) * _CELL - 4) / h
+            y0 = 1 - (_TITLE_H + (r + 1) * _CELL - 4) / h
             ax = fig.add_axes((x0, y0, (_CELL - 8) / w, (_CELL - 22) / h))
-            img = stack[i, -1] if t == 0 else frames[i, t - 1]
+            img = first if t == 0 else imgs[t - 1]
             ax.imshow(img.numpy(), cmap="gray", vmin=0, vmax=255)
             ax.set_xticks([]), ax.set_yticks([])
-            ax.set_title("start" if t == 0 else f"{t}: {names[int(actions[i, t - 1])]}", fontsize=6, pad=2)
-        fig.text(4 / w, 1 - (_TITLE_H + (i + 0.5) * _CELL) / h, f"seq {i + 1}", fontsize=7, va="center")
-    fig.text(0.5, 1 - 14 / h, f"GDM rollouts from one test state (iteration {state['counters']['iteration']})",
+            ax.set_title("start" if t == 0 else f"{t}: {names[int(acts[t - 1])]}", fontsize=6, pad=2)
+        fig.text(4 / w, 1 - (_TITLE_H + (r + 0.5) * _CELL) / h, label, fontsize=7, va="center")
+    what = "held-out windows, their own actions: GDM row, true row under it" if truth else \
+        "one test state, random actions"
+    fig.text(0.5, 1 - 14 / h, f"GDM rollouts from {what} (iteration {state['counters']['iteration']})",
              ha="center", va="center", fontsize=8)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
     plt.close(fig)
-    return {"path": str(out), "actions": actions.tolist(), "action_names": [names[i] for i in range(len(names))],
-            "start_has_ball": has_ball, "start_frame": stack[0, -1].clone()}
-
-
-
+    res = {"path": str(out), "actions": actions.tolist(), "action_names": [names[i] for i in range(len(names))],
+           "start_has_ball": has_ball, "start_frame": stack[0, -1].clone(), "rows": len(rows)}
+    if truth:
+        res.update(frames=frames, true_frames=true_frames)
+    return res

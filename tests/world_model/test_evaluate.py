@@ -193,3 +193,47 @@ def test_tree_error_cli_writes_the_table_and_json_without_paths(trained, dqn_run
     assert main(["gdm", "tree-error", "--run-dir", str(run), "--depths", "0", "--out", str(tmp_path / "x")]) == 2
     assert "--depths must be >= 1, got [0]" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_eval_reports_near_perfect_per_step_with_a_missing_ball_a_miss(trained, data, tmp_path):
+    from gats_rl.world_model.evaluate import NEAR_PERFECT, near_perfect
+
+    run, out = trained[0], tmp_path / "eval"
+    assert main(["gdm", "eval", "--run-dir", str(run), "--data", str(data["test"]), "--steps", "3",
+                 "--sequences", "24", "--out", str(out)]) == 0
+    res = json.loads((out / "eval.json").read_text())
+    obj, np_ = res["pong_objects"], res["near_perfect"]
+    assert set(np_) == {*NEAR_PERFECT, "all"} and all(len(v) == 3 for v in np_.values())
+    for t in range(3):
+        if obj["ball_drawn"][t] is not None:  # (within 1 px needs the ball drawn: never above the drawn share)
+            assert obj["ball_within_1px"][t] <= obj["ball_drawn"][t]
+            assert np_["ball_drawn_0.95"][t] == (obj["ball_drawn"][t] >= 0.95)
+        assert np_["l2_below_copy_last"][t] == (res["l2"][t] < res["copy_last_l2"][t])
+        assert np_["change_precision_0.5"][t] == (res["changed"]["precision"][t] >= 0.5)
+        assert np_["all"][t] == all(np_[k][t] is not False for k in NEAR_PERFECT)
+    # A barely trained GDM is not near-perfect: the whole-frame L1 target alone fails it.
+    assert not all(np_["all"])
+    # Targets that need Pong's objects are None on other data.
+    other = {**res, "pong_objects": None}
+    assert near_perfect(other)["ball_drawn_0.95"] == [None] * 3
+
+
+def test_rollouts_with_truth_put_the_true_frames_under_each_gdm_row(trained, data, tmp_path):
+    from gats_rl.data.frames import load_frame_buffer
+    from gats_rl.data.samplers import gdm_batch_from_sequences, sample_sequences
+    from gats_rl.envs.pong_objects import read_pong
+    from gats_rl.world_model import plot_rollouts
+
+    run, png = trained[0], tmp_path / "truth.png"
+    res = plot_rollouts(run, data["test"], png, sequences=3, length=4, seed=5, truth=True)
+    h, w = matplotlib.image.imread(png).shape[:2]
+    assert res["rows"] == 6 and (w, h) == rollout_grid_size(6, 4)
+    assert res["frames"].shape == res["true_frames"].shape == (3, 4, 84, 84)
+    # The true rows: the held-out windows' own frames (the first seeded windows whose start shows the ball).
+    buffer, _ = load_frame_buffer(data["test"])
+    batch = gdm_batch_from_sequences(sample_sequences(buffer, 64, 4, generator=torch.Generator().manual_seed(5)))
+    seen = read_pong(batch["pixels_seq"][:, 3])["ball_seen"]
+    idx = torch.cat([torch.arange(64)[seen], torch.arange(64)[~seen]])[:3]
+    assert torch.equal(res["true_frames"], batch["pixels_seq"][idx, 4:8])
+    assert res["actions"] == batch["action_seq"][idx, :4].tolist() and res["start_has_ball"] is True
+    assert not torch.equal(res["frames"], res["true_frames"])
