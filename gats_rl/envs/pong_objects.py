@@ -48,7 +48,8 @@ def read_pong(frames: torch.Tensor) -> dict:
 
     Returns ``ball`` (``[*B, 2]``: x, y in pixels), ``ball_seen`` (bool ``[*B]``),
     ``paddle`` and ``cpu_paddle`` (``[*B]``: the centre row) with ``paddle_seen`` and
-    ``cpu_paddle_seen``. Unseen positions are NaN."""
+    ``cpu_paddle_seen``, and ``paddle_height`` / ``cpu_paddle_height`` (``[*B]``: the
+    rows each covers, 0 when unseen). Unseen positions are NaN."""
     if frames.shape[-2:] != (84, 84):
         raise ValueError(f"read_pong reads 84x84 frames, got shape {tuple(frames.shape)}")
     lv = _levels(frames)
@@ -73,6 +74,7 @@ def read_pong(frames: torch.Tensor) -> dict:
         centre = (hit * rows).sum(-1) / n.clamp(min=1)
         out[name] = torch.where(n > 0, centre, torch.full_like(centre, float("nan")))
         out[f"{name}_seen"] = n > 0
+        out[f"{name}_height"] = n  # rows it covers (difficulty 1 halves the computer's: about 7 -> 3-4)
     return out
 
 

@@ -227,6 +227,16 @@ def _object_errors(objects: dict) -> dict:
         out[f"{label}ball_within_1px"] = ball_1px
         out[f"{label}paddle_error_px"] = paddle_err
         out[f"{label}paddle_within_1px"] = paddle_1px
+        # The computer's paddle height (rows): what a difficulty change (halved paddle) alters.
+        seen = true["cpu_paddle_seen"]
+        herr = (pred["cpu_paddle_height"] - true["cpu_paddle_height"]).abs().float()
+        out[f"{label}cpu_paddle_height_error"] = [float(herr[:, t][seen[:, t]].mean()) if seen[:, t].any() else None
+                                                  for t in range(seen.shape[1])]
+        out[f"{label}cpu_paddle_height"] = [float(pred["cpu_paddle_height"][:, t][seen[:, t]].float().mean())
+                                            if seen[:, t].any() else None for t in range(seen.shape[1])]
+    out["true_cpu_paddle_height"] = [float(true["cpu_paddle_height"][:, t][true["cpu_paddle_seen"][:, t]].float().mean())
+                                     if true["cpu_paddle_seen"][:, t].any() else None
+                                     for t in range(true["cpu_paddle_seen"].shape[1])]
     return out
 
 

@@ -31,6 +31,8 @@ def test_read_pong_finds_drawn_objects_exactly_on_both_scales():
         assert out["ball_seen"].tolist() == [True, True, False] and out["ball"][2].isnan().all()
         torch.testing.assert_close(out["paddle"], torch.tensor([33.5, 53.5, 33.5]))
         torch.testing.assert_close(out["cpu_paddle"], torch.tensor([63.5, 63.5, 63.5]))
+        assert out["paddle_height"].tolist() == [8, 8, 8] and out["cpu_paddle_height"].tolist() == [8, 8, 8]
+    assert read_pong(_frame(cpu=(60, 63)))["cpu_paddle_height"].item() == 4
     with pytest.raises(ValueError, match="84x84"):
         read_pong(torch.zeros(2, 80, 80))
 
@@ -87,3 +89,23 @@ def test_collect_with_the_tracker_scores_and_concedes(tmp_path, capsys):
                  "tracker"]) == 2
     assert "the tracker policy reads Pong's ball and paddle from the frames; it cannot play 'Breakout'" in \
         capsys.readouterr().err
+
+
+def _cpu_paddle_heights(mode, difficulty):
+    env = make_atari_env("Pong", mode=mode, difficulty=difficulty, backend="ale")
+    env.set_seed(0)
+    gen = torch.Generator().manual_seed(0)
+    td, heights = env.reset(), []
+    for _ in range(200):
+        td["action"] = torch.randint(env.num_actions, (1,), generator=gen)
+        td = env.step(td)["next"]
+        heights.append(read_pong(td["pixels"][0, -1])["cpu_paddle_height"])
+    env.close()
+    h = torch.stack(heights)
+    return h[h > 0].float().median()
+
+
+def test_difficulty_1_halves_the_computer_s_paddle_as_read_from_the_frames():
+    # (the paper's domain transfer: mode 1 / difficulty 1; a whole paddle reads 7 rows at 84x84)
+    full, half = _cpu_paddle_heights(0, 0), _cpu_paddle_heights(1, 1)
+    assert 6 <= full <= 7 and 3 <= half <= 4  # (the median: a paddle at a wall shows fewer rows)

@@ -211,6 +211,9 @@ def test_eval_reports_near_perfect_per_step_with_a_missing_ball_a_miss(trained, 
         assert np_["l2_below_copy_last"][t] == (res["l2"][t] < res["copy_last_l2"][t])
         assert np_["change_precision_0.5"][t] == (res["changed"]["precision"][t] >= 0.5)
         assert np_["all"][t] == all(np_[k][t] is not False for k in NEAR_PERFECT)
+    # The computer's paddle height (what difficulty 1 halves): copy-last keeps the last true height.
+    assert len(obj["cpu_paddle_height_error"]) == 3 and 5 <= obj["true_cpu_paddle_height"][0] <= 7
+    assert obj["copy_last_cpu_paddle_height_error"][0] <= 1.0
     # A barely trained GDM is not near-perfect: the whole-frame L1 target alone fails it.
     assert not all(np_["all"])
     # Targets that need Pong's objects are None on other data.
