@@ -1,11 +1,21 @@
 """The paper's GDM domain-transfer study (see config.yaml).
 
-    python examples/gdm_domain_transfer/main.py [key=value ...]     # e.g. target.iterations=500
+    python examples/gdm_domain_transfer/main.py [key=value ...]     # e.g. target.iterations=500 device=cuda
 
-Writes under ``out_dir``: the collected frames, one GDM run per phase (source, target from
-the source weights, target from scratch), ``curves.png`` (train and test L1/L2 of both target
-runs) and, per target run, an image grid of predicted vs real next frames for 4 test states.
-Re-running resumes every unfinished run.
+1. Frames: source (mode 0 / difficulty 0) and target (mode 1 / difficulty 1) train and test
+   sets, collected by the Pong tracker (both reward classes occur; their counts are in
+   ``data.json``).
+2. The source GDM + RP: trained here, or taken from ``source.run`` (a finished run).
+3. On the same target data: from the transferred weights and from re-initialised ones, and the
+   transferred model also on the first ``target.sample_sizes`` target frames; every run
+   evaluated on the target test set every ``target.eval_every`` iterations (``gats-rl gdm eval``:
+   L1/L2 and changed-pixel L2 against copy-last, the ball, the opponent paddle's height, the RP's
+   recall per class).
+
+Writes under ``out_dir``: the collected frames, one GDM run per phase, ``study.png`` (the curves on
+top, then true and predicted next frames for four test states from the transferred and the
+re-initialised run), ``table.md``, ``summary.json``. Re-running resumes every unfinished run and
+skips every finished evaluation.
 """
 
 from __future__ import annotations
@@ -16,8 +26,18 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from transfer_utils import EXAMPLE_KEYS, make_trainer, plot_curves  # noqa: E402
+from transfer_utils import (  # noqa: E402
+    EXAMPLE_KEYS,
+    ensure_data,
+    make_trainer,
+    next_frames,
+    plot_study,
+    reward_counts,
+    table,
+    train_with_evals,
+)
 
+from gats_rl.checkpoint import portable_paths  # noqa: E402
 from gats_rl.config import load_config  # noqa: E402
 
 
@@ -25,20 +45,39 @@ def main(argv=None):
     cfg = load_config(Path(__file__).parent / "config.yaml", argv if argv is not None else sys.argv[1:],
                       extra_keys=EXAMPLE_KEYS)
     out = Path(cfg["out_dir"])
-    source = make_trainer(cfg, "source", "source")
-    source.train()
-    runs = {}
-    for name, init in (("target_transfer", out / "source" / "checkpoint.pt"), ("target_scratch", None)):
-        trainer = make_trainer(cfg, "target", name, init_from=init)
-        trainer.train()
-        trainer.cfg["logger"]["image_sequences"] = 4
-        grid = trainer.write_images()
-        runs["transferred" if init else "re-initialised"] = out / name
-        print(f"{name}: predicted vs real frames in {grid}")
-    plot_curves(runs, out / "curves.png")
-    summary = {name: json.loads((run / "summary.json").read_text()) for name, run in runs.items()}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(f"curves: {out / 'curves.png'}")
+    sizes = [int(n) for n in cfg["target"]["sample_sizes"] or []]
+    if any(not 0 < n <= int(cfg["target"]["frames"]) for n in sizes):
+        raise ValueError(f"target.sample_sizes must be in 1..target.frames ({cfg['target']['frames']}), got {sizes}")
+    target_test = ensure_data(cfg, "target", "test")
+    data = {name: reward_counts(ensure_data(cfg, "target", split, n)) for name, split, n in
+            [("target_train", "train", None), ("target_test", "test", None),
+             *[(f"target_train_{n}", "train", n) for n in sizes]]}
+    if cfg["source"].get("run"):
+        source_ckpt = Path(cfg["source"]["run"]) / "checkpoint.pt"
+        if not source_ckpt.exists():
+            raise ValueError(f"source.run {cfg['source']['run']!r} holds no checkpoint.pt (a `gats-rl gdm train` run)")
+    else:
+        data["source_train"] = reward_counts(ensure_data(cfg, "source", "train"))
+        source = make_trainer(cfg, "source", "source")
+        source.train()
+        source_ckpt = out / "source" / "checkpoint.pt"
+    (out / "data.json").write_text(json.dumps(data, indent=2))
+    print(f"reward classes (-1 / 0 / +1) of the collected frames: {data}")
+    runs = {"transferred": ("target_transfer", source_ckpt, None), "re-initialised": ("target_scratch", None, None),
+            **{f"transferred, {n} frames": (f"target_transfer_{n}", source_ckpt, n) for n in sizes}}
+    evals, grids = {}, {}
+    for label, (name, init, frames) in runs.items():
+        trainer = make_trainer(cfg, "target", name, init_from=init, frames=frames)
+        evals[label] = train_with_evals(trainer, cfg, target_test)
+        if frames is None:
+            grids[label] = next_frames(out / name, target_test, seed=int(cfg["seed"]))
+        last = evals[label][-1]
+        print(f"{name}: iteration {last['iteration']}, L2 {last['l2']:.4f} (copy-last {last['copy_last_l2']:.4f})")
+    plot_study(evals, grids, out / "study.png")
+    (out / "table.md").write_text(table(evals))
+    summary = {"data": data, "source": str(source_ckpt), "evals": evals}
+    (out / "summary.json").write_text(json.dumps(portable_paths(summary, out, ("source",)), indent=2))
+    print(f"figure: {out / 'study.png'}; table: {out / 'table.md'}")
 
 
 if __name__ == "__main__":

@@ -1,40 +1,68 @@
-"""Builders for the domain-transfer example: data, trainers, curves, frame grids."""
+"""Builders for the domain-transfer example: data, trainers, evaluations, the figure and table."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+
+import torch
 
 from gats_rl.checkpoint import load_checkpoint
 from gats_rl.config import load_config
-from gats_rl.data.frames import collect_frames
+from gats_rl.data.frames import collect_frames, load_frame_buffer
 from gats_rl.trainers.gdm import GDMTrainer
-from gats_rl.world_model import read_scalar_csv
+from gats_rl.world_model import evaluate_gdm
 
 #: The study's own keys in config.yaml (the GDM's settings come from ``gdm_preset``).
-EXAMPLE_KEYS = ("game", "out_dir", "autocast", "source", "target", "gdm_preset", "gdm_overrides")
+EXAMPLE_KEYS = ("game", "out_dir", "autocast", "policy", "source", "target", "eval", "gdm_preset", "gdm_overrides")
+
+#: Per evaluation, the numbers the curves, the figure and the table read (step 1 of the rollout
+#: unless named otherwise), and their labels.
+CURVES = {
+    "l2": "whole-frame L2, step 1",
+    "changed_l2": "changed-pixel L2, step 1",
+    "cpu_paddle_height_error": "opponent paddle height error (rows), step 1",
+    "rp_recall_events": "RP recall of -1 / +1 (mean)",
+}
 
 
-def ensure_data(cfg: dict, phase: str, split: str) -> Path:
-    """The frames of ``phase`` (source / target), ``split`` (train / test), collected once."""
+def ensure_data(cfg: dict, phase: str, split: str, frames: int | None = None) -> Path:
+    """The frames of ``phase`` (source / target), ``split`` (train / test), collected once by
+    ``cfg["policy"]``; ``frames`` (train only): the first ``frames`` of the same collection
+    (the same seed plays the same prefix)."""
     p = cfg[phase]
-    out = Path(cfg["out_dir"]) / "data" / f"{phase}_{split}"
+    n = int(frames if frames is not None else (p["frames"] if split == "train" else p["test_frames"]))
+    name = f"{phase}_{split}" + ("" if frames is None else f"_{n}")
+    out = Path(cfg["out_dir"]) / "data" / name
     if not (out / "metadata.json").exists():
-        frames = int(p["frames"] if split == "train" else p["test_frames"])
         seed = int(cfg["seed"]) + (0 if split == "train" else 1) + (10 if phase == "target" else 0)
-        collect_frames(cfg["game"], frames, out, mode=p["mode"], difficulty=p["difficulty"], seed=seed)
+        collect_frames(cfg["game"], n, out, mode=p["mode"], difficulty=p["difficulty"], seed=seed,
+                       policy=cfg.get("policy") or "random", progress=False)
     return out
 
 
-def make_trainer(cfg: dict, phase: str, name: str, *, init_from: Path | None = None) -> GDMTrainer:
-    """A GDM trainer on ``phase``'s data; ``init_from`` (a checkpoint) copies its network
-    weights (not its optimiser state: the new domain starts a new optimisation)."""
+def reward_counts(data_dir: Path) -> dict:
+    """How many transitions of a collected folder have clipped reward -1, 0 and +1."""
+    buffer, _ = load_frame_buffer(data_dir)
+    counts = torch.zeros(3, dtype=torch.int64)
+    for s in range(0, len(buffer), 1024):
+        r = buffer[torch.arange(s, min(s + 1024, len(buffer)))]["next", "reward"].reshape(-1).long()
+        counts += torch.bincount(r + 1, minlength=3)
+    return {"-1": int(counts[0]), "0": int(counts[1]), "+1": int(counts[2])}
+
+
+def make_trainer(cfg: dict, phase: str, name: str, *, init_from: Path | None = None,
+                 frames: int | None = None) -> GDMTrainer:
+    """A GDM trainer on ``phase``'s data (its first ``frames`` with ``frames``); ``init_from``
+    (a checkpoint) copies its network weights (not its optimiser state: the new domain starts
+    a new optimisation)."""
     gdm_cfg = load_config(cfg["gdm_preset"], [*cfg.get("gdm_overrides", []),
                                               f"train.iterations={int(cfg[phase]['iterations'])}",
                                               f"seed={int(cfg['seed'])}", f"device={cfg.get('device') or 'cpu'}",
                                               f"world_model.autocast={cfg.get('autocast') or 'null'}"])
     run = Path(cfg["out_dir"]) / name
     resume = (run / "checkpoint.pt").exists()
-    trainer = GDMTrainer(gdm_cfg, run, ensure_data(cfg, phase, "train"), ensure_data(cfg, phase, "test"),
+    trainer = GDMTrainer(gdm_cfg, run, ensure_data(cfg, phase, "train", frames), ensure_data(cfg, phase, "test"),
                          resume=resume)
     if init_from is not None and not resume:
         state = load_checkpoint(init_from)  # weights_only=True; a damaged file is a clear error
@@ -42,24 +70,129 @@ def make_trainer(cfg: dict, phase: str, name: str, *, init_from: Path | None = N
     return trainer
 
 
-def plot_curves(runs: dict[str, Path], path: Path) -> None:
+def evaluation_row(res: dict) -> dict:
+    """The numbers of one ``evaluate_gdm`` result that the study reports."""
+    obj = res.get("pong_objects") or {}
+    recall = res["reward_predictor"]["recall"]
+    events = [r for r in (recall[0], recall[2]) if r is not None]
+
+    def first(key):  # (step 1 of a per-step list, when the data has it)
+        return obj[key][0] if obj.get(key) else None
+
+    return {
+        "iteration": int(res["iteration"]),
+        "l1": res["l1"][0], "l2": res["l2"][0], "copy_last_l1": res["copy_last_l1"][0],
+        "copy_last_l2": res["copy_last_l2"][0], "l2_step8": res["l2"][-1], "copy_last_l2_step8": res["copy_last_l2"][-1],
+        "changed_l2": res["changed"]["l2"][0], "copy_last_changed_l2": res["changed"]["copy_last_l2"][0],
+        "ball_drawn": first("ball_drawn"), "ball_error_px": first("ball_error_px"),
+        "ball_within_1px": first("ball_within_1px"),
+        "cpu_paddle_height_error": first("cpu_paddle_height_error"),
+        "copy_last_cpu_paddle_height_error": first("copy_last_cpu_paddle_height_error"),
+        "cpu_paddle_height": first("cpu_paddle_height"), "true_cpu_paddle_height": first("true_cpu_paddle_height"),
+        "rp_recall": recall, "rp_recall_events": sum(events) / len(events) if events else None,
+    }
+
+
+def train_with_evals(trainer: GDMTrainer, cfg: dict, test_data: Path) -> list[dict]:
+    """Trains ``trainer`` to ``target.iterations`` in chunks of ``target.eval_every``; after
+    each chunk (and before the first, at the starting weights) evaluates it on ``test_data``
+    (``RUN/eval/<iteration>/eval.json``, kept: a resumed study skips what is done). Returns
+    the evaluations' rows, in order."""
+    total, every = int(cfg["target"]["iterations"]), int(cfg["target"]["eval_every"])
+    if every < 1:
+        raise ValueError(f"target.eval_every must be >= 1, got {every}")
+    run = trainer.run_dir
+    rows = []
+    if trainer.counters["iteration"] == 0 and not (run / "checkpoint.pt").exists():
+        trainer.save()  # (the starting weights, so that iteration 0 is evaluated like the others)
+    for it in [0, *range(every, total, every), total]:
+        out = run / "eval" / f"{it:05d}"
+        if not (out / "eval.json").exists():
+            if trainer.counters["iteration"] < it:
+                trainer.cfg["train"]["iterations"] = it
+                trainer.train()
+            evaluate_gdm(run, test_data, steps=int(cfg["eval"]["steps"]), sequences=int(cfg["eval"]["sequences"]),
+                         seed=int(cfg["seed"]), out_dir=out)
+        rows.append(evaluation_row(json.loads((out / "eval.json").read_text())))
+    trainer.cfg["train"]["iterations"] = total
+    return rows
+
+
+def plot_study(evals: dict[str, list[dict]], grids: dict[str, tuple[torch.Tensor, torch.Tensor]], path: Path) -> None:
+    """The paper's form: the curves on top (per run against the iteration, copy-last dashed),
+    then for four test states the true next frame and each run's prediction."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for ax, metric in zip(axes, ("l1", "l2")):
-        for (label, run), color in zip(runs.items(), ("tab:blue", "tab:orange")):
-            for split, style in (("train", "--"), ("test", "-")):
-                steps, values = read_scalar_csv(run, f"{split}/{metric}")
-                ax.plot(steps, values, style, color=color, label=f"{label}, {split}")
-        ax.set_xlabel("training iteration")
-        ax.set_ylabel(metric.upper())
-        ax.set_yscale("log")
+    n_states = min(4, *(g[0].shape[0] for g in grids.values())) if grids else 0
+    rows = 1 + (len(grids) + 1 if n_states else 0)
+    fig = plt.figure(figsize=(3.2 * len(CURVES), 2.8 + 1.6 * (rows - 1)))
+    gs = fig.add_gridspec(rows, max(len(CURVES), n_states), height_ratios=[1.8] + [1] * (rows - 1))
+    colors = dict(zip(evals, ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple")))
+    for j, (key, label) in enumerate(CURVES.items()):
+        ax = fig.add_subplot(gs[0, j])
+        for name, rows_ in evals.items():
+            xs = [r["iteration"] for r in rows_ if r[key] is not None]
+            ax.plot(xs, [r[key] for r in rows_ if r[key] is not None], "-o", ms=3, color=colors[name], label=name)
+        base = f"copy_last_{key}"
+        first = next(iter(evals.values()))
+        if base in first[0]:
+            ax.plot([r["iteration"] for r in first], [r[base] for r in first], "--", color="grey", label="copy-last")
+        ax.set_title(label, fontsize=8)
+        ax.set_xlabel("iteration", fontsize=8)
+        ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle("GDM on Pong mode 1 / difficulty 1: transferred vs re-initialised weights")
+        if j == 0:
+            ax.legend(fontsize=6)
+    if n_states:
+        true = next(iter(grids.values()))[0]
+        for i in range(n_states):
+            ax = fig.add_subplot(gs[1, i])
+            ax.imshow(true[i].numpy(), cmap="gray", vmin=0, vmax=255)
+            ax.set_xticks([]), ax.set_yticks([])
+            ax.set_title(f"state {i + 1}: true next frame", fontsize=7)
+            for r, (name, (_, pred)) in enumerate(grids.items()):
+                ax = fig.add_subplot(gs[2 + r, i])
+                ax.imshow(pred[i].numpy(), cmap="gray", vmin=0, vmax=255)
+                ax.set_xticks([]), ax.set_yticks([])
+                ax.set_title(f"{name}", fontsize=7)
+    fig.suptitle("GDM on Pong mode 1 / difficulty 1: transferred against re-initialised weights (target test set)",
+                 fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+@torch.no_grad()
+def next_frames(run: Path, test_data: Path, n: int = 4, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` seeded held-out states (on Pong: ones showing the ball): their true next frames and
+    the run's predicted ones (eval mode), uint8 ``[n, 84, 84]``."""
+    from gats_rl.world_model import plot_rollouts
+
+    res = plot_rollouts(run, test_data, run / "eval" / "next_frames.png", sequences=n, length=1, seed=seed, truth=True)
+    return res["true_frames"][:, 0], res["frames"][:, 0]
+
+
+def table(evals: dict[str, list[dict]], at=(250, 1000, 3000)) -> str:
+    """Markdown: per run and chosen iteration, the metrics against copy-last."""
+    lines = ["| run | iteration | L2 s1 (copy-last) | L2 s8 (copy-last) | changed L2 s1 (copy-last) | ball drawn s1 | "
+             "ball within 1 px s1 | opponent paddle height: pred / true (error; copy-last's) | RP recall -1 / 0 / +1 |",
+             "|---|---|---|---|---|---|---|---|---|"]
+
+    def f(x, fmt=".4f"):
+        return "—" if x is None else format(x, fmt)
+
+    for name, rows in evals.items():
+        for r in rows:
+            if r["iteration"] not in at and r is not rows[-1] and r is not rows[0]:
+                continue
+            rec = " / ".join(f(x, ".3f") for x in r["rp_recall"])
+            lines.append(f"| {name} | {r['iteration']} | {f(r['l2'])} ({f(r['copy_last_l2'])}) | {f(r['l2_step8'])} "
+                         f"({f(r['copy_last_l2_step8'])}) | {f(r['changed_l2'], '.3f')} "
+                         f"({f(r['copy_last_changed_l2'], '.3f')}) | {f(r['ball_drawn'], '.2f')} | "
+                         f"{f(r['ball_within_1px'], '.2f')} | {f(r['cpu_paddle_height'], '.1f')} / "
+                         f"{f(r['true_cpu_paddle_height'], '.1f')} ({f(r['cpu_paddle_height_error'], '.2f')}; "
+                         f"{f(r['copy_last_cpu_paddle_height_error'], '.2f')}) | {rec} |")
+    return "\n".join(lines) + "\n"

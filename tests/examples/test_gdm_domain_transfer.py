@@ -1,6 +1,12 @@
+"""The domain-transfer example at toy scale: every run evaluated on the target test set at
+every chunk, the transferred run starting from the source's weights (its iteration-0
+evaluation is the source model's), the sample-size run on a prefix of the same frames."""
+
+import json
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "gdm_domain_transfer"
@@ -10,27 +16,55 @@ import main as transfer_main  # noqa: E402
 from transfer_utils import EXAMPLE_KEYS, make_trainer  # noqa: E402
 
 from gats_rl.config import load_config  # noqa: E402
+from gats_rl.data.frames import load_frame_buffer  # noqa: E402
+from gats_rl.world_model import evaluate_gdm  # noqa: E402
 
 TINY = ["source.frames=300", "source.test_frames=200", "target.frames=300", "target.test_frames=200",
-        "source.iterations=4", "target.iterations=4",
+        "source.iterations=4", "target.iterations=4", "target.eval_every=2", "target.sample_sizes=[150]",
+        "eval.steps=2", "eval.sequences=8",
         "gdm_overrides=[logger.log_interval=2, logger.image_interval=0, checkpoint.every_iterations=2, world_model.sampler.type=uniform,"
         " 'world_model.model.generator_channels=[8,8,16,16,32,32,32]', 'world_model.model.critic_channels=[8,16,16,8]',"
         " 'world_model.model.critic_hidden=[32,18]', 'world_model.model.rp_num_cells=[8,8,8]', 'world_model.model.rp_hidden=[32]', world_model.batch_size=4,"
-        " logger.test_sequences=4]"]
+        " logger.test_sequences=4, logger.progress=false]"]
 
 
-def test_domain_transfer_example_runs_and_transfers_the_weights(tmp_path):
+def test_domain_transfer_example_evaluates_every_run_and_transfers_the_weights(tmp_path):
     transfer_main.main([f"out_dir={tmp_path}", *TINY])
-    for name in ("curves.png", "summary.json", "target_transfer/images", "target_scratch/images"):
+    for name in ("study.png", "table.md", "summary.json", "data.json"):
         assert (tmp_path / name).exists(), name
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    evals = summary["evals"]
+    assert set(evals) == {"transferred", "re-initialised", "transferred, 150 frames"}
+    for rows in evals.values():
+        assert [r["iteration"] for r in rows] == [0, 2, 4]
+    assert str(tmp_path) not in (tmp_path / "summary.json").read_text()
+    # The transferred run starts from the source's final weights: its iteration-0 evaluation is
+    # the source model's on the target test set; the re-initialised run's is not.
+    src = evaluate_gdm(tmp_path / "source", tmp_path / "data" / "target_test", steps=2, sequences=8, seed=0,
+                       out_dir=tmp_path / "src_eval")
+    assert evals["transferred"][0]["l2"] == pytest.approx(src["l2"][0], rel=1e-6)
+    # (an untrained residual generator is copy-last exactly; the source model, trained, is not)
+    assert evals["re-initialised"][0]["l2"] == evals["re-initialised"][0]["copy_last_l2"] != src["l2"][0]
+    # The reward classes of the collected frames, and the 150-frame set: the first 150 of the 300.
+    data = json.loads((tmp_path / "data.json").read_text())
+    assert sum(data["target_train"].values()) == 300 and sum(data["target_train_150"].values()) == 150
+    full, _ = load_frame_buffer(tmp_path / "data" / "target_train")
+    part, _ = load_frame_buffer(tmp_path / "data" / "target_train_150")
+    assert torch.equal(full[torch.arange(150)]["pixels"], part[torch.arange(150)]["pixels"])
+    assert "| transferred | 4 |" in (tmp_path / "table.md").read_text()
+    # Re-running resumes: nothing is trained or evaluated again.
+    stamps = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("eval.json")}
+    transfer_main.main([f"out_dir={tmp_path}", *TINY])
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("eval.json")} == stamps
+
+    # A fresh transferred trainer holds the source's final weights; a re-initialised one does not.
     source = torch.load(tmp_path / "source" / "checkpoint.pt", weights_only=True)
-    # A fresh transferred trainer starts from the source's final weights; a scratch one does not.
-    cfg = load_config(EXAMPLE / "config.yaml", [f"out_dir={tmp_path / 'again'}", *TINY], extra_keys=EXAMPLE_KEYS)
-    (tmp_path / "again").mkdir()
-    (tmp_path / "again" / "data").symlink_to(tmp_path / "data")
+    cfg = load_config(EXAMPLE / "config.yaml", [f"out_dir={tmp_path}", *TINY], extra_keys=EXAMPLE_KEYS)
     t = make_trainer(cfg, "target", "t2", init_from=tmp_path / "source" / "checkpoint.pt")
     s = make_trainer(cfg, "target", "s2")
     for key, value in source["generator"].items():
         assert torch.equal(t.generator.state_dict()[key], value), key
     assert not all(torch.equal(s.generator.state_dict()[k], v) for k, v in source["generator"].items()
                    if v.is_floating_point())
+    with pytest.raises(ValueError, match="target.sample_sizes must be in 1..target.frames"):
+        transfer_main.main([f"out_dir={tmp_path}", *TINY, "target.sample_sizes=[400]"])
