@@ -140,6 +140,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", default=None, help="output folder (default: RUN_DIR/tree_error)")
     g.add_argument("--seed", type=int, default=1000, help="the roots' episodes and the default Q (default: 1000, "
                    "not a collection seed)")
+    g = gsub.add_parser("export", help="a run's weights as a small folder to start from (eval, tree-error, transfer)",
+                        description="Writes OUT/checkpoint.pt (the generator's and RP's weights, the config; no "
+                        "optimiser state) and OUT/config.yaml, which gdm eval / rollouts / tree-error and the "
+                        "domain-transfer example read like a run folder.")
+    g.add_argument("--run-dir", required=True, help="a `gats-rl gdm train` run dir")
+    g.add_argument("--out", required=True, help="output folder")
+    g.add_argument("--with-critic", action="store_true", help="keep the critic's weights too")
     g = gsub.add_parser("rollouts", help="PNG of random action sequences unrolled from one test state")
     g.add_argument("--run-dir", required=True, help="a `gats-rl gdm train` run dir")
     g.add_argument("--data", required=True, help="held-out frames (a `gats-rl collect` folder)")
@@ -391,6 +398,12 @@ def _cmd_gdm(args) -> int:
                                                ("ball_error_px", "copy_last_ball_error_px", "ball_drawn")}}))
         print(json.dumps(res["reward_predictor"]))
         print(f"written: {out / 'eval.json'}, {out / 'l1_l2.png'}, {out / 'confusion.png'}")
+        return 0
+    if args.gdm_command == "export":
+        from gats_rl.world_model import export_world_model
+
+        path = export_world_model(args.run_dir, args.out, critic=args.with_critic)
+        print(f"written: {path} ({path.stat().st_size / 2**20:.1f} MB), {path.parent / 'config.yaml'}")
         return 0
     if args.gdm_command == "tree-error":
         from gats_rl.world_model.tree_error import measure_tree_errors

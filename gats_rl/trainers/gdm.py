@@ -131,9 +131,13 @@ class GDMTrainer:
 
     def init_weights_from(self, state: dict) -> None:
         """The generator's, critic's and RP's weights of another run's checkpoint ``state``
-        (not its optimisers': a transfer starts a new optimisation); also the new last good state."""
+        (not its optimisers': a transfer starts a new optimisation); also the new last good
+        state. An export without the critic (:func:`~gats_rl.world_model.export_world_model`)
+        leaves this run's critic at its initialisation."""
         modules = self.learner.modules()
         for key in ("generator", "critic", "reward_predictor"):
+            if key == "critic" and key not in state:
+                continue
             modules[key].load_state_dict(state[key])
         self.good = self.snapshot()
 

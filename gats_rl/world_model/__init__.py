@@ -10,6 +10,7 @@ from gats_rl.world_model.learner import (
     WorldModelLearner,
     autocast_context,
     build_world_model,
+    export_world_model,
     load_world_model,
 )
 from gats_rl.world_model.plots import plot_training_curves, read_scalar_csv
@@ -20,6 +21,7 @@ __all__ = [
     "autocast_context",
     "build_world_model",
     "evaluate_gdm",
+    "export_world_model",
     "load_world_model",
     "plot_rollouts",
     "plot_training_curves",

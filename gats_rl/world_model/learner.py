@@ -13,6 +13,7 @@ import torch
 from tensordict import TensorDictBase
 
 from gats_rl.checkpoint import (
+    atomic_save,
     load_checkpoint,
 )
 from gats_rl.config import migrate_config
@@ -38,8 +39,8 @@ from gats_rl.objectives import (
 )
 from gats_rl.schema import with_defaults
 
-__all__ = ["WorldModelLearner", "build_world_model", "load_world_model", "autocast_context", "AUTOCAST_DTYPES",
-           "cpu_has_native_bf16"]
+__all__ = ["WorldModelLearner", "build_world_model", "load_world_model", "export_world_model", "EXPORT_KIND",
+           "autocast_context", "AUTOCAST_DTYPES", "cpu_has_native_bf16"]
 
 
 def build_world_model(cfg: dict, num_actions: int) -> tuple[GDMGenerator, GDMCritic, RewardPredictor]:
@@ -55,20 +56,55 @@ def build_world_model(cfg: dict, num_actions: int) -> tuple[GDMGenerator, GDMCri
 
 
 def load_world_model(run_dir: str | Path):
-    """``(generator, critic, rp, checkpoint)`` of a :class:`GDMTrainer` run, in eval mode."""
+    """``(generator, critic, rp, checkpoint)`` of a :class:`GDMTrainer` run (or of a
+    :func:`export_world_model` folder), in eval mode. An export without the critic gives a
+    freshly initialised one (``checkpoint["critic"]`` is then absent)."""
     run = Path(run_dir)
     path = run / "checkpoint.pt"
     if not path.exists():
-        raise ValueError(f"{str(run)!r} holds no checkpoint.pt (a `gats-rl gdm train` run dir)")
+        raise ValueError(f"{str(run)!r} holds no checkpoint.pt (a `gats-rl gdm train` run dir or a "
+                         f"`gats-rl gdm export` folder)")
     state = load_checkpoint(path)
+    if state.get("kind") not in (None, EXPORT_KIND) or "generator" not in state:
+        raise ValueError(f"{path} is not a GDM run's checkpoint (kind {state.get('kind')!r})")
     state["config"] = migrate_config(state["config"])
     gen, critic, rp = build_world_model(state["config"]["world_model"], int(state["data"]["num_actions"]))
     gen.load_state_dict(state["generator"])
-    critic.load_state_dict(state["critic"])
+    if "critic" in state:
+        critic.load_state_dict(state["critic"])
     rp.load_state_dict(state["reward_predictor"])
     for net in (gen, critic, rp):
         net.eval()
     return gen, critic, rp, state
+
+
+#: ``kind`` of an :func:`export_world_model` checkpoint.
+EXPORT_KIND = "gdm_weights"
+
+
+def export_world_model(run_dir: str | Path, out_dir: str | Path, *, critic: bool = False) -> Path:
+    """The weights of a ``gats-rl gdm train`` run as a small folder others can start from:
+    ``out_dir/checkpoint.pt`` (atomic; the generator's and RP's weights, the critic's with
+    ``critic``, the config, the data's description without its paths, the counters; no
+    optimiser state, no random streams) and ``out_dir/config.yaml``. ``gdm eval``,
+    ``gdm rollouts``, ``gdm tree-error`` and the domain-transfer example's ``source.run``
+    read it like a run folder. Returns the checkpoint's path."""
+    import yaml
+
+    run = Path(run_dir)
+    state = load_checkpoint(run / "checkpoint.pt") if (run / "checkpoint.pt").exists() else None
+    if state is None or "generator" not in state:
+        raise ValueError(f"{str(run)!r} holds no GDM checkpoint.pt (a `gats-rl gdm train` run dir)")
+    data = {k: v for k, v in state["data"].items() if k not in ("train", "test")}
+    out = {"kind": EXPORT_KIND, "config": state["config"], "data": data, "counters": dict(state["counters"]),
+           "generator": state["generator"], "reward_predictor": state["reward_predictor"]}
+    if critic:
+        out["critic"] = state["critic"]
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_save(out, out_dir / "checkpoint.pt")
+    (out_dir / "config.yaml").write_text(yaml.safe_dump(state["config"], sort_keys=False))
+    return out_dir / "checkpoint.pt"
 
 
 # float16 is left out: without a GradScaler its gradients underflow.

@@ -66,5 +66,12 @@ def test_domain_transfer_example_evaluates_every_run_and_transfers_the_weights(t
         assert torch.equal(t.generator.state_dict()[key], value), key
     assert not all(torch.equal(s.generator.state_dict()[k], v) for k, v in source["generator"].items()
                    if v.is_floating_point())
+    # From an export (generator + RP, no critic: the critic stays at its initialisation).
+    from gats_rl.world_model import export_world_model
+
+    ckpt = export_world_model(tmp_path / "source", tmp_path / "exported")
+    e = make_trainer(cfg, "target", "e2", init_from=ckpt)
+    assert all(torch.equal(e.generator.state_dict()[k], v) for k, v in source["generator"].items())
+    assert all(torch.equal(e.critic.state_dict()[k], v) for k, v in s.critic.state_dict().items())
     with pytest.raises(ValueError, match="target.sample_sizes must be in 1..target.frames"):
         transfer_main.main([f"out_dir={tmp_path}", *TINY, "target.sample_sizes=[400]"])

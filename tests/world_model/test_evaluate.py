@@ -240,3 +240,27 @@ def test_rollouts_with_truth_put_the_true_frames_under_each_gdm_row(trained, dat
     assert torch.equal(res["true_frames"], batch["pixels_seq"][idx, 4:8])
     assert res["actions"] == batch["action_seq"][idx, :4].tolist() and res["start_has_ball"] is True
     assert not torch.equal(res["frames"], res["true_frames"])
+
+
+def test_an_exported_run_is_read_like_its_run_and_transfers_its_weights(trained, data, tmp_path, capsys):
+    from gats_rl.checkpoint import load_checkpoint
+    from gats_rl.world_model import load_world_model
+
+    run, out = trained[0], tmp_path / "export"
+    assert main(["gdm", "export", "--run-dir", str(run), "--out", str(out)]) == 0
+    state = load_checkpoint(out / "checkpoint.pt")
+    assert state["kind"] == "gdm_weights" and "critic" not in state and not any(k.startswith("opt") for k in state)
+    assert "train" not in state["data"] and str(tmp_path.parent) not in (out / "config.yaml").read_text()
+    gen_a, _, rp_a, _ = load_world_model(run)
+    gen_b, _, rp_b, _ = load_world_model(out)
+    for a, b in ((gen_a, gen_b), (rp_a, rp_b)):
+        assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    # gdm eval reads it as it reads the run: the same numbers.
+    for src, dst in ((run, tmp_path / "e1"), (out, tmp_path / "e2")):
+        assert main(["gdm", "eval", "--run-dir", str(src), "--data", str(data["test"]), "--steps", "2",
+                     "--sequences", "8", "--out", str(dst)]) == 0
+    ea, eb = (json.loads((d / "eval.json").read_text()) for d in (tmp_path / "e1", tmp_path / "e2"))
+    assert ea["l2"] == eb["l2"] and ea["reward_predictor"] == eb["reward_predictor"]
+    capsys.readouterr()
+    assert main(["gdm", "export", "--run-dir", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x")]) == 2
+    assert "holds no GDM checkpoint.pt" in capsys.readouterr().err
