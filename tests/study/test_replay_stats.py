@@ -46,3 +46,70 @@ def test_memory_stats_equal_a_brute_force_over_the_stored_transitions(tmp_path):
         assert seed["terminal"] == pytest.approx(term.float().mean().item())
         assert seed["cells"] == torch.unique(r // A).numel() and seed["e_q"] > 0
     assert "| GATS-2 |" in stats_tool.table(got)
+
+
+def _brute_xi(layout, q_of, pos, depth, gamma):
+    """Xi of the depth-``depth`` full tree at ``pos``, by recursion on the layout's own
+    transition (depth 0: Q itself)."""
+    if depth == 0:
+        return q_of(pos)
+    out = []
+    for a in range(4):
+        nxt, reward, term = layout.transition(pos.unsqueeze(0), torch.tensor([a]))
+        value = float(reward[0])
+        if not bool(term[0]):
+            value += gamma * max(_brute_xi(layout, q_of, nxt[0], depth - 1, gamma)) if depth > 1 else \
+                gamma * max(q_of(nxt[0]))
+        out.append(value)
+    return out
+
+
+def test_bootstrap_stats_equal_a_brute_force_with_the_checkpoint_q_and_planner(tmp_path):
+    cfg = load_config("goldfish_study", ["study.agents=[dqn, gats-2]", "study.seeds=2", "study.steps=1500",
+                                         "study.eval_every=500", "updates.learning_starts=500", "logger.progress=false",
+                                         "study.workers=1"])
+    assert cfg["env"]["goldfish"]["observation"] == "raw"  # (the Q network reads (x, y) as floats)
+    run_study(cfg, tmp_path / "run")
+    got = stats_tool.memory_stats(tmp_path / "run", rare=0.01)
+    gamma = float(cfg["loss"]["gamma"])
+    layout = goldfish_layout(cfg["env"]["goldfish"], gamma)
+    cells, A = layout.all_cells(), 4
+    q_star = layout.q_star(gamma)
+    state = load_checkpoint(tmp_path / "run" / "checkpoints" / "group-0.pt")
+    params = state["setup"]["params"]
+    rows, sizes = state["replay"]["rows"].long(), state["replay"]["size"].tolist()
+    start = 0
+    for m, n in enumerate(sizes):
+        w1, b1, w2, b2 = (params[k][m].double() for k in ("0.weight", "0.bias", "2.weight", "2.bias"))
+
+        def q_of(pos, w1=w1, b1=b1, w2=w2, b2=b2):  # the member's MLP on the raw (x, y), written out
+            return (torch.relu(pos.double() @ w1.T + b1) @ w2.T + b2).tolist()
+
+        depth = 0 if m < 2 else 2
+        r = rows[start:start + n]
+        start += n
+        pair_counts = torch.bincount(r, minlength=cells.shape[0] * A)
+        off, rare, boot_err, stored_err, live = 0, 0, 0.0, 0.0, 0
+        for row in r.tolist():
+            pos, act = cells[row // A], row % A
+            stored_err += q_of(pos)[act] - float(q_star[pos[0], pos[1], act])
+            nxt, _, term = layout.transition(pos.unsqueeze(0), torch.tensor([act]))
+            if bool(term[0]):
+                continue
+            live += 1
+            q_next = q_of(nxt[0])
+            b = max(range(A), key=lambda i: (q_next[i], -i))  # the first best
+            xi = _brute_xi(layout, q_of, nxt[0], depth, gamma)
+            plan = max(range(A), key=lambda i: (xi[i], -i))
+            off += b != plan
+            pair = int(layout.cell_index(nxt[0])) * A + b
+            rare += int(pair_counts[pair]) < 0.01 * n
+            boot_err += q_next[b] - float(q_star[nxt[0, 0], nxt[0, 1], b])
+        seed = got[m // 2]["seeds"][m % 2]
+        assert seed["off_plan"] == pytest.approx(off / live)
+        assert seed["rare"] == pytest.approx(rare / live)
+        assert seed["boot_err"] == pytest.approx(boot_err / live, rel=1e-4, abs=1e-4)
+        assert seed["stored_err"] == pytest.approx(stored_err / n, rel=1e-4, abs=1e-4)
+        if depth == 0:
+            assert off == 0  # DQN's planner is its greedy Q
+    assert "| off-plan bootstrap |" in stats_tool.table(got) and "| GATS-2 | 1 |" in stats_tool.seed_table(got)
