@@ -283,6 +283,10 @@ SCHEMA: dict[str, Any] = {
     # always at the end (0: at the end only); `gats-rl goldfish --resume RUN` continues from it.
     "study.checkpoint_every": _d(NONNEG_INT, 250000), "study.engine": Choice(("table", "tree")),
     "study.early_steps": Number(1, integer=True, nullable=True),
+    # Beyond the paper: added to the Q network's output bias at initialisation (every member,
+    # and the target it starts from), so the initial Q is the seed's Q + this; 0 = the paper's
+    # init. A probe of issue 27: an optimistic initial Q goes with GATS's divergence.
+    "study.init_q_offset": _d(Number(), 0.0),
     # The authors' notebook's differences from the study's form, one key each (docs/goldfish.md,
     # "The notebook's form"); the first value is the study's, the second the notebook's.
     "study.dtype": _d(Choice(("float32", "float64")), "float32"),

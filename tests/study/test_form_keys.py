@@ -273,3 +273,23 @@ def test_the_tree_engine_refuses_the_notebook_form():
     cfg = load_config("goldfish_study", overrides=["study.steps=10", "buffer.size=1000", "study.form.replay=notebook"])
     with pytest.raises(ValueError, match="needs buffer.size: all, got 1000"):
         engines.run_agents(parse_agents(["dqn"]), cfg, [0], progress=False)
+
+
+def test_an_initial_q_offset_shifts_every_members_initial_q_and_its_target_and_nothing_else():
+    plain, shifted = _setup([]), _setup(["study.init_q_offset=-2.5"])
+    obs = torch.tensor([[x, y] for x in range(10) for y in range(10)], dtype=torch.float32)
+    q0, q1 = plain.ensemble.all_members(obs), shifted.ensemble.all_members(obs)
+    assert torch.allclose(q1, q0 - 2.5, atol=1e-5) and not torch.allclose(q1, q0)
+    for key, value in plain.ensemble.params.detach().items(True, True):
+        other = shifted.ensemble.params.detach()[key]
+        if key == ("2", "bias"):
+            assert torch.allclose(other, value - 2.5)
+        else:
+            assert torch.equal(other, value)
+    assert _same(shifted.learner.target, shifted.ensemble.params.detach())
+    # The notebook's independent target is shifted too: both nets are "the initial Q".
+    indep = _setup(["study.form.target_init=independent", "study.init_q_offset=1.0"])
+    indep0 = _setup(["study.form.target_init=independent"])
+    assert torch.allclose(indep.learner.target["2", "bias"], indep0.learner.target["2", "bias"] + 1.0)
+    with pytest.raises(ValueError, match="init_q_offset"):
+        load_config("goldfish_study", overrides=["study.init_q_offset=high"])
