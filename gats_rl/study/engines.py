@@ -175,7 +175,8 @@ class _Setup:
             self.ensemble = StackedEnsemble(make_member, self.member_seeds)
         self.learner = EnsembleDQN(self.ensemble, gamma=self.gamma, lr=float(cfg["optim"]["lr"]),
                                    momentum=float(cfg["optim"]["momentum"]), optim=cfg["optim"].get("name", "sgd"),
-                                   reduction=form["loss_reduction"], target=target)
+                                   reduction=form["loss_reduction"], target=target,
+                                   double=bool(cfg["loss"].get("double_dqn", False)))
         self.env = _make_env(cfg, M)
         self.layout = self.env.layout
         self.depth = torch.tensor([agents[m // K].full_depth for m in range(M)])
@@ -337,9 +338,26 @@ def check_study(agents: list[StudyAgent], cfg: dict, engine: str | None = None) 
     if engine == "table" and any(a.dyna for a in agents) and dyna != "leaves":
         raise ValueError(f"study.engine 'table' draws Dyna-Q's transitions from the leaves only; "
                          f"dyna.strategy {dyna!r} needs study.engine: tree")
+    _check_study_learner(cfg)
     layout = goldfish_layout(cfg["env"]["goldfish"], float(cfg["loss"]["gamma"]))  # (a bad layout raises here)
     _check_study_room(agents, cfg, layout, form)
     return engine
+
+
+#: The keys of `gats-rl gats` the study's own learner (EnsembleDQN) has one form of: a config
+#: asking for another is refused, not silently run with this one.
+_STUDY_LEARNER_FIXED = {"loss.loss_function": "smooth_l1", "updates.target_update": "hard",
+                        "updates.max_grad_norm": None, "network.type": "mlp", "network.activation": "relu"}
+
+
+def _check_study_learner(cfg) -> None:
+    for dotted, allowed in _STUDY_LEARNER_FIXED.items():
+        section, key = dotted.split(".")
+        value = (cfg.get(section) or {}).get(key, allowed)
+        if value != allowed:
+            raise ValueError(f"{dotted}: the Goldfish study's learner supports only {allowed!r} "
+                             f"(EnsembleDQN: Huber TD loss, hard target syncs, no gradient clipping, a ReLU MLP), "
+                             f"got {value!r}")
 
 
 def _check_study_room(agents, cfg, layout, form) -> None:

@@ -21,13 +21,15 @@ class EnsembleDQN:
     as the authors' notebook does (``current_value.backward(d_error)`` with the clamped TD
     error of each sample: a step ``batch`` times larger at the same lr). ``target``: the
     target network's initial parameters (default: a copy of the members'; the notebook
-    starts from an independent random net until the first sync)."""
+    starts from an independent random net until the first sync). ``double``: Double DQN's
+    target (van Hasselt et al. 2016; the paper's value learner): the target net's value of
+    the member's own greedy action at the next state, not the target net's max."""
 
     def __init__(self, ensemble: StackedEnsemble, *, gamma: float, lr: float, momentum: float, optim: str = "sgd",
-                 reduction: str = "mean", target=None):
+                 reduction: str = "mean", target=None, double: bool = False):
         if reduction not in ("mean", "sum"):
             raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
-        self.ensemble, self.gamma, self.reduction = ensemble, gamma, reduction
+        self.ensemble, self.gamma, self.reduction, self.double = ensemble, gamma, reduction, bool(double)
         self.target = ensemble.frozen_params() if target is None else target.detach().clone()
         params = list(ensemble.parameters())
         self.opt_name, self.lr, self.momentum = optim, lr, momentum
@@ -50,7 +52,7 @@ class EnsembleDQN:
         q = self.ensemble(obs)  # [K, B, A]
         q_sa = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)
         with torch.no_grad():
-            q_next = self.ensemble(next_obs, self.target).max(-1).values
+            q_next = self._next_value(next_obs)
             target = reward + self.gamma * (~terminated) * q_next
         per_sample = nn.functional.smooth_l1_loss(q_sa, target, reduction="none")
         return per_sample.mean(-1) if self.reduction == "mean" else per_sample.sum(-1)
@@ -92,7 +94,7 @@ class EnsembleDQN:
                 inputs.append(h)
         q = h
         q_sa = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)
-        q_next = self.ensemble(next_obs, self.target).max(-1).values
+        q_next = self._next_value(next_obs)
         target = reward + self.gamma * (~terminated) * q_next
         diff = q_sa - target
         per_sample = nn.functional.smooth_l1_loss(q_sa, target, reduction="none")
@@ -131,6 +133,15 @@ class EnsembleDQN:
             torch._foreach_add_(self._bufs, gs)
         torch._foreach_add_(params, self._bufs, alpha=-self.lr)
         return per_member
+
+    def _next_value(self, next_obs: torch.Tensor) -> torch.Tensor:
+        """The bootstrap ``[K, B]``: the target net's max (DQN), or its value of the online
+        net's first best action (Double DQN)."""
+        target_q = self.ensemble(next_obs, self.target)
+        if not self.double:
+            return target_q.max(-1).values
+        best = self.ensemble(next_obs).argmax(-1, keepdim=True)
+        return target_q.gather(-1, best).squeeze(-1)
 
     def step(self, per_member: torch.Tensor) -> torch.Tensor:
         self.opt.zero_grad(set_to_none=True)

@@ -23,11 +23,12 @@ def _batch(K, B, seed):
     }, [K, B])
 
 
+@pytest.mark.parametrize("double", [False, True])
 @pytest.mark.parametrize("optim", ["sgd", "adam"])
-def test_each_ensemble_member_updates_as_if_trained_alone(optim):
+def test_each_ensemble_member_updates_as_if_trained_alone(optim, double):
     K, gamma = 4, 0.99
     ens = StackedEnsemble(make_member, seeds=[3, 1, 4, 1])
-    learner = EnsembleDQN(ens, gamma=gamma, lr=0.05, momentum=0.9, optim=optim)
+    learner = EnsembleDQN(ens, gamma=gamma, lr=0.05, momentum=0.9, optim=optim, double=double)
     alone = [ens.member(k) for k in range(K)]
     targets = [copy.deepcopy(net) for net in alone]
     opts = [torch.optim.SGD(n.parameters(), lr=0.05, momentum=0.9) if optim == "sgd" else
@@ -39,7 +40,11 @@ def test_each_ensemble_member_updates_as_if_trained_alone(optim):
             b = batch[k]
             q = alone[k](b["observation"]).gather(-1, b["action"].unsqueeze(-1)).squeeze(-1)
             with torch.no_grad():
-                nq = targets[k](b["next", "observation"]).max(-1).values
+                tq = targets[k](b["next", "observation"])
+                if double:  # the target net's value of the online net's greedy action (van Hasselt et al.)
+                    nq = tq.gather(-1, alone[k](b["next", "observation"]).argmax(-1, keepdim=True)).squeeze(-1)
+                else:
+                    nq = tq.max(-1).values
                 y = b["next", "reward"].squeeze(-1) + gamma * (~b["next", "terminated"].squeeze(-1)) * nq
             loss = nn.functional.smooth_l1_loss(q, y)
             opts[k].zero_grad()
@@ -62,15 +67,15 @@ def _mlp_of(cells, activation=nn.ReLU):
     return make
 
 
-@pytest.mark.parametrize("cells", [[50], [32, 16]])
+@pytest.mark.parametrize("cells,double", [([50], False), ([32, 16], False), ([50], True)])
 @pytest.mark.parametrize("reduction", ["mean", "sum"])
 @pytest.mark.parametrize("momentum", [0.9, 0.0])
-def test_the_hand_written_sgd_step_is_autograd_and_torch_sgd_to_the_bit(cells, reduction, momentum):
+def test_the_hand_written_sgd_step_is_autograd_and_torch_sgd_to_the_bit(cells, double, reduction, momentum):
     # update_from's fast path (no autograd) against loss_from + backward + torch.optim.SGD,
     # over 30 steps with target syncs, on the study's raw integer coordinates.
     fast_ens, ref_ens = StackedEnsemble(_mlp_of(cells), [0, 1, 2]), StackedEnsemble(_mlp_of(cells), [0, 1, 2])
-    fast = EnsembleDQN(fast_ens, gamma=0.99, lr=1e-3, momentum=momentum, reduction=reduction)
-    ref = EnsembleDQN(ref_ens, gamma=0.99, lr=1e-3, momentum=momentum, reduction=reduction)
+    fast = EnsembleDQN(fast_ens, gamma=0.99, lr=1e-3, momentum=momentum, reduction=reduction, double=double)
+    ref = EnsembleDQN(ref_ens, gamma=0.99, lr=1e-3, momentum=momentum, reduction=reduction, double=double)
     g = torch.Generator().manual_seed(0)
     for step in range(30):
         obs, nxt = torch.randint(0, 10, (3, 64, 2), generator=g).float(), torch.randint(0, 10, (3, 64, 2), generator=g).float()

@@ -293,3 +293,15 @@ def test_an_initial_q_offset_shifts_every_members_initial_q_and_its_target_and_n
     assert torch.allclose(indep.learner.target["2", "bias"], indep0.learner.target["2", "bias"] + 1.0)
     with pytest.raises(ValueError, match="init_q_offset"):
         load_config("goldfish_study", overrides=["study.init_q_offset=high"])
+
+
+def test_the_study_honours_double_dqn_and_refuses_learner_keys_it_has_one_form_of():
+    assert _setup(["loss.double_dqn=true"]).learner.double and not _setup([]).learner.double
+    agents = parse_agents(["dqn", "gats-2"])
+    for override, match in (("loss.loss_function=l2", "loss.loss_function: .*only 'smooth_l1'.*got 'l2'"),
+                            ("updates.target_update=soft", "updates.target_update: .*only 'hard'.*got 'soft'"),
+                            ("updates.max_grad_norm=10", "updates.max_grad_norm: .*only None.*got 10"),
+                            ("network.activation=tanh", "network.activation: .*only 'relu'.*got 'tanh'")):
+        cfg = load_config("goldfish_study", overrides=[override])
+        with pytest.raises(ValueError, match=match):
+            engines.check_study(agents, cfg)
