@@ -21,16 +21,24 @@ stats_tool = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(stats_tool)
 
 
-def test_memory_stats_equal_a_brute_force_over_the_stored_transitions(tmp_path):
+@pytest.fixture(scope="module")
+def small_study(tmp_path_factory):
+    """One small study (DQN and GATS-2, 2 seeds, 1,500 steps) both tests read."""
     cfg = load_config("goldfish_study", ["study.agents=[dqn, gats-2]", "study.seeds=2", "study.steps=1500",
                                          "study.eval_every=500", "updates.learning_starts=500", "logger.progress=false",
                                          "study.workers=1"])
-    run_study(cfg, tmp_path / "run")
-    got = stats_tool.memory_stats(tmp_path / "run")
+    run = tmp_path_factory.mktemp("replay_stats") / "run"
+    run_study(cfg, run)
+    return cfg, run
+
+
+def test_memory_stats_equal_a_brute_force_over_the_stored_transitions(small_study):
+    cfg, run = small_study
+    got = stats_tool.memory_stats(run)
     assert [a["agent"] for a in got] == ["DQN", "GATS-2"]
     layout = goldfish_layout(cfg["env"]["goldfish"], float(cfg["loss"]["gamma"]))
     cells, A = layout.all_cells(), len(layout.action_order)
-    state = load_checkpoint(tmp_path / "run" / "checkpoints" / "group-0.pt")
+    state = load_checkpoint(run / "checkpoints" / "group-0.pt")
     rows, sizes = state["replay"]["rows"].long(), state["replay"]["size"].tolist()
     start = 0
     for m, n in enumerate(sizes):
@@ -64,18 +72,15 @@ def _brute_xi(layout, q_of, pos, depth, gamma):
     return out
 
 
-def test_bootstrap_stats_equal_a_brute_force_with_the_checkpoint_q_and_planner(tmp_path):
-    cfg = load_config("goldfish_study", ["study.agents=[dqn, gats-2]", "study.seeds=2", "study.steps=1500",
-                                         "study.eval_every=500", "updates.learning_starts=500", "logger.progress=false",
-                                         "study.workers=1"])
+def test_bootstrap_stats_equal_a_brute_force_with_the_checkpoint_q_and_planner(small_study):
+    cfg, run = small_study
     assert cfg["env"]["goldfish"]["observation"] == "raw"  # (the Q network reads (x, y) as floats)
-    run_study(cfg, tmp_path / "run")
-    got = stats_tool.memory_stats(tmp_path / "run", rare=0.01)
+    got = stats_tool.memory_stats(run, rare=0.01)
     gamma = float(cfg["loss"]["gamma"])
     layout = goldfish_layout(cfg["env"]["goldfish"], gamma)
     cells, A = layout.all_cells(), 4
     q_star = layout.q_star(gamma)
-    state = load_checkpoint(tmp_path / "run" / "checkpoints" / "group-0.pt")
+    state = load_checkpoint(run / "checkpoints" / "group-0.pt")
     params = state["setup"]["params"]
     rows, sizes = state["replay"]["rows"].long(), state["replay"]["size"].tolist()
     start = 0
