@@ -58,8 +58,8 @@ def e_q_at(run: Path, step: int) -> dict[tuple[str, int], float]:
 def spearman(a: list[float], b: list[float]) -> float:
     """Spearman's rank correlation (ranks by sort order; ties are not averaged)."""
     def ranks(v):
-        r = torch.empty(len(v))
-        r[torch.tensor(v).argsort()] = torch.arange(len(v), dtype=torch.float)
+        r = torch.empty(len(v), dtype=torch.float64)
+        r[torch.tensor(v, dtype=torch.float64).argsort(stable=True)] = torch.arange(len(v), dtype=torch.float64)
         return r
     ra, rb = ranks(a), ranks(b)
     ra, rb = ra - ra.mean(), rb - rb.mean()
@@ -73,7 +73,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     seeds, errors = {}, {}
     for run in args.runs:
-        seeds.update(initial_q(run))
+        found = initial_q(run)
+        again = sorted(set(found) & set(seeds))
+        if again:  # (a seed's row pairs its initial Q with its e_Q: two runs of one seed would mix)
+            raise ValueError(f"{run}: seeds {again} are in an earlier run too; give runs of distinct seeds")
+        seeds.update(found)
         errors.update(e_q_at(run, args.step))
     agents = sorted({a for a, _ in errors})
     print("| seed | initial mean max_a Q − V* | initial mean max_a Q | initial greedy moves (by action index) | "

@@ -7,17 +7,20 @@ the share of stored transitions that are self-loops (a move into a wall: the nex
 the state), the share on the agent's most-stored cell, the cells and (cell, action) pairs
 ever stored, the share that end an episode, and the final e_Q (``errors.csv``).
 
-Then what the members' TD targets bootstrap from, read with the checkpoint's Q and the
-member's own planner (the engine's plan, at the checkpoint's step). A stored transition
-``(s, a, s')`` not ending an episode is learnt towards ``r + gamma * max_a' Q(s', a')``; its
-*bootstrap pair* is ``(s', argmax_a' Q(s', a'))``. Per agent:
+Then what the members' TD targets bootstrap from, read with the checkpoint's Q, target net
+and the member's own planner (the engine's plan, at the checkpoint's step). A stored
+transition ``(s, a, s')`` not ending an episode is learnt towards ``r + gamma * Q_target(s', b)``
+with ``b = argmax_a' Q_target(s', a')`` (DQN) or ``argmax_a' Q(s', a')`` (``loss.double_dqn``);
+its *bootstrap pair* is ``(s', b)``. Per agent:
 
 - ``off-plan``: the share of stored targets whose bootstrap action is not what the member's
-  planner does at ``s'`` (0 for DQN up to ties: its planner is its greedy Q);
+  planner does at ``s'`` (the planner's first best action; a run with ``study.form.tie_break:
+  random`` breaks exact ties otherwise). Full-tree planners only: UCT members are refused;
 - ``rare``: the share whose bootstrap pair is itself stored fewer than ``--rare`` times the
   memory's size (default 1e-4): a value the data barely corrects;
-- ``Q - Q* bootstrapped``: the mean signed error of the bootstrap pairs' Q, over the stored
-  targets, against ``Q - Q* stored``: over the stored pairs themselves.
+- ``Q - Q* bootstrapped``: the mean signed error of the target net's value of the bootstrap
+  pairs, over the stored targets, against ``Q - Q* stored``: the online Q's over the stored
+  pairs themselves.
 
     python tools/goldfish_replay_stats.py docs/results/goldfish_ablation/ours
 
@@ -53,22 +56,27 @@ from gats_rl.study.tabular import (  # noqa: E402
 
 
 def member_tables(cfg: dict, state: dict, model: EnumeratedModel, obs_table: torch.Tensor):
-    """The group's ``Q [M, S, A]`` and its planners' ``Xi [M, S, A]`` at the checkpoint's
-    step, as the table engine's ``plan()`` computes them (the members rebuilt by the
-    engine's own setup, then the checkpoint's parameters loaded)."""
+    """The group's ``Q [M, S, A]``, its target net's ``[M, S, A]`` and its planners'
+    ``Xi [M, S, A]`` at the checkpoint's step, as the table engine's ``plan()`` computes them
+    (the members rebuilt by the engine's own setup, then the checkpoint's state loaded)."""
     names = {a.name: a for a in parse_agents(cfg["study"]["agents"])}
-    setup = _Setup([names[n] for n in state["agents"]], cfg, list(state["seeds"]))
+    agents = [names[n] for n in state["agents"]]
+    uct = [a.name for a in agents if a.simulations]
+    if uct:
+        raise ValueError(f"agents {uct} plan by UCT; this tool reads full-tree planners only")
+    setup = _Setup(agents, cfg, list(state["seeds"]))
     setup.load_state_dict(state["setup"])
     form = study_form(cfg)
     planner_form = PlannerForm(form["planner_reward"], bool(form["planner_terminal_stop"]), form["planner_y_clamp"])
     with torch.no_grad():
         q = setup.ensemble.all_members(obs_table.to(setup.dtype))
+        q_target = setup.ensemble.all_members(obs_table.to(setup.dtype), setup.learner.target)
         if planner_form.is_model:
             xi = table_search(model, q, setup.depth, setup.gamma)
         else:
             tables = LevelTables.from_layout(setup.layout, planner_form, int(setup.depth.max()))
             xi = form_search(tables, q, setup.depth, setup.gamma)
-    return q.double(), xi
+    return q.double(), q_target.double(), xi
 
 
 def memory_stats(run: Path, rare: float = 1e-4) -> list[dict]:
@@ -85,6 +93,7 @@ def memory_stats(run: Path, rare: float = 1e-4) -> list[dict]:
     nxt, term = model.next_index.reshape(-1), model.terminated.reshape(-1)
     state_of = torch.arange(S * A) // A
     gamma = float(cfg["loss"]["gamma"])
+    double = bool(cfg["loss"].get("double_dqn", False))
     q_star = layout.q_star(gamma)[cells[:, 0], cells[:, 1]].double().reshape(-1)  # [S * A]
     errors = {}
     with open(run / "errors.csv") as f:
@@ -96,7 +105,7 @@ def memory_stats(run: Path, rare: float = 1e-4) -> list[dict]:
         rep = state["replay"]
         rows, sizes = rep["rows"].long(), rep["size"].tolist()
         K = len(state["seeds"])
-        q_all, xi_all = member_tables(cfg, state, model, env.observation_from_position(cells).float())
+        q_all, target_all, xi_all = member_tables(cfg, state, model, env.observation_from_position(cells).float())
         offsets = [0]
         for n in sizes:
             offsets.append(offsets[-1] + n)
@@ -107,21 +116,21 @@ def memory_stats(run: Path, rare: float = 1e-4) -> list[dict]:
                 r = rows[offsets[m]:offsets[m + 1]]
                 cell = state_of[r]
                 counts = torch.bincount(cell, minlength=S)
-                q, plan = q_all[m], xi_all[m].argmax(-1)  # [S, A], [S]: the planner's first best
-                boot_action = q.argmax(-1)  # [S]: the target's max action at each state
+                q, q_target, plan = q_all[m], target_all[m], xi_all[m].argmax(-1)  # plan: the first best
+                boot_action = (q if double else q_target).argmax(-1)  # [S]: the TD target's action per state
                 pair_counts = torch.bincount(r, minlength=S * A)
                 live = r[~term[r]]  # the stored targets that bootstrap
                 s2 = nxt[live]
                 boot_pair = s2 * A + boot_action[s2]
-                err = q.reshape(-1) - q_star
+                err, target_err = q.reshape(-1) - q_star, q_target.reshape(-1) - q_star
                 per_seed.append({
-                    "self_loop": float(((nxt[r] == cell) & ~term[r]).float().mean()),
+                    "seed": int(seed), "self_loop": float(((nxt[r] == cell) & ~term[r]).float().mean()),
                     "top_cell": float(counts.max()) / r.numel(),
                     "cells": int((counts > 0).sum()), "pairs": int(torch.unique(r).numel()),
                     "terminal": float(term[r].float().mean()), "stored": int(r.numel()),
                     "off_plan": float((boot_action[s2] != plan[s2]).float().mean()),
                     "rare": float((pair_counts[boot_pair] < rare * r.numel()).float().mean()),
-                    "boot_err": float(err[boot_pair].mean()), "stored_err": float(err[r].mean()),
+                    "boot_err": float(target_err[boot_pair].mean()), "stored_err": float(err[r].mean()),
                     "e_q": errors.get((agent, seed)),
                 })
             out.append({"agent": agent, "seeds": per_seed})
@@ -156,9 +165,9 @@ def seed_table(stats: list[dict]) -> str:
     lines = ["| agent | seed | self-loops | episode ends | off-plan bootstrap | rare bootstrap pair | "
              "Q − Q* bootstrapped | Q − Q* stored | e_Q |", "|---|---|---|---|---|---|---|---|---|"]
     for a in stats:
-        for i, x in enumerate(a["seeds"]):
+        for x in a["seeds"]:
             e_q = "—" if x["e_q"] is None else f"{x['e_q']:.3g}"
-            lines.append(f"| {a['agent']} | {i} | {x['self_loop']:.1%} | {x['terminal']:.2%} | {x['off_plan']:.1%} | "
+            lines.append(f"| {a['agent']} | {x['seed']} | {x['self_loop']:.1%} | {x['terminal']:.2%} | {x['off_plan']:.1%} | "
                          f"{x['rare']:.1%} | "
                          f"{x['boot_err']:.3g} | {x['stored_err']:.3g} | {e_q} |")
     return "\n".join(lines)

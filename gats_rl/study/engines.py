@@ -143,16 +143,6 @@ class _Setup:
                 width = h
             return nn.Sequential(*layers, nn.Linear(width, 4))
 
-        offset = float(cfg["study"].get("init_q_offset") or 0.0)
-        if offset:  # (study.init_q_offset: the seed's initial Q + offset; 0 leaves the init untouched)
-            plain_member = make_member
-
-            def make_member():
-                net = plain_member()
-                with torch.no_grad():
-                    net[-1].bias.add_(offset)
-                return net
-
         # float32 is the notebook's; float64 rules rounding out (the notebook-form test).
         self.dtype = {"float32": torch.float32, "float64": torch.float64}[cfg["study"].get("dtype") or "float32"]
         if self.dtype != torch.float32:
@@ -160,6 +150,17 @@ class _Setup:
 
             def make_member():
                 return base_member().to(self.dtype)
+
+        offset = float(cfg["study"].get("init_q_offset") or 0.0)
+        if offset:  # (study.init_q_offset: the seed's initial Q + offset; 0 leaves the init untouched;
+            # added in the study's dtype, after the cast)
+            plain_member = make_member
+
+            def make_member():
+                net = plain_member()
+                with torch.no_grad():
+                    net[-1].bias.add_(offset)
+                return net
 
         target = None
         if form["target_init"] == "independent":

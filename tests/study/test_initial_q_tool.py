@@ -64,3 +64,12 @@ def test_a_step_the_errors_do_not_hold_is_refused(tmp_path):
     assert tool.e_q_at(run, 10000) == {("DQN", 4): 1.0}
     with pytest.raises(ValueError, match="no row at step 20000"):
         tool.e_q_at(run, 20000)
+
+
+def test_two_runs_of_one_seed_are_refused(tmp_path):
+    a, _ = _run(tmp_path, "a", [])
+    b, _ = _run(tmp_path, "b", ["study.init_q_offset=1.0"])
+    for run in (a, b):
+        (run / "errors.csv").write_text("agent,seed,step,e_q,planner_error,bound\nDQN,4,10,1.0,1.0,1.0\n")
+    with pytest.raises(ValueError, match=r"seeds \[4, 5, 6\] are in an earlier run too"):
+        tool.main([str(a), str(b), "--step", "10"])

@@ -21,15 +21,25 @@ stats_tool = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(stats_tool)
 
 
-@pytest.fixture(scope="module")
-def small_study(tmp_path_factory):
-    """One small study (DQN and GATS-2, 2 seeds, 1,500 steps) both tests read."""
+def _small_study(tmp_path_factory, extra=()):
     cfg = load_config("goldfish_study", ["study.agents=[dqn, gats-2]", "study.seeds=2", "study.steps=1500",
                                          "study.eval_every=500", "updates.learning_starts=500", "logger.progress=false",
-                                         "study.workers=1"])
+                                         "study.workers=1", *extra])
     run = tmp_path_factory.mktemp("replay_stats") / "run"
     run_study(cfg, run)
     return cfg, run
+
+
+@pytest.fixture(scope="module")
+def small_study(tmp_path_factory):
+    """One small study (DQN and GATS-2, 2 seeds, 1,500 steps) the tests read."""
+    return _small_study(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def small_double_study(tmp_path_factory):
+    """The same with Double DQN's target (loss.double_dqn)."""
+    return _small_study(tmp_path_factory, ["loss.double_dqn=true"])
 
 
 def test_memory_stats_equal_a_brute_force_over_the_stored_transitions(small_study):
@@ -56,6 +66,15 @@ def test_memory_stats_equal_a_brute_force_over_the_stored_transitions(small_stud
     assert "| GATS-2 |" in stats_tool.table(got)
 
 
+def _mlp(weights):
+    """A member's 2-50-4 MLP on the raw (x, y), written out: position -> Q as a list."""
+    w1, b1, w2, b2 = weights
+
+    def forward(position):
+        return (torch.relu(position.double() @ w1.T + b1) @ w2.T + b2).tolist()
+    return forward
+
+
 def _brute_xi(layout, q_of, pos, depth, gamma):
     """Xi of the depth-``depth`` full tree at ``pos``, by recursion on the layout's own
     transition (depth 0: Q itself)."""
@@ -72,8 +91,10 @@ def _brute_xi(layout, q_of, pos, depth, gamma):
     return out
 
 
-def test_bootstrap_stats_equal_a_brute_force_with_the_checkpoint_q_and_planner(small_study):
-    cfg, run = small_study
+@pytest.mark.parametrize("study", ["small_study", "small_double_study"])
+def test_bootstrap_stats_equal_a_brute_force_with_the_checkpoint_q_and_planner(study, request):
+    cfg, run = request.getfixturevalue(study)
+    double = bool(cfg["loss"]["double_dqn"])
     assert cfg["env"]["goldfish"]["observation"] == "raw"  # (the Q network reads (x, y) as floats)
     got = stats_tool.memory_stats(run, rare=0.01)
     gamma = float(cfg["loss"]["gamma"])
@@ -81,14 +102,14 @@ def test_bootstrap_stats_equal_a_brute_force_with_the_checkpoint_q_and_planner(s
     cells, A = layout.all_cells(), 4
     q_star = layout.q_star(gamma)
     state = load_checkpoint(run / "checkpoints" / "group-0.pt")
-    params = state["setup"]["params"]
+    params, target = state["setup"]["params"], state["setup"]["learner"]["target"]
     rows, sizes = state["replay"]["rows"].long(), state["replay"]["size"].tolist()
     start = 0
     for m, n in enumerate(sizes):
         w1, b1, w2, b2 = (params[k][m].double() for k in ("0.weight", "0.bias", "2.weight", "2.bias"))
 
-        def q_of(pos, w1=w1, b1=b1, w2=w2, b2=b2):  # the member's MLP on the raw (x, y), written out
-            return (torch.relu(pos.double() @ w1.T + b1) @ w2.T + b2).tolist()
+        q_of = _mlp((w1, b1, w2, b2))
+        q_target = _mlp([target[k][m].double() for k in ("0.weight", "0.bias", "2.weight", "2.bias")])
 
         depth = 0 if m < 2 else 2
         r = rows[start:start + n]
@@ -102,19 +123,20 @@ def test_bootstrap_stats_equal_a_brute_force_with_the_checkpoint_q_and_planner(s
             if bool(term[0]):
                 continue
             live += 1
-            q_next = q_of(nxt[0])
-            b = max(range(A), key=lambda i: (q_next[i], -i))  # the first best
+            t_next = q_target(nxt[0])  # the target's value; its action: the target net's first best
+            chooser = q_of(nxt[0]) if double else t_next  # (Double DQN: the online net's)
+            b = max(range(A), key=lambda i: (chooser[i], -i))
             xi = _brute_xi(layout, q_of, nxt[0], depth, gamma)
             plan = max(range(A), key=lambda i: (xi[i], -i))
             off += b != plan
             pair = int(layout.cell_index(nxt[0])) * A + b
             rare += int(pair_counts[pair]) < 0.01 * n
-            boot_err += q_next[b] - float(q_star[nxt[0, 0], nxt[0, 1], b])
+            boot_err += t_next[b] - float(q_star[nxt[0, 0], nxt[0, 1], b])
         seed = got[m // 2]["seeds"][m % 2]
         assert seed["off_plan"] == pytest.approx(off / live)
         assert seed["rare"] == pytest.approx(rare / live)
         assert seed["boot_err"] == pytest.approx(boot_err / live, rel=1e-4, abs=1e-4)
         assert seed["stored_err"] == pytest.approx(stored_err / n, rel=1e-4, abs=1e-4)
-        if depth == 0:
-            assert off == 0  # DQN's planner is its greedy Q
+        assert seed["seed"] == [0, 1][m % 2]
+    assert torch.equal(target["0.weight"], params["0.weight"]) is False  # (the target lags: a test of which net is read)
     assert "| off-plan bootstrap |" in stats_tool.table(got) and "| GATS-2 | 1 |" in stats_tool.seed_table(got)
