@@ -129,9 +129,12 @@ def test_configs_of_the_older_schema_migrate_to_the_current_one():
                "guard": gdm["guard"], "logging": {"backend": "csv", "log_interval": 25},
                "checkpoint": {"interval": 250}}
     new = migrate_config(old_gdm)
-    # rp_class_shares and rp_prior_correction came after that schema (the schema's absent_values give its old meaning).
-    later = {k: v for k, v in gdm["world_model"].items() if k not in ("rp_class_shares", "rp_prior_correction")}
+    # rp_class_shares, rp_prior_correction and memory_format came after that schema (the schema's absent_values
+    # give their old meaning).
+    later = {k: v for k, v in gdm["world_model"].items()
+             if k not in ("rp_class_shares", "rp_prior_correction", "memory_format")}
     assert new["world_model"] == later and new["train"] == {"iterations": 3000}
+    assert "memory_format" not in new["world_model"]  # (so it reads as the old contiguous layout)
     assert new["logger"] == {"backend": "csv", "log_interval": 25} and new["checkpoint"] == {"every_iterations": 250}
     assert migrate_config({"gdm": {"update_every": 16}, "planner": {}})["world_model"] == {"update_every": 16}
     study = migrate_config({"agents": ["dqn"], "seeds": 2, "steps": 10, "gamma": 0.9, "eps": 0.1, "buffer_size": 5,
