@@ -114,34 +114,29 @@ def main():
     gen.train()
     critic.train()
     k = int(cfg["loss"]["rollout_steps"])
-    loss = GDMLoss(gen, critic, rollout_steps=k)
-    opt_g, opt_c = make_gdm_optimizers(gen, critic)
     td = TensorDict({"pixels_seq": torch.randint(0, 256, (args.batch, 4 + k, 84, 84), dtype=torch.uint8),
                      "action_seq": torch.randint(args.actions, (args.batch, k))}, [args.batch])
 
-    def step():
-        out = loss(td)
-        opt_g.zero_grad(set_to_none=True)
-        opt_c.zero_grad(set_to_none=True)
-        (out["loss_generator"] + out["loss_critic"]).backward()
-        opt_g.step()
-        opt_c.step()
+    def training_step(gen, critic):
+        """One GDM training step (both losses, both optimisers) on ``td``, as a closure."""
+        loss = GDMLoss(gen, critic, rollout_steps=k)
+        opt_g, opt_c = make_gdm_optimizers(gen, critic)
 
+        def step():
+            out = loss(td)
+            opt_g.zero_grad(set_to_none=True)
+            opt_c.zero_grad(set_to_none=True)
+            (out["loss_generator"] + out["loss_critic"]).backward()
+            opt_g.step()
+            opt_c.step()
+        return step
+
+    step = training_step(gen, critic)
     layers = conv_shapes((gen, critic), step)
     # The same step with the networks and their inputs in channels-last memory format (oneDNN's
     # native layout), on a copy of the same weights, interleaved with the default.
-    gen_cl = copy.deepcopy(gen).to(memory_format=torch.channels_last)
-    critic_cl = copy.deepcopy(critic).to(memory_format=torch.channels_last)
-    loss_cl = GDMLoss(gen_cl, critic_cl, rollout_steps=k)
-    opt_g_cl, opt_c_cl = make_gdm_optimizers(gen_cl, critic_cl)
-
-    def step_cl():
-        out = loss_cl(td)
-        opt_g_cl.zero_grad(set_to_none=True)
-        opt_c_cl.zero_grad(set_to_none=True)
-        (out["loss_generator"] + out["loss_critic"]).backward()
-        opt_g_cl.step()
-        opt_c_cl.step()
+    step_cl = training_step(copy.deepcopy(gen).to(memory_format=torch.channels_last),
+                            copy.deepcopy(critic).to(memory_format=torch.channels_last))
 
     a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
     timed = interleaved_times({"step": step, "step_channels_last": step_cl, "matmul": lambda: a @ b}, args.repeats)
