@@ -143,7 +143,8 @@ def skipped_step(ale, action, frame_skip: int, pool: np.ndarray) -> tuple[float,
     screens go into ``pool`` (``[2, h, w]``), whose max is the step's frame. When the step
     shows fewer than two screens (``frame_skip=1``, or a game that ends on its first
     frame) both rows hold its last screen, so that the frame depends on this step alone:
-    what lets :class:`~gats_rl.envs.atari_true_model.AtariTrueModelEnv` step any state."""
+    what lets :class:`~gats_rl.envs.atari_true_model.AtariTrueModelEnv` step any state.
+    "Over" is the game's own end, not the episode frame limit (a truncation)."""
     reward, taken = 0.0, 0
     for k in range(frame_skip):
         reward += ale.act(action)
@@ -156,7 +157,9 @@ def skipped_step(ale, action, frame_skip: int, pool: np.ndarray) -> tuple[float,
         ale.getScreenGrayscale(pool[0])
     if taken < 2:
         pool[1] = pool[0]
-    return reward, ale.game_over()
+    # ale.game_over() also counts max_num_frames_per_episode's cut (with_truncation=True by
+    # default in ale-py 0.12): the game is over only when the game itself ends.
+    return reward, ale.game_over(with_truncation=False)
 
 
 def pooled_frame(pool: np.ndarray) -> np.ndarray:
@@ -373,7 +376,7 @@ class _ALEBackend:
         for i in range(n):
             ale = self.ales[i]
             reward[i], term[i] = skipped_step(ale, self.action_ids[int(actions[i])], skip, self._pool[i])
-            trunc[i] = not term[i] and ale.getEpisodeFrameNumber() >= self.max_frames
+            trunc[i] = not term[i] and 0 < self.max_frames <= ale.getEpisodeFrameNumber()
             self.stack[i, :-1] = self.stack[i, 1:]
             self.stack[i, -1] = self._frame(i)
         return self.stack.copy(), reward, term, trunc

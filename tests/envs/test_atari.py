@@ -155,6 +155,19 @@ def test_fused_step_equals_torchrl_generic_step():
         assert torch.equal(a[key], b[key]), key
 
 
+def test_the_episode_frame_limit_truncates_and_does_not_terminate():
+    # Pong cannot end in 200 frames (a game needs 21 points): the limit's cut is a truncation.
+    env = make_atari_env("Pong", num_envs=1, max_episode_frames=200)
+    env.set_seed(0)
+    td = env.reset()
+    for _ in range(80):
+        td = env.rand_step(td)
+        if td["next", "done"].any():
+            break
+        td = td["next"]
+    assert td["next", "done"].all() and td["next", "truncated"].all() and not td["next", "terminated"].any()
+
+
 def test_collector_runs_the_env():
     env = make_atari_env("Pong", num_envs=2, max_episode_frames=400)
     col = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=128, total_frames=256, device="cpu")
