@@ -246,7 +246,7 @@ NEAR_PERFECT = {
     "l2_below_copy_last": "whole-frame L2 below copy-last's",
     "change_precision_0.5": "change precision >= 0.5",
     "ball_drawn_0.95": "the ball drawn in >= 95% of the frames that show one",
-    "ball_within_1px": "the ball within 1 px in every frame that shows one (median over them; a missing ball a miss)",
+    "ball_within_1px": "the median frame's ball within 1 px: at least half the frames that show a ball have it within 1 px (a missing ball a miss)",
     "paddle_within_1px": "the agent's paddle within 1 px (median error)",
 }
 

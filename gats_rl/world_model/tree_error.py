@@ -25,6 +25,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
+from gats_rl.checkpoint import atomic_write_text
 from gats_rl.planners import TreeSearchPolicy
 
 __all__ = ["proposition1_model_term", "tree_model_errors", "play_roots", "measure_tree_errors", "gdm_model_env",
@@ -195,8 +196,8 @@ def measure_tree_errors(run_dir: str | Path, *, depths=(1, 2, 3), states: int = 
            "depths": results}
     out_dir = Path(out_dir) if out_dir is not None else Path(run_dir) / "tree_error"
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "tree_error.json").write_text(json.dumps(portable_paths(out, out_dir, ("run_dir", "dqn")), indent=2))
-    (out_dir / "tree_error.md").write_text(tree_error_table(out))
+    atomic_write_text(out_dir / "tree_error.json", json.dumps(portable_paths(out, out_dir, ("run_dir", "dqn")), indent=2))
+    atomic_write_text(out_dir / "tree_error.md", tree_error_table(out))
     env.close()
     return out
 
