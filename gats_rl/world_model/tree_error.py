@@ -56,7 +56,7 @@ def _paths(levels: list[TensorDictBase], num_actions: int) -> list[torch.Tensor]
 
 @torch.no_grad()
 def tree_model_errors(model_env, true_env, value_module, roots: TensorDictBase, *, depth: int, gamma: float,
-                      pixels_key: str = "pixels", chunk_size: int | None = 512) -> dict:
+                      pixels_key: str = "pixels", chunk_size: int | None = 512, roots_per_tree: int | None = 50) -> dict:
     """The depth-``depth`` tree from every root of ``roots`` (``[B]``, with the keys both envs
     read) on ``model_env`` and on ``true_env``, leaves bootstrapped by ``value_module``.
 
@@ -65,8 +65,56 @@ def tree_model_errors(model_env, true_env, value_module, roots: TensorDictBase, 
     at depth ``h``, on the action paths both trees expand): ``frame_l1``/``frame_l2`` (the
     newest frame, pixels in [0, 1]), ``exact_frames`` (share of frames equal to the true
     one), ``reward_abs_error``, ``reward_accuracy``, ``e_r_mean``/``e_r_max`` (per node,
-    ``sum_a |r - r_hat|``), ``terminal_mismatch``. ``e_t`` and ``e_r`` are the largest over
-    the tree, ``bound`` :func:`proposition1_model_term` of them."""
+    ``sum_a |r - r_hat|``), ``terminal_mismatch``; a level no path reaches in both trees
+    (every root's game over before it) has ``transitions`` 0 and ``None`` for the rest.
+    ``e_t`` and ``e_r`` are the largest over the tree, ``bound``
+    :func:`proposition1_model_term` of them.
+
+    ``roots_per_tree``: the roots searched together (``None``: all). Both trees hold every
+    node's frame stacks (``A + ... + A^depth`` nodes per root, 56 KB each at 4 x 84 x 84:
+    about 0.7 GB per tree for 50 roots at depth 3 with 6 actions), so the roots go in groups
+    and only each transition's errors are kept; the result does not depend on the grouping
+    (for a model without noise)."""
+    n_roots = int(roots.batch_size[0])
+    group = n_roots if roots_per_tree is None else int(roots_per_tree)
+    if group < 1:
+        raise ValueError(f"roots_per_tree must be >= 1 or None, got {roots_per_tree}")
+    parts = [_tree_pair_errors(model_env, true_env, value_module, roots[i:i + group], depth=depth, gamma=gamma,
+                               pixels_key=pixels_key, chunk_size=chunk_size) for i in range(0, n_roots, group)]
+    levels, e_t, e_r = [], 0.0, 0.0
+    for h in range(depth):
+        lv = {k: torch.cat([p["levels"][h][k] for p in parts]) for k in parts[0]["levels"][h]}
+        n = int(lv["l1"].numel())
+        row = {"depth": h + 1, "transitions": n}
+        if n == 0:
+            row.update(dict.fromkeys(("frame_l1", "frame_l2", "exact_frames", "reward_abs_error", "reward_accuracy",
+                                      "e_r_mean", "e_r_max", "terminal_mismatch")))
+        else:
+            row.update({
+                "frame_l1": float(lv["l1"].mean()), "frame_l2": float(lv["l2"].mean()),
+                "exact_frames": float(lv["exact"].float().mean()),
+                "reward_abs_error": float(lv["r_err"].mean()), "reward_accuracy": float((lv["r_err"] == 0).float().mean()),
+                "e_r_mean": float(lv["e_r_node"].mean()), "e_r_max": float(lv["e_r_node"].max()),
+                "terminal_mismatch": int(lv["term_mismatch"].sum()),
+            })
+            e_t = max(e_t, 0.0 if bool(lv["exact"].all()) else 2.0)
+            e_r = max(e_r, row["e_r_max"])
+        levels.append(row)
+    xi_m, xi_t = torch.cat([p["xi_model"] for p in parts]), torch.cat([p["xi_true"] for p in parts])
+    err = (xi_m - xi_t).abs()
+    return {
+        "depth": int(depth), "roots": n_roots, "gamma": float(gamma),
+        "xi_abs_error": {"mean": float(err.mean()), "max": float(err.max())},
+        "same_action": float((xi_m.argmax(-1) == xi_t.argmax(-1)).float().mean()),
+        "levels": levels, "e_t": e_t, "e_r": e_r, "bound": proposition1_model_term(depth, gamma, e_t, e_r),
+    }
+
+
+def _tree_pair_errors(model_env, true_env, value_module, roots: TensorDictBase, *, depth: int, gamma: float,
+                      pixels_key: str, chunk_size: int | None) -> dict:
+    """Both trees from ``roots``; per level the errors of each transition on the action paths
+    both expand (``l1``, ``l2``, ``exact``, ``r_err``, ``term_mismatch``: one per transition;
+    ``e_r_node``: one per expanded node), and both trees' root values ``xi_model``/``xi_true``."""
     trees = {}
     for name, env in (("model", model_env), ("true", true_env)):
         planner = TreeSearchPolicy(env, value_module, depth=depth, gamma=gamma, return_tree=True, chunk_size=chunk_size)
@@ -74,40 +122,29 @@ def tree_model_errors(model_env, true_env, value_module, roots: TensorDictBase, 
         trees[name] = (out.get("plan_value"), out.get_non_tensor("search_tree"))
     n_actions = trees["true"][0].shape[-1]
     paths = {k: _paths(v[1], n_actions) for k, v in trees.items()}
-    levels, e_t, e_r = [], 0.0, 0.0
+    levels = []
     for h in range(depth):
-        pm, pt = paths["model"][h], paths["true"][h]
-        common, im, it = _match(pm, pt)
+        if h >= min(len(paths["model"]), len(paths["true"])):
+            # (a tree stops below the last level with a live node: every root's game is over)
+            empty = torch.zeros(0)
+            levels.append({"l1": empty, "l2": empty, "exact": empty.bool(), "r_err": empty, "e_r_node": empty,
+                           "term_mismatch": empty.bool()})
+            continue
+        common, im, it = _match(paths["model"][h], paths["true"][h])
         lm, lt = trees["model"][1][h][im], trees["true"][1][h][it]
         fm = lm.get(("next", pixels_key))[..., -1, :, :].float() / 255.0
         ft = lt.get(("next", pixels_key))[..., -1, :, :].float() / 255.0
-        diff = fm - ft
-        exact = (diff == 0).flatten(1).all(-1)
-        rm, rt = lm.get(("next", "reward")).reshape(-1), lt.get(("next", "reward")).reshape(-1)
-        r_err = (rm - rt).abs()
+        diff = (fm - ft).flatten(1)
+        r_err = (lm.get(("next", "reward")).reshape(-1) - lt.get(("next", "reward")).reshape(-1)).abs()
         # e_R per node: its A transitions (paths p * A + a share p = path // A)
-        node = common // n_actions
-        _, node_idx = torch.unique(node, return_inverse=True)
+        _, node_idx = torch.unique(common // n_actions, return_inverse=True)
         per_node = torch.zeros(int(node_idx.max()) + 1 if node_idx.numel() else 0).index_add_(0, node_idx, r_err)
-        term = lm.get(("next", "terminated")).reshape(-1) != lt.get(("next", "terminated")).reshape(-1)
         levels.append({
-            "depth": h + 1, "transitions": int(common.numel()),
-            "frame_l1": float(diff.abs().mean()), "frame_l2": float(diff.pow(2).mean()),
-            "exact_frames": float(exact.float().mean()),
-            "reward_abs_error": float(r_err.mean()), "reward_accuracy": float((r_err == 0).float().mean()),
-            "e_r_mean": float(per_node.mean()), "e_r_max": float(per_node.max()),
-            "terminal_mismatch": int(term.sum()),
+            "l1": diff.abs().mean(-1), "l2": diff.pow(2).mean(-1), "exact": (diff == 0).all(-1), "r_err": r_err,
+            "e_r_node": per_node,
+            "term_mismatch": lm.get(("next", "terminated")).reshape(-1) != lt.get(("next", "terminated")).reshape(-1),
         })
-        e_t = max(e_t, 0.0 if bool(exact.all()) else 2.0)
-        e_r = max(e_r, float(per_node.max()))
-    xi_m, xi_t = trees["model"][0], trees["true"][0]
-    err = (xi_m - xi_t).abs()
-    return {
-        "depth": int(depth), "roots": int(roots.batch_size[0]), "gamma": float(gamma),
-        "xi_abs_error": {"mean": float(err.mean()), "max": float(err.max())},
-        "same_action": float((xi_m.argmax(-1) == xi_t.argmax(-1)).float().mean()),
-        "levels": levels, "e_t": e_t, "e_r": e_r, "bound": proposition1_model_term(depth, gamma, e_t, e_r),
-    }
+    return {"levels": levels, "xi_model": trees["model"][0], "xi_true": trees["true"][0]}
 
 
 def _match(a: torch.Tensor, b: torch.Tensor):
@@ -223,6 +260,9 @@ def tree_error_table(result: dict) -> str:
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["depths"]:
         for lv in r["levels"]:
+            if not lv["transitions"]:  # (every root's game over before this level)
+                lines.append(f"| {r['depth']} | {lv['depth']} | 0 | — | — | — | — | — | — | — |")
+                continue
             lines.append(f"| {r['depth']} | {lv['depth']} | {lv['transitions']} | {lv['frame_l1']:.4f} | "
                          f"{lv['frame_l2']:.5f} | {lv['exact_frames']:.3f} | {lv['reward_abs_error']:.4f} | "
                          f"{lv['reward_accuracy']:.4f} | {lv['e_r_mean']:.3f} / {lv['e_r_max']:.3f} | "

@@ -33,17 +33,51 @@ def _q(n):
     return QValueActor(net, in_keys=["pixels"], action_space="categorical")
 
 
-def _copy_last_model(action_spec):
-    """A stand-in GDM + RP: the next frame is the last one, the reward always 0."""
-    gen = TensorDictModule(lambda p, a: frames_to_gdm(p[..., -1:, :, :]), ["pixels", "action"], ["next_frame"])
+def _shift(frame, action):
+    """The stand-in GDM's frame: the last frame rolled ``action`` pixels to the right, so that
+    every action path of the tree has its own frames (uint8 ``[..., H, W]``, ``action`` ``[...]``)."""
+    w = frame.shape[-1]
+    cols = (torch.arange(w) - action.reshape(-1, 1)) % w
+    flat = frame.reshape(-1, *frame.shape[-2:])
+    return flat.gather(-1, cols[:, None, :].expand(-1, frame.shape[-2], -1)).reshape(frame.shape)
+
+
+def _stand_in_model(action_spec):
+    """A stand-in GDM + RP that depends on the action: the next frame is the last one rolled
+    ``a`` pixels (:func:`_shift`), the reward is +1 for action 1 and 0 otherwise."""
+    def gen_fn(p, a):
+        return frames_to_gdm(_shift(p[..., -1, :, :], a.reshape(p.shape[:-3]))[..., None, :, :])
+
+    gen = TensorDictModule(gen_fn, ["pixels", "action"], ["next_frame"])
 
     def rp(p, a, f):
-        probs = torch.zeros(*p.shape[:-3], 3)
-        probs[..., 1] = 1.0
-        return torch.zeros(*p.shape[:-3], 1), probs
+        r = (a.reshape(p.shape[:-3]) == 1).float()
+        probs = torch.nn.functional.one_hot(r.long() + 1, 3).float()
+        return r[..., None], probs
 
     rp_mod = TensorDictModule(rp, ["pixels", "action", "next_frame"], ["reward", "reward_probs"])
     return GATSWorldModelEnv(gen, rp_mod, action_spec)
+
+
+def _model_brute(q, stack, depth, gamma):
+    """The stand-in's tree from one frame stack ``[F, H, W]``, one path at a time: Xi and,
+    per level, ``{path: (frame, reward)}``."""
+    per_level = [{} for _ in range(depth)]
+
+    def value(st, h, path):
+        qs = []
+        for a in range(3):
+            frame = _shift(st[-1], torch.tensor(a))
+            nxt = torch.cat([st[1:], frame[None]])
+            r = float(a == 1)
+            per_level[h][path + (a,)] = (frame, r)
+            if h + 1 == depth:
+                qs.append(r + gamma * q(TensorDict(pixels=nxt[None], batch_size=[1]))["action_value"].max().item())
+            else:
+                qs.append(r + gamma * value(nxt, h + 1, path + (a,)).max().item())
+        return torch.tensor(qs)
+
+    return value(stack, 0, ()), per_level
 
 
 def _roots_near_the_end():
@@ -93,31 +127,32 @@ def _brute(true_env, q, root, depth, gamma):
 def test_errors_along_the_tree_equal_a_brute_force_over_every_action_path(depth):
     env, roots = _roots_near_the_end()
     true_env, gamma = AtariTrueModelEnv.from_env(env), 0.9
-    model, q = _copy_last_model(env.action_spec), _q(3)
+    model, q = _stand_in_model(env.action_spec), _q(3)
     got = tree_model_errors(model, true_env, q, roots, depth=depth, gamma=gamma)
-    xi_true, l1, l2, exact, r_err, e_r_max, transitions, ends = [], {}, {}, {}, {}, {}, {}, []
+    xi_true, xi_model, l1, l2, exact, r_err, e_r_max, transitions, ends = [], [], {}, {}, {}, {}, {}, {}, []
     for i in range(2):
         xi, levels, root_ends = _brute(true_env, q, roots[i], depth, gamma)
+        xi_m, model_levels = _model_brute(q, roots[i]["pixels"], depth, gamma)
         ends += root_ends
         xi_true.append(xi)
-        last = roots[i]["pixels"][-1].float() / 255.0
+        xi_model.append(xi_m)
         for h, rows in enumerate(levels):
-            for _, frame, r in rows:
-                d = last - frame.float() / 255.0
+            nodes = {}
+            for path, frame, r in rows:  # (the true tree's paths: the stand-in never ends a game)
+                m_frame, m_r = model_levels[h][path]
+                d = m_frame.float() / 255.0 - frame.float() / 255.0
                 l1.setdefault(h, []).append(d.abs().mean().item())
                 l2.setdefault(h, []).append(d.pow(2).mean().item())
                 exact.setdefault(h, []).append(float((d == 0).all()))
-                r_err.setdefault(h, []).append(abs(r))
-            nodes = {}
-            for path, _, r in rows:
-                nodes[path[:-1]] = nodes.get(path[:-1], 0.0) + abs(r)
+                r_err.setdefault(h, []).append(abs(r - m_r))
+                nodes[path[:-1]] = nodes.get(path[:-1], 0.0) + abs(r - m_r)
             e_r_max[h] = max([e_r_max.get(h, 0.0), *nodes.values()])
             transitions[h] = transitions.get(h, 0) + len(rows)
     # The first root's game ends inside the tree (at depth 2): the true tree expands no
     # node below, so at depth 3 it has fewer transitions than the GDM's.
     assert ends and all(len(p) == 2 for p in ends)
     assert transitions[depth - 1] < 2 * 3**depth or depth == 2
-    assert any(r for v in r_err.values() for r in v)  # (a point is scored in the tree)
+    assert len({round(x, 9) for x in l1[depth - 1]}) > 3  # (the stand-in's frames differ per path)
     for h, lv in enumerate(got["levels"]):
         assert lv["transitions"] == transitions[h]
         assert lv["frame_l1"] == pytest.approx(sum(l1[h]) / len(l1[h]), rel=1e-5)
@@ -125,17 +160,48 @@ def test_errors_along_the_tree_equal_a_brute_force_over_every_action_path(depth)
         assert lv["exact_frames"] == pytest.approx(sum(exact[h]) / len(exact[h]))
         assert lv["reward_abs_error"] == pytest.approx(sum(r_err[h]) / len(r_err[h]))
         assert lv["e_r_max"] == pytest.approx(e_r_max[h])
-    # The stand-in's Xi: r_hat = 0, the copied frame's stack H times, then max Q.
-    stack = roots["pixels"].clone()
-    for _ in range(depth):
-        stack = torch.cat([stack[:, 1:], stack[:, -1:]], 1)
-    xi_model = gamma**depth * q(TensorDict(pixels=stack, batch_size=[2]))["action_value"].max(-1).values
-    err = (xi_model[:, None] - torch.stack(xi_true)).abs()
+    err = (torch.stack(xi_model) - torch.stack(xi_true)).abs()
     assert got["xi_abs_error"]["max"] == pytest.approx(err.max().item(), rel=1e-5)
     assert got["xi_abs_error"]["mean"] == pytest.approx(err.mean().item(), rel=1e-5)
+    same = (torch.stack(xi_model).argmax(-1) == torch.stack(xi_true).argmax(-1)).float().mean().item()
+    assert got["same_action"] == pytest.approx(same)
     assert got["e_t"] == 2.0 and got["bound"] == pytest.approx(proposition1_model_term(depth, gamma, 2.0, got["e_r"]))
     assert got["xi_abs_error"]["max"] <= got["bound"]
     assert f"| {depth} | 1 | {2 * 3} |" in tree_error_table({"states": 2, "roots_from": "x", "q": "y", "depths": [got]})
+    # Searching the roots one at a time gives the same numbers (only each transition's errors are kept).
+    alone = tree_model_errors(model, true_env, q, roots, depth=depth, gamma=gamma, roots_per_tree=1)
+    assert all(a == pytest.approx(b) for a, b in zip(alone["levels"], got["levels"], strict=True))
+    assert alone["xi_abs_error"] == pytest.approx(got["xi_abs_error"])
+
+
+def test_a_level_no_root_reaches_is_reported_empty():
+    env, _ = _roots_near_the_end()
+    roots = _last_state(env)
+    got = tree_model_errors(_stand_in_model(env.action_spec), AtariTrueModelEnv.from_env(env), _q(3), roots,
+                            depth=2, gamma=0.9)
+    first, second = got["levels"]
+    assert first["transitions"] == 3 and first["reward_abs_error"] == pytest.approx((1 + 2 + 1) / 3)
+    assert second["transitions"] == 0 and second["frame_l1"] is None
+    assert "| 2 | 2 | 0 | — |" in tree_error_table({"states": 1, "roots_from": "x", "q": "y", "depths": [got]})
+    with pytest.raises(ValueError, match="roots_per_tree must be >= 1"):
+        tree_model_errors(_stand_in_model(env.action_spec), AtariTrueModelEnv.from_env(env), _q(3), roots,
+                          depth=1, gamma=0.9, roots_per_tree=0)
+
+
+def _last_state(env):
+    """The state of a real Pong episode one step before its end, where every action ends it
+    (the opponent scores its 21st point)."""
+    env.set_seed(3)
+    td = env.reset()
+    gen = torch.Generator().manual_seed(3)
+    last = None
+    while True:
+        last = td.select("pixels", "ale_state").clone()
+        td["action"] = torch.randint(3, (1,), generator=gen)
+        td = env.step(td)
+        if td["next", "done"].any():
+            return last
+        td = td["next"]
 
 
 def test_the_true_game_against_itself_has_no_error():
