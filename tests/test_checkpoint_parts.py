@@ -22,7 +22,8 @@ def _state():
     big = torch.randn(300, 1000)  # 1.2 MB
     return {"kind": "gdm_weights", "config": {"a": [1, 2], "b": None}, "counters": {"iteration": 3},
             "generator": {"w1": big, "w2": torch.randn(200, 1000), "b": torch.zeros(7, dtype=torch.int64)},
-            "reward_predictor": {"w": torch.randn(100, 1000), "view": big[:10]}, "list": [torch.ones(2), "x"]}
+            "reward_predictor": {"w": torch.randn(100, 1000), "view": big[:10]}, "list": [torch.ones(2), "x"],
+            "optimiser": {"state": {0: {"step": torch.tensor(3.0)}}, "param_groups": [{"betas": (0.5, 0.999)}]}}
 
 
 def test_split_then_join_gives_the_checkpoint_back_to_the_bit(tmp_path):
@@ -36,6 +37,23 @@ def test_split_then_join_gives_the_checkpoint_back_to_the_bit(tmp_path):
         for k, v in ref[group].items():
             assert torch.equal(back[group][k], v) and back[group][k].dtype == v.dtype, (group, k)
     assert torch.equal(back["list"][0], torch.ones(2))
+    assert back["optimiser"]["param_groups"][0]["betas"] == (0.5, 0.999)  # (a tuple, as torch.optim writes it)
+    assert torch.equal(back["optimiser"]["state"][0]["step"], torch.tensor(3.0))
+
+
+def test_a_second_split_replaces_the_first_one_s_parts(tmp_path):
+    atomic_save(_state(), tmp_path / "ck.pt")
+    first = parts.split(tmp_path / "ck.pt", 1.5, tmp_path / "gdm")
+    second = parts.split(tmp_path / "ck.pt", 4.0, tmp_path / "gdm")
+    assert len(second) < len(first) and sorted((tmp_path).glob("gdm.part-*")) == sorted(second)
+    back = load_checkpoint(parts.join(tmp_path / "gdm", tmp_path / "j.pt"))
+    assert torch.equal(back["generator"]["w2"], _state()["generator"]["w2"])
+
+
+def test_two_tensors_on_one_path_are_refused(tmp_path):
+    atomic_save({"a/b": torch.zeros(1), "a": {"b": torch.ones(1)}}, tmp_path / "ck.pt")
+    with pytest.raises(ValueError, match="two tensors of the checkpoint have the path '/a/b'"):
+        parts.split(tmp_path / "ck.pt", 1.0, tmp_path / "p")
 
 
 def test_a_missing_part_and_a_tensor_over_the_limit_are_refused(tmp_path):

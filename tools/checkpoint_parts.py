@@ -23,33 +23,34 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gats_rl.checkpoint import atomic_save, load_checkpoint  # noqa: E402
 
 _HOLE = "__tensor__"
+_TUPLE = "__tuple__"  # (a tuple's place in the skeleton, so that it joins back a tuple, not a list)
 
 
-def _flatten(obj, prefix=""):
-    """``(skeleton, {path: tensor})``: the object with each tensor replaced by its path."""
+def _flatten(obj, prefix="", flat=None):
+    """``(skeleton, {path: tensor})``: the object with each tensor replaced by its path. Two
+    tensors on one path (a key holding ``/``, or ``0`` beside ``"0"``) are refused."""
+    flat = {} if flat is None else flat
     if isinstance(obj, torch.Tensor):
-        return {_HOLE: prefix}, {prefix: obj}
+        if prefix in flat:
+            raise ValueError(f"two tensors of the checkpoint have the path {prefix!r} (a key holding '/'?)")
+        flat[prefix] = obj
+        return {_HOLE: prefix}, flat
     if isinstance(obj, dict):
-        skel, flat = {}, {}
-        for k, v in obj.items():
-            s, f = _flatten(v, f"{prefix}/{k}")
-            skel[k] = s
-            flat.update(f)
-        return skel, flat
+        if set(obj) in ({_HOLE}, {_TUPLE}):
+            raise ValueError(f"the checkpoint holds a dict keyed only {sorted(obj)} at {prefix!r}: that is the skeleton's marker")
+        return {k: _flatten(v, f"{prefix}/{k}", flat)[0] for k, v in obj.items()}, flat
     if isinstance(obj, (list, tuple)):
-        skel, flat = [], {}
-        for i, v in enumerate(obj):
-            s, f = _flatten(v, f"{prefix}/{i}")
-            skel.append(s)
-            flat.update(f)
-        return skel, flat
-    return obj, {}
+        skel = [_flatten(v, f"{prefix}/{i}", flat)[0] for i, v in enumerate(obj)]
+        return ({_TUPLE: skel} if isinstance(obj, tuple) else skel), flat
+    return obj, flat
 
 
 def _fill(skel, flat):
     if isinstance(skel, dict):
         if set(skel) == {_HOLE}:
             return flat.pop(skel[_HOLE])
+        if set(skel) == {_TUPLE}:
+            return tuple(_fill(v, flat) for v in skel[_TUPLE])
         return {k: _fill(v, flat) for k, v in skel.items()}
     if isinstance(skel, list):
         return [_fill(v, flat) for v in skel]
@@ -69,16 +70,23 @@ def split(path: Path, max_mb: float, prefix: Path) -> list[Path]:
             size = 0
         parts[-1][key] = t.clone()  # (its own storage: a view would save the whole tensor it views)
         size += n
+    stale = set(_part_files(prefix))
     out = []
     for i, entries in enumerate(parts):
         p = prefix.parent / f"{prefix.name}.part-{i}-of-{len(parts)}.pt"
         atomic_save({"part": i, "of": len(parts), "entries": entries, **({"skeleton": skel} if i == 0 else {})}, p)
         out.append(p)
+    for f in stale - set(out):  # (an earlier split's parts: join would refuse the mix)
+        f.unlink()
     return out
 
 
+def _part_files(prefix: Path) -> list[Path]:
+    return sorted(prefix.parent.glob(f"{prefix.name}.part-*-of-*.pt"))
+
+
 def join(prefix: Path, out: Path) -> Path:
-    files = sorted(prefix.parent.glob(f"{prefix.name}.part-*-of-*.pt"))
+    files = _part_files(prefix)
     if not files:
         raise ValueError(f"no parts {prefix.name}.part-*-of-*.pt in {prefix.parent}")
     parts = [load_checkpoint(f) for f in files]
