@@ -14,7 +14,7 @@ from gats_rl.trainers.gdm import GDMTrainer
 from gats_rl.world_model import evaluate_gdm
 
 #: The study's own keys in config.yaml (the GDM's settings come from ``gdm_preset``).
-EXAMPLE_KEYS = ("game", "out_dir", "autocast", "policy", "source", "target", "eval", "gdm_preset", "gdm_overrides")
+EXAMPLE_KEYS = ("game", "out_dir", "autocast", "batch_size", "policy", "source", "target", "eval", "gdm_preset", "gdm_overrides")
 
 #: Per evaluation, the numbers the curves, the figure and the table read (step 1 of the rollout
 #: unless named otherwise), and their labels.
@@ -59,7 +59,9 @@ def make_trainer(cfg: dict, phase: str, name: str, *, init_from: Path | None = N
     gdm_cfg = load_config(cfg["gdm_preset"], [*cfg.get("gdm_overrides", []),
                                               f"train.iterations={int(cfg[phase]['iterations'])}",
                                               f"seed={int(cfg['seed'])}", f"device={cfg.get('device') or 'cpu'}",
-                                              f"world_model.autocast={cfg.get('autocast') or 'null'}"])
+                                              f"world_model.autocast={cfg.get('autocast') or 'null'}",
+                                              *([f"world_model.batch_size={int(cfg['batch_size'])}"]
+                                                if cfg.get("batch_size") is not None else [])])
     run = Path(cfg["out_dir"]) / name
     resume = (run / "checkpoint.pt").exists()
     trainer = GDMTrainer(gdm_cfg, run, ensure_data(cfg, phase, "train", frames), ensure_data(cfg, phase, "test"),

@@ -75,3 +75,13 @@ def test_domain_transfer_example_evaluates_every_run_and_transfers_the_weights(t
     assert all(torch.equal(e.critic.state_dict()[k], v) for k, v in s.critic.state_dict().items())
     with pytest.raises(ValueError, match="target.sample_sizes must be in 1..target.frames"):
         transfer_main.main([f"out_dir={tmp_path}", *TINY, "target.sample_sizes=[400]"])
+
+
+def test_batch_size_sets_every_run_s_batch_and_null_keeps_the_preset_s(tmp_path):
+    base = [f"out_dir={tmp_path}", *TINY]
+    preset = load_config("gdm_pong")["world_model"]["batch_size"]
+    for extra, want in (([], 4), (["batch_size=2"], 2)):  # (TINY's overrides set 4; the key comes after them)
+        cfg = load_config(EXAMPLE / "config.yaml", [*base, *extra], extra_keys=EXAMPLE_KEYS)
+        assert make_trainer(cfg, "target", f"b{want}").cfg["world_model"]["batch_size"] == want
+    cfg = load_config(EXAMPLE / "config.yaml", [f"out_dir={tmp_path}"], extra_keys=EXAMPLE_KEYS)
+    assert cfg["batch_size"] is None and preset == 128
