@@ -18,9 +18,9 @@ from gats_rl.envs.atari import decode_ale_state, load_game, pooled_frame, skippe
 from gats_rl.planners import TreeSearchPolicy
 
 
-def _episode(game, seed, steps=None):
+def _episode(game, seed, steps=None, **env_kwargs):
     """A real episode of random play with the emulator states: the roots, actions and nexts."""
-    env = make_atari_env(game, backend="ale", ale_state=True)
+    env = make_atari_env(game, backend="ale", ale_state=True, **env_kwargs)
     env.set_seed(seed)
     td = env.reset()
     gen = torch.Generator().manual_seed(seed)
@@ -49,6 +49,21 @@ def test_a_step_from_every_state_of_a_real_episode_is_the_real_env_s_step(game):
     assert torch.equal(out["next", "terminated"], real["next", "terminated"])
     assert torch.equal(out["next", "ale_state"], real["next", "ale_state"])
     assert not out["next", "truncated"].any()
+
+
+def test_with_sticky_actions_a_step_from_a_state_repeats_the_real_env_s_step():
+    # Sticky actions draw from the emulator's random generator, which the states then carry:
+    # a step from a state sticks (or not) exactly as the real env's step did.
+    env, real = _episode("Pong", seed=4, steps=300, sticky_actions=0.25)
+    model = AtariTrueModelEnv.from_env(env)
+    assert model.world_model.include_rng
+    out = model.step(real.select("pixels", "ale_state", "action").clone())
+    assert torch.equal(out["next", "pixels"], real["next", "pixels"])
+    assert torch.equal(out["next", "ale_state"], real["next", "ale_state"])
+    # The same states without sticky actions step otherwise: the stickiness is in the model.
+    plain = make_atari_env("Pong", backend="ale", ale_state=True)
+    with pytest.raises(ValueError, match="ale_state rows of"):
+        AtariTrueModelEnv.from_env(plain).step(real.select("pixels", "ale_state", "action").clone())
 
 
 def _replay(game, seed, actions):
