@@ -39,8 +39,19 @@ from gats_rl.objectives import (
 )
 from gats_rl.schema import with_defaults
 
-__all__ = ["WorldModelLearner", "build_world_model", "load_world_model", "export_world_model", "EXPORT_KIND",
+__all__ = ["WorldModelLearner", "build_world_model", "load_world_model", "world_model_env", "export_world_model", "EXPORT_KIND",
            "autocast_context", "AUTOCAST_DTYPES", "cpu_has_native_bf16"]
+
+
+def world_model_env(generator: GDMGenerator, reward_predictor: RewardPredictor, action_spec,
+                    device: torch.device | str = "cpu") -> GATSWorldModelEnv:
+    """A generator and an RP as the planner's model env for ``action_spec``'s actions: the
+    generator reads ``"pixels"``/``"action"`` and writes ``"next_frame"``, the RP reads the
+    three (the form every GATS planner and ``gdm tree-error`` search on)."""
+    n = int(action_spec.space.n)
+    gen = make_gdm_generator_module(n, generator=generator)
+    rp = make_reward_predictor_module(n, predictor=reward_predictor, in_keys=("pixels", "action", "next_frame"))
+    return GATSWorldModelEnv(gen, rp, action_spec, device=device)
 
 
 def build_world_model(cfg: dict, num_actions: int) -> tuple[GDMGenerator, GDMCritic, RewardPredictor]:
@@ -240,10 +251,7 @@ class WorldModelLearner:
             net.eval()
 
     def make_env(self, action_spec, device="cpu") -> GATSWorldModelEnv:
-        gen = make_gdm_generator_module(self.num_actions, generator=self.generator)
-        rp = make_reward_predictor_module(self.num_actions, predictor=self.reward_predictor,
-                                          in_keys=("pixels", "action", "next_frame"))
-        return GATSWorldModelEnv(gen, rp, action_spec, device=device)
+        return world_model_env(self.generator, self.reward_predictor, action_spec, device=device)
 
     # ------------------------------------------------------------------ the step
     def sample(self, buffer, generator: torch.Generator | None = None) -> TensorDictBase:

@@ -28,7 +28,7 @@ from tensordict import TensorDictBase
 from gats_rl.checkpoint import atomic_write_text
 from gats_rl.planners import TreeSearchPolicy
 
-__all__ = ["proposition1_model_term", "tree_model_errors", "play_roots", "measure_tree_errors", "gdm_model_env",
+__all__ = ["proposition1_model_term", "tree_model_errors", "play_roots", "measure_tree_errors",
            "tree_error_table"]
 
 
@@ -194,7 +194,7 @@ def measure_tree_errors(run_dir: str | Path, *, depths=(1, 2, 3), states: int = 
     from gats_rl.envs import AtariTrueModelEnv, make_atari_env
     from gats_rl.models import make_nature_q_network
     from gats_rl.value.dqn import load_dqn_policy
-    from gats_rl.world_model.learner import load_world_model
+    from gats_rl.world_model.learner import load_world_model, world_model_env
 
     depths = [int(d) for d in depths]
     if not depths or min(depths) < 1:
@@ -222,7 +222,7 @@ def measure_tree_errors(run_dir: str | Path, *, depths=(1, 2, 3), states: int = 
         q = make_nature_q_network(env.action_spec)
         q_name = f"a Nature CNN at its initialisation, torch.manual_seed({seed})"
     roots = play_roots(env, actor, int(states), every=int(every))
-    model_env = gdm_model_env(gen, rp, env)
+    model_env = world_model_env(gen, rp, env.action_spec)
     true_env = AtariTrueModelEnv.from_env(env)
     results = []
     for d in tqdm(depths, desc="tree error", disable=not progress):
@@ -237,18 +237,6 @@ def measure_tree_errors(run_dir: str | Path, *, depths=(1, 2, 3), states: int = 
     atomic_write_text(out_dir / "tree_error.md", tree_error_table(out))
     env.close()
     return out
-
-
-def gdm_model_env(gen, rp, env):
-    """The GDM + RP of a run as the planner's model env for ``env``'s actions (the
-    :class:`~gats_rl.world_model.WorldModelLearner`'s ``make_env`` form)."""
-    from gats_rl.envs.gdm_env import GATSWorldModelEnv
-    from gats_rl.models import make_gdm_generator_module, make_reward_predictor_module
-
-    n = env.num_actions
-    return GATSWorldModelEnv(make_gdm_generator_module(n, generator=gen),
-                             make_reward_predictor_module(n, predictor=rp, in_keys=("pixels", "action", "next_frame")),
-                             env.action_spec)
 
 
 def tree_error_table(result: dict) -> str:
