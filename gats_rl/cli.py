@@ -397,7 +397,8 @@ def _cmd_gdm(args) -> int:
             print(json.dumps({"pong_objects": {k: res["pong_objects"][k] for k in
                                                ("ball_error_px", "copy_last_ball_error_px", "ball_drawn")}}))
         print(json.dumps(res["reward_predictor"]))
-        print(f"written: {out / 'eval.json'}, {out / 'l1_l2.png'}, {out / 'confusion.png'}")
+        print((out / "eval.md").read_text())
+        print(f"written: {out / 'eval.json'}, {out / 'eval.md'}, {out / 'l1_l2.png'}, {out / 'confusion.png'}")
         return 0
     if args.gdm_command == "export":
         from gats_rl.world_model import export_world_model

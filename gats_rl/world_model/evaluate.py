@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from gats_rl.checkpoint import portable_paths
+from gats_rl.checkpoint import atomic_write_text, portable_paths
 from gats_rl.data.frames import load_frame_buffer
 from gats_rl.data.samplers import gdm_batch_from_sequences, sample_sequences
 from gats_rl.envs.pong_objects import read_pong
@@ -28,7 +28,7 @@ from gats_rl.value.dqn import load_dqn_policy
 from gats_rl.world_model.learner import load_world_model
 from gats_rl.world_model.plots import plot_eval, pyplot
 
-__all__ = ["evaluate_gdm", "plot_rollouts", "rollout_grid_size", "near_perfect", "NEAR_PERFECT"]
+__all__ = ["evaluate_gdm", "plot_rollouts", "rollout_grid_size", "near_perfect", "near_perfect_table", "NEAR_PERFECT"]
 
 
 def _q_values(q, frames_uint8: torch.Tensor) -> torch.Tensor:
@@ -65,8 +65,9 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
       frames and x the real one (mean, median, and ``mean|dQ| / mean|Q|``), and the
       same for the copy-last baseline.
 
-    Writes ``out_dir`` (default ``run_dir/eval``) ``/eval.json``, ``l1_l2.png``,
-    ``confusion.png`` (+ ``q_deviation.png``). Returns the JSON dict.
+    Writes ``out_dir`` (default ``run_dir/eval``) ``/eval.json``, ``eval.md``
+    (:func:`near_perfect_table`), ``l1_l2.png``, ``confusion.png`` (+ ``q_deviation.png``).
+    Returns the JSON dict.
     """
     gen, _, rp, state = load_world_model(run_dir)
     buffer, meta = load_frame_buffer(data_dir)
@@ -192,8 +193,8 @@ def evaluate_gdm(run_dir: str | Path, data_dir: str | Path, *, dqn: str | Path |
     written = portable_paths(result, out_dir, ("run_dir", "data"))
     if "q_relative_deviation" in written:
         written["q_relative_deviation"] = portable_paths(written["q_relative_deviation"], out_dir, ("dqn",))
-    with open(out_dir / "eval.json", "w") as f:
-        json.dump(written, f, indent=2)
+    atomic_write_text(out_dir / "eval.json", json.dumps(written, indent=2))
+    atomic_write_text(out_dir / "eval.md", near_perfect_table(result))
     plot_eval(result, out_dir)
     return result
 
@@ -259,7 +260,7 @@ def near_perfect(result: dict) -> dict:
     obj = result.get("pong_objects")
 
     def at(key, t):
-        return None if obj is None or obj[key][t] is None else obj[key][t]
+        return None if obj is None or obj.get(key) is None else obj[key][t]  # (older eval.json: no such key)
 
     out = {k: [] for k in NEAR_PERFECT}
     for t in range(steps):
@@ -272,6 +273,43 @@ def near_perfect(result: dict) -> dict:
         out["paddle_within_1px"].append(None if paddle is None else paddle <= 1.0)
     out["all"] = [all(v[t] is not False for v in out.values()) for t in range(steps)]
     return out
+
+
+def near_perfect_table(result: dict) -> str:
+    """Markdown: per rollout step, the GDM's numbers against copy-last's for each target of
+    :data:`NEAR_PERFECT`, then whether each target is met (``yes`` / ``no``; ``—`` where the
+    data cannot say), from :func:`evaluate_gdm`'s ``result``."""
+    steps, obj = int(result["steps"]), result.get("pong_objects") or {}
+    met = near_perfect(result)
+
+    def num(x, fmt):
+        return "—" if x is None else format(x, fmt)
+
+    def pair(gdm, copy, fmt):
+        return [f"{num(g, fmt)} / {num(c, fmt)}" for g, c in zip(gdm, copy, strict=True)]
+
+    def objects(key, fmt):
+        none = [None] * steps
+        return pair(obj.get(key) or none, obj.get(f"copy_last_{key}") or none, fmt)
+
+    ch = result["changed"]
+    rows = [
+        ("whole-frame L1, GDM / copy-last", pair(result["l1"], result["copy_last_l1"], ".4f")),
+        ("whole-frame L2, GDM / copy-last", pair(result["l2"], result["copy_last_l2"], ".5f")),
+        ("change precision, GDM / copy-last", pair(ch["precision"], ch["copy_last_precision"], ".2f")),
+        ("change recall, GDM / copy-last", pair(ch["recall"], ch["copy_last_recall"], ".2f")),
+        ("ball drawn, GDM / copy-last", objects("ball_drawn", ".2f")),
+        ("ball within 1 px (a missing ball a miss), GDM / copy-last", objects("ball_within_1px", ".2f")),
+        ("agent paddle error (median px), GDM / copy-last", objects("paddle_error_px", ".1f")),
+    ]
+    verdict = {True: "yes", False: "no", None: "—"}
+    rows += [(f"target: {label}", [verdict[v] for v in met[key]]) for key, label in NEAR_PERFECT.items()]
+    rows.append(("**every target**", [f"**{verdict[v]}**" for v in met["all"]]))
+    lines = [f"Near-perfect by the paper's test, {result['sequences']} held-out windows, iteration "
+             f"{result['iteration']}.", "", "| | " + " | ".join(f"step {t + 1}" for t in range(steps)) + " |",
+             "|---|" + "---|" * steps]
+    lines += [f"| {name} | " + " | ".join(cells) + " |" for name, cells in rows]
+    return "\n".join(lines) + "\n"
 
 
 # ====================================================================== rollouts

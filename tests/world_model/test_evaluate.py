@@ -196,7 +196,7 @@ def test_tree_error_cli_writes_the_table_and_json_without_paths(trained, dqn_run
 
 
 def test_eval_reports_near_perfect_per_step_with_a_missing_ball_a_miss(trained, data, tmp_path):
-    from gats_rl.world_model.evaluate import NEAR_PERFECT, near_perfect
+    from gats_rl.world_model.evaluate import NEAR_PERFECT, near_perfect, near_perfect_table
 
     run, out = trained[0], tmp_path / "eval"
     assert main(["gdm", "eval", "--run-dir", str(run), "--data", str(data["test"]), "--steps", "3",
@@ -219,6 +219,14 @@ def test_eval_reports_near_perfect_per_step_with_a_missing_ball_a_miss(trained, 
     # Targets that need Pong's objects are None on other data.
     other = {**res, "pong_objects": None}
     assert near_perfect(other)["ball_drawn_0.95"] == [None] * 3
+    # eval.md: the numbers of eval.json per step, GDM against copy-last, and each target's verdict.
+    md = (out / "eval.md").read_text().splitlines()
+    row = {line.split(" | ")[0].lstrip("| "): line.strip("| ").split(" | ")[1:] for line in md if line.startswith("| ")}
+    assert row["whole-frame L2, GDM / copy-last"] == [f"{a:.5f} / {b:.5f}" for a, b in zip(res["l2"], res["copy_last_l2"])]
+    assert row["ball drawn, GDM / copy-last"][0] == f"{obj['ball_drawn'][0]:.2f} / {obj['copy_last_ball_drawn'][0]:.2f}"
+    assert row["target: whole-frame L1 below copy-last's"] == ["yes" if v else "no" for v in np_["l1_below_copy_last"]]
+    assert row["**every target**"] == ["**no**" if not v else "**yes**" for v in np_["all"]]
+    assert near_perfect_table(other).count("—") >= 6 * 3  # (no Pong objects: their cells and verdicts say so)
 
 
 def test_rollouts_with_truth_put_the_true_frames_under_each_gdm_row(trained, data, tmp_path):
