@@ -32,7 +32,8 @@ def _flatten(obj, prefix="", flat=None):
     flat = {} if flat is None else flat
     if isinstance(obj, torch.Tensor):
         if prefix in flat:
-            raise ValueError(f"two tensors of the checkpoint have the path {prefix!r} (a key holding '/'?)")
+            raise ValueError(f"two tensors of the checkpoint have the path {prefix!r} (a key holding '/', "
+                             f"or an int key beside the same number as a string)")
         flat[prefix] = obj
         return {_HOLE: prefix}, flat
     if isinstance(obj, dict):

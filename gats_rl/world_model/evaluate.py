@@ -255,7 +255,7 @@ NEAR_PERFECT = {
 def near_perfect(result: dict) -> dict:
     """Per step, whether :func:`evaluate_gdm`'s ``result`` meets each target of
     :data:`NEAR_PERFECT` (``None`` where a target needs Pong's objects and the data is not
-    Pong's), and ``"all"`` per step."""
+    Pong's), and ``"all"`` per step (``None`` where no target fails and one is ``None``)."""
     steps = int(result["steps"])
     obj = result.get("pong_objects")
 
@@ -271,7 +271,9 @@ def near_perfect(result: dict) -> dict:
         out["ball_drawn_0.95"].append(None if drawn is None else drawn >= 0.95)
         out["ball_within_1px"].append(None if within is None else within >= 0.5)
         out["paddle_within_1px"].append(None if paddle is None else paddle <= 1.0)
-    out["all"] = [all(v[t] is not False for v in out.values()) for t in range(steps)]
+    # Every target met: False if one fails, None if none fails but one cannot be read (not Pong).
+    out["all"] = [False if any(v[t] is False for v in out.values()) else
+                  None if any(v[t] is None for v in out.values()) else True for t in range(steps)]
     return out
 
 

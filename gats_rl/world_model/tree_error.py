@@ -74,8 +74,11 @@ def tree_model_errors(model_env, true_env, value_module, roots: TensorDictBase, 
     node's frame stacks (``A + ... + A^depth`` nodes per root, 56 KB each at 4 x 84 x 84:
     about 0.7 GB per tree for 50 roots at depth 3 with 6 actions), so the roots go in groups
     and only each transition's errors are kept; the result does not depend on the grouping
-    (for a model without noise)."""
+    for a model without noise (a noisy GDM draws its noise per group: another grouping, other
+    draws)."""
     n_roots = int(roots.batch_size[0])
+    if n_roots == 0:
+        raise ValueError("tree_model_errors needs at least one root, got roots of batch [0]")
     group = n_roots if roots_per_tree is None else int(roots_per_tree)
     if group < 1:
         raise ValueError(f"roots_per_tree must be >= 1 or None, got {roots_per_tree}")

@@ -60,7 +60,7 @@ def test_with_sticky_actions_a_step_from_a_state_repeats_the_real_env_s_step():
     out = model.step(real.select("pixels", "ale_state", "action").clone())
     assert torch.equal(out["next", "pixels"], real["next", "pixels"])
     assert torch.equal(out["next", "ale_state"], real["next", "ale_state"])
-    # The same states without sticky actions step otherwise: the stickiness is in the model.
+    # A model without sticky actions keeps no random generator in its states: it refuses these rows.
     plain = make_atari_env("Pong", backend="ale", ale_state=True)
     with pytest.raises(ValueError, match="ale_state rows of"):
         AtariTrueModelEnv.from_env(plain).step(real.select("pixels", "ale_state", "action").clone())

@@ -210,7 +210,8 @@ def test_eval_reports_near_perfect_per_step_with_a_missing_ball_a_miss(trained, 
             assert np_["ball_drawn_0.95"][t] == (obj["ball_drawn"][t] >= 0.95)
         assert np_["l2_below_copy_last"][t] == (res["l2"][t] < res["copy_last_l2"][t])
         assert np_["change_precision_0.5"][t] == (res["changed"]["precision"][t] >= 0.5)
-        assert np_["all"][t] == all(np_[k][t] is not False for k in NEAR_PERFECT)
+        verdicts = [np_[k][t] for k in NEAR_PERFECT]
+        assert np_["all"][t] == (False if False in verdicts else None if None in verdicts else True)
     # The computer's paddle height (what difficulty 1 halves): copy-last keeps the last true height.
     assert len(obj["cpu_paddle_height_error"]) == 3 and 5 <= obj["true_cpu_paddle_height"][0] <= 7
     assert obj["copy_last_cpu_paddle_height_error"][0] <= 1.0
@@ -226,7 +227,13 @@ def test_eval_reports_near_perfect_per_step_with_a_missing_ball_a_miss(trained, 
     assert row["ball drawn, GDM / copy-last"][0] == f"{obj['ball_drawn'][0]:.2f} / {obj['copy_last_ball_drawn'][0]:.2f}"
     assert row["target: whole-frame L1 below copy-last's"] == ["yes" if v else "no" for v in np_["l1_below_copy_last"]]
     assert row["**every target**"] == ["**no**" if not v else "**yes**" for v in np_["all"]]
-    assert near_perfect_table(other).count("—") >= 6 * 3  # (no Pong objects: their cells and verdicts say so)
+    other_rows = {line.split(" | ")[0].lstrip("| "): line.strip("| ").split(" | ")[1:]
+                  for line in near_perfect_table(other).splitlines() if line.startswith("| ")}
+    assert other_rows["target: the ball drawn in >= 95% of the frames that show one"] == ["—"] * 3
+    assert other_rows["ball drawn, GDM / copy-last"] == ["— / —"] * 3
+    # Unknown targets do not count as met: with the others met, "every target" is unknown.
+    passing = {**other, "l1": [0.0] * 3, "l2": [0.0] * 3, "changed": {**other["changed"], "precision": [1.0] * 3}}
+    assert near_perfect(passing)["all"] == [None] * 3
 
 
 def test_rollouts_with_truth_put_the_true_frames_under_each_gdm_row(trained, data, tmp_path):

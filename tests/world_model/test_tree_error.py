@@ -130,6 +130,7 @@ def test_errors_along_the_tree_equal_a_brute_force_over_every_action_path(depth)
     model, q = _stand_in_model(env.action_spec), _q(3)
     got = tree_model_errors(model, true_env, q, roots, depth=depth, gamma=gamma)
     xi_true, xi_model, l1, l2, exact, r_err, e_r_max, transitions, ends = [], [], {}, {}, {}, {}, {}, {}, []
+    e_r_nodes = {}
     for i in range(2):
         xi, levels, root_ends = _brute(true_env, q, roots[i], depth, gamma)
         xi_m, model_levels = _model_brute(q, roots[i]["pixels"], depth, gamma)
@@ -147,6 +148,7 @@ def test_errors_along_the_tree_equal_a_brute_force_over_every_action_path(depth)
                 r_err.setdefault(h, []).append(abs(r - m_r))
                 nodes[path[:-1]] = nodes.get(path[:-1], 0.0) + abs(r - m_r)
             e_r_max[h] = max([e_r_max.get(h, 0.0), *nodes.values()])
+            e_r_nodes.setdefault(h, []).extend(nodes.values())
             transitions[h] = transitions.get(h, 0) + len(rows)
     # The first root's game ends inside the tree (at depth 2): the true tree expands no
     # node below, so at depth 3 it has fewer transitions than the GDM's.
@@ -160,6 +162,10 @@ def test_errors_along_the_tree_equal_a_brute_force_over_every_action_path(depth)
         assert lv["exact_frames"] == pytest.approx(sum(exact[h]) / len(exact[h]))
         assert lv["reward_abs_error"] == pytest.approx(sum(r_err[h]) / len(r_err[h]))
         assert lv["e_r_max"] == pytest.approx(e_r_max[h])
+        assert lv["e_r_mean"] == pytest.approx(sum(e_r_nodes[h]) / len(e_r_nodes[h]))
+        assert lv["reward_accuracy"] == pytest.approx(sum(e == 0 for e in r_err[h]) / len(r_err[h]))
+        # (the stand-in never ends a game: every true game over is a mismatch)
+        assert lv["terminal_mismatch"] == sum(len(p) == h + 1 for p in ends)
     err = (torch.stack(xi_model) - torch.stack(xi_true)).abs()
     assert got["xi_abs_error"]["max"] == pytest.approx(err.max().item(), rel=1e-5)
     assert got["xi_abs_error"]["mean"] == pytest.approx(err.mean().item(), rel=1e-5)
@@ -171,7 +177,8 @@ def test_errors_along_the_tree_equal_a_brute_force_over_every_action_path(depth)
     # Searching the roots one at a time gives the same numbers (only each transition's errors are kept).
     alone = tree_model_errors(model, true_env, q, roots, depth=depth, gamma=gamma, roots_per_tree=1)
     assert all(a == pytest.approx(b) for a, b in zip(alone["levels"], got["levels"], strict=True))
-    assert alone["xi_abs_error"] == pytest.approx(got["xi_abs_error"])
+    for key in ("xi_abs_error", "same_action", "e_t", "e_r", "bound"):
+        assert alone[key] == pytest.approx(got[key]), key
 
 
 def test_a_level_no_root_reaches_is_reported_empty():
@@ -183,6 +190,9 @@ def test_a_level_no_root_reaches_is_reported_empty():
     assert first["transitions"] == 3 and first["reward_abs_error"] == pytest.approx((1 + 2 + 1) / 3)
     assert second["transitions"] == 0 and second["frame_l1"] is None
     assert "| 2 | 2 | 0 | — |" in tree_error_table({"states": 1, "roots_from": "x", "q": "y", "depths": [got]})
+    with pytest.raises(ValueError, match="at least one root"):
+        tree_model_errors(_stand_in_model(env.action_spec), AtariTrueModelEnv.from_env(env), _q(3), roots[:0],
+                          depth=1, gamma=0.9)
     with pytest.raises(ValueError, match="roots_per_tree must be >= 1"):
         tree_model_errors(_stand_in_model(env.action_spec), AtariTrueModelEnv.from_env(env), _q(3), roots,
                           depth=1, gamma=0.9, roots_per_tree=0)
