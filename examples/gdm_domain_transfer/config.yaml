@@ -2,8 +2,8 @@
 # Pong mode 0 / difficulty 0, then trained on 10k frames of mode 1 / difficulty 1 (a halved
 # opponent paddle) for ~3,000 iterations, from the transferred weights and from re-initialised
 # ones; "adapts in less than 3k samples": the transferred model also on 1k and 3k target frames.
-# Full length needs a GPU (a full-width iteration at batch 128 is ~8 s on one core of a 2-core CPU,
-# docs/benchmarks.md): `device=cuda`.
+# On a 2-core CPU: batch_size=32 (about 1.2 s an iteration at 2 threads, 65 min a run) from the kept
+# source model, `source.run=` its joined folder (docs/results/gdm_pong_source/README.md); on a GPU `device=cuda`.
 game: Pong
 out_dir: runs/gdm_domain_transfer
 seed: 0
