@@ -13,7 +13,8 @@
    recall per class).
 
 Writes under ``out_dir``: the collected frames, one GDM run per phase, ``study.png`` (the curves on
-top, then true and predicted next frames for four test states from the transferred and the
+top, the trainer's one-step L1 and L2 on the training and test frames below them, as in the paper's
+figure, then true and predicted next frames for four test states from the transferred and the
 re-initialised run), ``table.md``, ``summary.json``. Re-running resumes every unfinished run and
 skips every finished evaluation.
 """
@@ -35,6 +36,7 @@ from transfer_utils import (  # noqa: E402
     reward_counts,
     table,
     train_with_evals,
+    training_curves,
 )
 
 from gats_rl.checkpoint import portable_paths  # noqa: E402
@@ -65,17 +67,18 @@ def main(argv=None):
     print(f"reward classes (-1 / 0 / +1) of the collected frames: {data}")
     runs = {"transferred": ("target_transfer", source_ckpt, None), "re-initialised": ("target_scratch", None, None),
             **{f"transferred, {n} frames": (f"target_transfer_{n}", source_ckpt, n) for n in sizes}}
-    evals, grids = {}, {}
+    evals, grids, losses = {}, {}, {}
     for label, (name, init, frames) in runs.items():
         trainer = make_trainer(cfg, "target", name, init_from=init, frames=frames)
         evals[label] = train_with_evals(trainer, cfg, target_test)
         if frames is None:
             grids[label] = next_frames(out / name, target_test, seed=int(cfg["seed"]))
+            losses[label] = training_curves(out / name)
         last = evals[label][-1]
         print(f"{name}: iteration {last['iteration']}, L2 {last['l2']:.4f} (copy-last {last['copy_last_l2']:.4f})")
-    plot_study(evals, grids, out / "study.png")
+    plot_study(evals, grids, out / "study.png", losses)
     (out / "table.md").write_text(table(evals))
-    summary = {"data": data, "source": str(source_ckpt), "evals": evals}
+    summary = {"data": data, "source": str(source_ckpt), "evals": evals, "training_curves": losses}
     (out / "summary.json").write_text(json.dumps(portable_paths(summary, out, ("source",)), indent=2))
     print(f"figure: {out / 'study.png'}; table: {out / 'table.md'}")
 

@@ -120,18 +120,47 @@ def train_with_evals(trainer: GDMTrainer, cfg: dict, test_data: Path) -> list[di
     return rows
 
 
-def plot_study(evals: dict[str, list[dict]], grids: dict[str, tuple[torch.Tensor, torch.Tensor]], path: Path) -> None:
-    """The paper's form: the curves on top (per run against the iteration, copy-last dashed),
-    then for four test states the true next frame and each run's prediction."""
+#: The trainer's logged losses the paper's figure plots, train and test, against the iteration.
+LOSS_CURVES = ("l1", "l2")
+
+
+def training_curves(run: Path) -> dict[str, dict[str, list[tuple[int, float]]]]:
+    """A GDM run's logged one-step L1 and L2 (``RUN/logs/scalars/{train,test}/<l1|l2>.csv``, the
+    trainer's CSV logger): ``{metric: {"train" | "test" | "test_copy_last": [(iteration, value), ...]}}``, sorted by
+    iteration. The logger appends, so a run resumed from a checkpoint logs the iterations after
+    that checkpoint again: the last value logged for an iteration is kept."""
+    curves = {}
+    for metric in LOSS_CURVES:
+        curves[metric] = {}
+        for split, path in (("train", run / "logs" / "scalars" / "train" / f"{metric}.csv"),
+                            ("test", run / "logs" / "scalars" / "test" / f"{metric}.csv"),
+                            ("test_copy_last", run / "logs" / "scalars" / "test" / f"{metric}_copy_last.csv")):
+            points = {}
+            if path.exists():
+                for line in path.read_text().splitlines():
+                    if line.strip():
+                        it, value = line.split(",")
+                        points[int(float(it))] = float(value)
+            curves[metric][split] = sorted(points.items())
+    return curves
+
+
+def plot_study(evals: dict[str, list[dict]], grids: dict[str, tuple[torch.Tensor, torch.Tensor]], path: Path,
+               losses: dict[str, dict] | None = None) -> None:
+    """The paper's form: the curves on top (per run against the iteration, copy-last dashed;
+    with ``losses``, :func:`training_curves` per run, a row of the paper's panels: the one-step
+    L1 and L2 on the training (solid) and test (dashed) frames), then for four test states the
+    true next frame and each run's prediction."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     n_states = min(4, *(g[0].shape[0] for g in grids.values())) if grids else 0
-    rows = 1 + (len(grids) + 1 if n_states else 0)
-    fig = plt.figure(figsize=(3.2 * len(CURVES), 2.8 + 1.6 * (rows - 1)))
-    gs = fig.add_gridspec(rows, max(len(CURVES), n_states), height_ratios=[1.8] + [1] * (rows - 1))
+    loss_row = 1 if losses else 0
+    rows = 1 + loss_row + (len(grids) + 1 if n_states else 0)
+    fig = plt.figure(figsize=(3.2 * len(CURVES), 2.8 + 2.4 * loss_row + 1.6 * (rows - 1 - loss_row)))
+    gs = fig.add_gridspec(rows, max(len(CURVES), n_states), height_ratios=[1.8] * (1 + loss_row) + [1] * (rows - 1 - loss_row))
     colors = dict(zip(evals, ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple")))
     for j, (key, label) in enumerate(CURVES.items()):
         ax = fig.add_subplot(gs[0, j])
@@ -148,15 +177,35 @@ def plot_study(evals: dict[str, list[dict]], grids: dict[str, tuple[torch.Tensor
         ax.grid(alpha=0.3)
         if j == 0:
             ax.legend(fontsize=6)
+    if losses:
+        width = max(len(CURVES), n_states) // len(LOSS_CURVES)
+        for j, metric in enumerate(LOSS_CURVES):
+            ax = fig.add_subplot(gs[1, j * width:(j + 1) * width])
+            for name, curves in losses.items():
+                for split, style in (("train", "-"), ("test", "--")):
+                    pts = curves[metric][split]
+                    if pts:
+                        ax.plot(*zip(*pts), style, lw=1, color=colors[name], label=f"{name}, {split}")
+            base = next(iter(losses.values()))[metric]["test_copy_last"]
+            if base:
+                ax.plot(*zip(*base), ":", lw=1, color="grey", label="copy-last, test")
+            ax.set_yscale("log")
+            ax.set_title(f"one-step {metric.upper()} while training: train (solid), test (dashed)", fontsize=8)
+            ax.set_xlabel("iteration", fontsize=8)
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3)
+            if j == 0:
+                ax.legend(fontsize=6)
     if n_states:
         true = next(iter(grids.values()))[0]
+        top = 1 + loss_row
         for i in range(n_states):
-            ax = fig.add_subplot(gs[1, i])
+            ax = fig.add_subplot(gs[top, i])
             ax.imshow(true[i].numpy(), cmap="gray", vmin=0, vmax=255)
             ax.set_xticks([]), ax.set_yticks([])
             ax.set_title(f"state {i + 1}: true next frame", fontsize=7)
             for r, (name, (_, pred)) in enumerate(grids.items()):
-                ax = fig.add_subplot(gs[2 + r, i])
+                ax = fig.add_subplot(gs[top + 1 + r, i])
                 ax.imshow(pred[i].numpy(), cmap="gray", vmin=0, vmax=255)
                 ax.set_xticks([]), ax.set_yticks([])
                 ax.set_title(f"{name}", fontsize=7)

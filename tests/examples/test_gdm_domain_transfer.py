@@ -13,7 +13,7 @@ EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "gdm_domain_transfe
 sys.path.insert(0, str(EXAMPLE))
 
 import main as transfer_main  # noqa: E402
-from transfer_utils import EXAMPLE_KEYS, make_trainer  # noqa: E402
+from transfer_utils import EXAMPLE_KEYS, make_trainer, training_curves  # noqa: E402
 
 from gats_rl.config import load_config  # noqa: E402
 from gats_rl.data.frames import load_frame_buffer  # noqa: E402
@@ -52,6 +52,14 @@ def test_domain_transfer_example_evaluates_every_run_and_transfers_the_weights(t
     part, _ = load_frame_buffer(tmp_path / "data" / "target_train_150")
     assert torch.equal(full[torch.arange(150)]["pixels"], part[torch.arange(150)]["pixels"])
     assert "| transferred | 4 |" in (tmp_path / "table.md").read_text()
+    # The paper's panels: each full-data run's logged train and test L1 / L2, every log_interval.
+    curves = summary["training_curves"]
+    assert set(curves) == {"transferred", "re-initialised"}
+    for run in curves.values():
+        for metric in ("l1", "l2"):
+            for split in ("train", "test", "test_copy_last"):
+                assert [it for it, _ in run[metric][split]] == [2, 4], (metric, split)
+                assert all(v > 0 for _, v in run[metric][split])
     # Re-running resumes: nothing is trained or evaluated again.
     stamps = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("eval.json")}
     transfer_main.main([f"out_dir={tmp_path}", *TINY])
@@ -85,3 +93,14 @@ def test_batch_size_sets_every_run_s_batch_and_null_keeps_the_preset_s(tmp_path)
         assert make_trainer(cfg, "target", f"b{want}").cfg["world_model"]["batch_size"] == want
     cfg = load_config(EXAMPLE / "config.yaml", [f"out_dir={tmp_path}"], extra_keys=EXAMPLE_KEYS)
     assert cfg["batch_size"] is None and preset == 128
+
+
+def test_training_curves_keep_the_last_value_logged_for_an_iteration(tmp_path):
+    # (CSVLogger appends: a run resumed from its checkpoint at 100 logs 150 again)
+    for split, text in (("train", "50,0.5\n100,0.4\n150,0.3\n150,0.25\n200,0.2\n"), ("test", "100,0.9\n")):
+        (tmp_path / "logs" / "scalars" / split).mkdir(parents=True)
+        (tmp_path / "logs" / "scalars" / split / "l2.csv").write_text(text)
+    curves = training_curves(tmp_path)
+    assert curves["l2"]["train"] == [(50, 0.5), (100, 0.4), (150, 0.25), (200, 0.2)]
+    assert curves["l2"]["test"] == [(100, 0.9)]
+    assert curves["l1"] == {"train": [], "test": [], "test_copy_last": []}
