@@ -16,7 +16,8 @@ Writes under ``out_dir``: the collected frames, one GDM run per phase, ``study.p
 top, the trainer's one-step L1 and L2 on the training and test frames below them, as in the paper's
 figure, then true and predicted next frames for four test states from the transferred and the
 re-initialised run), ``table.md``, ``summary.json``. Re-running resumes every unfinished run and
-skips every finished evaluation.
+skips every finished evaluation; ``report_only=true`` trains nothing and draws the figure and table
+of the evaluations written so far (while the runs go on in another process).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from transfer_utils import (  # noqa: E402
     EXAMPLE_KEYS,
     ensure_data,
+    finished_evals,
     make_trainer,
     next_frames,
     plot_study,
@@ -60,8 +62,8 @@ def main(argv=None):
             raise ValueError(f"source.run {cfg['source']['run']!r} holds no checkpoint.pt (a `gats-rl gdm train` run)")
     else:
         data["source_train"] = reward_counts(ensure_data(cfg, "source", "train"))
-        source = make_trainer(cfg, "source", "source")
-        source.train()
+        if not cfg.get("report_only"):
+            make_trainer(cfg, "source", "source").train()
         source_ckpt = out / "source" / "checkpoint.pt"
     (out / "data.json").write_text(json.dumps(data, indent=2))
     print(f"reward classes (-1 / 0 / +1) of the collected frames: {data}")
@@ -69,13 +71,21 @@ def main(argv=None):
             **{f"transferred, {n} frames": (f"target_transfer_{n}", source_ckpt, n) for n in sizes}}
     evals, grids, losses = {}, {}, {}
     for label, (name, init, frames) in runs.items():
-        trainer = make_trainer(cfg, "target", name, init_from=init, frames=frames)
-        evals[label] = train_with_evals(trainer, cfg, target_test)
+        if cfg.get("report_only"):  # (the figure and table of what is done, while the runs go on elsewhere)
+            evals[label] = finished_evals(out / name)
+            if not evals[label]:
+                del evals[label]
+                continue
+        else:
+            trainer = make_trainer(cfg, "target", name, init_from=init, frames=frames)
+            evals[label] = train_with_evals(trainer, cfg, target_test)
         if frames is None:
             grids[label] = next_frames(out / name, target_test, seed=int(cfg["seed"]))
             losses[label] = training_curves(out / name)
         last = evals[label][-1]
         print(f"{name}: iteration {last['iteration']}, L2 {last['l2']:.4f} (copy-last {last['copy_last_l2']:.4f})")
+    if not evals:
+        raise ValueError(f"report_only: no run under {out} has an evaluation yet")
     plot_study(evals, grids, out / "study.png", losses)
     (out / "table.md").write_text(table(evals))
     summary = {"data": data, "source": str(source_ckpt), "evals": evals, "training_curves": losses}

@@ -14,7 +14,8 @@ from gats_rl.trainers.gdm import GDMTrainer
 from gats_rl.world_model import evaluate_gdm
 
 #: The study's own keys in config.yaml (the GDM's settings come from ``gdm_preset``).
-EXAMPLE_KEYS = ("game", "out_dir", "autocast", "batch_size", "policy", "source", "target", "eval", "gdm_preset", "gdm_overrides")
+EXAMPLE_KEYS = ("game", "out_dir", "autocast", "batch_size", "policy", "report_only", "source", "target", "eval",
+                "gdm_preset", "gdm_overrides")
 
 #: Per evaluation, the numbers the curves, the figure and the table read (step 1 of the rollout
 #: unless named otherwise), and their labels.
@@ -143,6 +144,13 @@ def training_curves(run: Path) -> dict[str, dict[str, list[tuple[int, float]]]]:
                         points[int(float(it))] = float(value)
             curves[metric][split] = sorted(points.items())
     return curves
+
+
+def finished_evals(run: Path) -> list[dict]:
+    """The rows of every evaluation ``run`` has written so far (``RUN/eval/<iteration>/eval.json``), in
+    iteration order; ``[]`` for a run not started."""
+    files = sorted((run / "eval").glob("[0-9]" * 5 + "/eval.json"))
+    return [evaluation_row(json.loads(f.read_text())) for f in files]
 
 
 def plot_study(evals: dict[str, list[dict]], grids: dict[str, tuple[torch.Tensor, torch.Tensor]], path: Path,

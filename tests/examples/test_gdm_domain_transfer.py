@@ -65,6 +65,23 @@ def test_domain_transfer_example_evaluates_every_run_and_transfers_the_weights(t
     transfer_main.main([f"out_dir={tmp_path}", *TINY])
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("eval.json")} == stamps
 
+    # report_only: the figure, table and summary of what is written, nothing trained; a run with no
+    # evaluation yet is left out.
+    import shutil
+
+    shutil.rmtree(tmp_path / "target_transfer_150")
+    (tmp_path / "study.png").unlink()
+    transfer_main.main([f"out_dir={tmp_path}", *TINY, "report_only=true"])
+    partial = json.loads((tmp_path / "summary.json").read_text())
+    assert (tmp_path / "study.png").exists() and not (tmp_path / "target_transfer_150").exists()
+    assert partial["evals"] == {k: v for k, v in evals.items() if k != "transferred, 150 frames"}
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("eval.json")} == \
+        {p: t for p, t in stamps.items() if "target_transfer_150" not in str(p)}
+    shutil.rmtree(tmp_path / "target_scratch" / "eval")
+    shutil.rmtree(tmp_path / "target_transfer" / "eval")
+    with pytest.raises(ValueError, match="no run under .* has an evaluation yet"):
+        transfer_main.main([f"out_dir={tmp_path}", *TINY, "report_only=true"])
+
     # A fresh transferred trainer holds the source's final weights; a re-initialised one does not.
     source = torch.load(tmp_path / "source" / "checkpoint.pt", weights_only=True)
     cfg = load_config(EXAMPLE / "config.yaml", [f"out_dir={tmp_path}", *TINY], extra_keys=EXAMPLE_KEYS)
