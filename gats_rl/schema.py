@@ -281,7 +281,7 @@ SCHEMA: dict[str, Any] = {
     "study.smooth": POS_INT, "study.workers": POS_INT,
     # Each process group's checkpoint (RUN/checkpoints/group-<i>.pt) every this many steps, and
     # always at the end (0: at the end only); `gats-rl goldfish --resume RUN` continues from it.
-    "study.checkpoint_every": _d(NONNEG_INT, 250000), "study.engine": Choice(("table", "tree")),
+    "study.checkpoint_every": _d(NONNEG_INT, 250000), "study.engine": Choice(("auto", "compiled", "table", "tree")),
     "study.early_steps": Number(1, integer=True, nullable=True),
     # Beyond the paper: added to the Q network's output bias at initialisation (every member,
     # and the target it starts from), so the initial Q is the seed's Q + this; 0 = the paper's

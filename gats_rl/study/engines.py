@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
@@ -93,7 +94,9 @@ def _make_env(cfg: dict, batch: int) -> GoldfishEnv:
     return goldfish_env(cfg["env"]["goldfish"], cfg["loss"]["gamma"], batch_size=[batch])
 
 
-ENGINES = ("table", "tree")
+#: ``study.engine``'s engines; ``auto`` (the presets' default) is ``compiled`` wherever it runs
+#: the study (numba installed, a form and agents it supports), else ``table``.
+ENGINES = ("compiled", "table", "tree")
 
 
 def study_form(cfg: dict) -> dict:
@@ -187,6 +190,7 @@ class _Setup:
         self.uct_ids = (self.uct_sims > 0).nonzero().squeeze(-1)
         self.uct_cfg = cfg["planner"]["uct"]
         self.model_calls = torch.zeros(M, dtype=torch.float64)  # summed over decisions, UCT members
+        self.tied_draws = 0  # (compiled engine: Dyna-Q draws whose tied keys torch broke)
         self.decisions = 0
         self.dyna_member = torch.tensor([agents[m // K].dyna for m in range(M)])
         self.dcfg = cfg.get("dyna") or {}
@@ -326,9 +330,17 @@ def check_study(agents: list[StudyAgent], cfg: dict, engine: str | None = None) 
     from gats_rl.envs.factory import goldfish_layout
 
     engine = engine or cfg["study"].get("engine") or "table"
-    if engine not in ENGINES:
-        raise ValueError(f"study.engine must be one of {ENGINES}, got {engine!r}")
+    if engine not in (*ENGINES, "auto"):
+        raise ValueError(f"study.engine must be one of {('auto', *ENGINES)}, got {engine!r}")
     form = study_form(cfg)
+    if engine == "auto":  # the compiled loop where it runs this study, else the table engine
+        from gats_rl.study.compiled import check_compiled
+
+        try:
+            check_compiled(cfg, agents, form)
+            engine = "compiled"
+        except ValueError:
+            engine = "table"
     changed = _non_default_form(form)
     if engine == "tree" and changed:
         raise ValueError(f"study.form {changed} (the notebook's form) runs on study.engine: table only")
@@ -340,6 +352,10 @@ def check_study(agents: list[StudyAgent], cfg: dict, engine: str | None = None) 
         raise ValueError(f"study.engine 'table' draws Dyna-Q's transitions from the leaves only; "
                          f"dyna.strategy {dyna!r} needs study.engine: tree")
     _check_study_learner(cfg)
+    if engine == "compiled":
+        from gats_rl.study.compiled import check_compiled
+
+        check_compiled(cfg, agents, form)
     layout = goldfish_layout(cfg["env"]["goldfish"], float(cfg["loss"]["gamma"]))  # (a bad layout raises here)
     _check_study_room(agents, cfg, layout, form)
     return engine
@@ -408,21 +424,27 @@ def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = T
     stopped by :func:`request_stop`; ``resume``: such a state, to continue from (the result
     is the uninterrupted run's, bit for bit). The tree engine writes no checkpoints."""
     engine = check_study(agents, cfg, engine)
-    if resume is not None and engine != "table":
-        raise ValueError("a study resumes on study.engine: table only (the tree engine writes no checkpoints)")
+    if resume is not None and engine == "tree":
+        raise ValueError("a study resumes on study.engine: table or compiled only (the tree engine writes no checkpoints)")
     setup = _Setup(agents, cfg, seeds)
     setup.t0 = time.perf_counter()
     if engine == "table":
         _run_table(setup, progress, progress_queue, resume, checkpoint)
+    elif engine == "compiled":
+        _run_compiled(setup, progress, progress_queue, resume, checkpoint)
     else:
         _run_tree(setup, progress, progress_queue)
-    return setup.results(setup.wall_before + time.perf_counter() - setup.t0)
+    results = setup.results(setup.wall_before + time.perf_counter() - setup.t0)
+    for r in results:
+        r["engine"] = engine
+        r["tied_draws"] = setup.tied_draws  # (the group's, compiled engine)
+    return results
 
 
-def _check_resume_state(state: dict, setup: _Setup) -> None:
-    if state.get("format") != CHECKPOINT_FORMAT or state.get("engine") != "table":
+def _check_resume_state(state: dict, setup: _Setup, engine: str = "table") -> None:
+    if state.get("format") != CHECKPOINT_FORMAT or state.get("engine") != engine:
         raise ValueError(f"a study checkpoint of format {state.get('format')!r} / engine {state.get('engine')!r}; "
-                         f"this version reads format {CHECKPOINT_FORMAT} / engine 'table'")
+                         f"this run reads format {CHECKPOINT_FORMAT} / engine {engine!r} (study.engine)")
     step = state.get("step")
     if not isinstance(step, int) or not 0 <= step <= setup.steps:
         raise ValueError(f"a study checkpoint at step {step!r}, outside this run's 0..{setup.steps}")
@@ -683,6 +705,159 @@ def _run_table(setup: _Setup, progress, progress_queue, resume=None, checkpoint=
             save(step)
     if pending is not None:
         pending.flush()
+    if checkpoint is not None and (resume is None or not resume["finished"]):
+        save(setup.steps)
+    bar.close()
+
+
+def _run_compiled(setup: _Setup, progress, progress_queue, resume=None, checkpoint=None):
+    """The table engine's loop as compiled loops (:mod:`gats_rl.study.compiled`): the same
+    model tables, replay memory, random draws and state objects, stepped in blocks that end
+    at every 1,000th step (the progress bar), every evaluation and every checkpoint."""
+    from gats_rl.study import compiled as cc
+
+    M, gamma, gen, layout, env = setup.M, setup.gamma, setup.gen, setup.layout, setup.env
+    _, num = _leaves_num(setup)
+    any_dyna = bool(setup.dyna_member.any())
+    cells = layout.all_cells()
+    obs_table = env.observation_from_position(cells).to(torch.float32).contiguous()
+    model = EnumeratedModel.from_env(TrueModelEnv.from_goldfish(GoldfishEnv(layout, observation=env.observation)),
+                                     TensorDict({"observation": obs_table, "position": cells}, [cells.shape[0]]))
+    S, A = model.num_states, model.num_actions
+    next_flat, reward_flat, term_flat = model.next_index.reshape(-1).clamp(min=0), model.reward.reshape(-1), \
+        model.terminated.reshape(-1)
+    kind_flat = torch.where(term_flat, layout.terminal_kind(cells.repeat_interleave(A, 0), cells[next_flat]), 0)
+    start = int(layout.cell_index(torch.tensor(layout.start)))
+    live_rows = layout.cell_index(setup.cells)
+    dyna_ids = setup.dyna_member.nonzero().squeeze(-1)
+    replay = IndexedEnsembleReplay(setup.capacities(num if any_dyna else 0), (next_flat, reward_flat, term_flat), A, gen)
+    if any_dyna:
+        sampler = LeafEdgeSampler(model, setup.depth[dyna_ids], num)
+        blocked, dyna_base = sampler.blocked.contiguous(), sampler.base.contiguous()
+    else:
+        blocked, dyna_base = torch.zeros(1, S * A, dtype=torch.bool), torch.zeros(0, dtype=torch.long)
+    child = torch.where(model.terminated, S, model.next_index.clamp(min=0)).reshape(-1).contiguous()
+    idx = torch.full((M,), start, dtype=torch.long)
+    ep_len = torch.zeros(M, dtype=torch.long)
+    running = torch.zeros(M)
+    last_explore = torch.zeros(M, dtype=torch.bool)
+    done_steps = 0
+    learner = setup.learner
+    if resume is not None:
+        _check_resume_state(resume, setup, "compiled")
+        setup.load_state_dict(resume["setup"])
+        replay.load_state_dict(resume["replay"])
+        loop = resume["loop"]
+        idx, ep_len = loop["idx"].clone(), loop["ep_len"].clone()
+        running, last_explore = loop["running"].clone(), loop["last_explore"].clone()
+        done_steps, setup.wall_before = resume["step"], float(resume["wall_s"])
+    (w1, b1), _, (w2, b2) = setup.ensemble.mlp_leaves()
+    (tw1, tb1), _, (tw2, tb2) = setup.ensemble.mlp_leaves(learner.target)
+    first_update = np.array([learner._bufs is None])
+    bufs = learner._bufs if learner._bufs is not None else [torch.zeros_like(x) for x in (w1, b1, w2, b2)]
+    tensors = [w1, b1, w2, b2, tw1, tb1, tw2, tb2, *bufs, idx, ep_len, running, last_explore, replay.flat,
+               replay.ptr, replay.size, setup.visits]
+    views = [x.detach().numpy() for x in tensors]  # (the kernels write into these tensors' memory)
+    if not all(x.is_contiguous() for x in tensors):
+        raise RuntimeError("study.engine: compiled needs contiguous parameter and state tensors")
+    (nw1, nb1, nw2, nb2, ntw1, ntb1, ntw2, ntb2, bw1, bb1, bw2, bb2, n_idx, n_ep_len, n_running, n_last,
+     n_rflat, n_rptr, n_rsize, n_visits) = views
+    q_table = torch.zeros(M, S, A)
+    h_table = np.zeros((M, S, w1.shape[1]), np.float32)  # (the plan's hidden layer, for the update)
+    t_table = np.zeros((M, S), np.float32)  # (the target's max_a Q on every cell, after each sync)
+    xi = torch.zeros(M, S, A)
+    greedy = torch.zeros(M, S, dtype=torch.long)
+    f32 = np.float32
+    tables = dict(next_flat=next_flat.numpy(), reward_flat=reward_flat.numpy(), term_flat=term_flat.numpy(),
+                  kind_flat=kind_flat.numpy(), obs=obs_table.numpy(), reward=model.reward.contiguous().numpy(),
+                  child=child.numpy(), depth=setup.depth.numpy(), dyna_ids=dyna_ids.numpy(),
+                  dyna_base=dyna_base.numpy(), blocked=blocked.numpy(), roffset=replay.offset.numpy(),
+                  rcap=replay.capacity.numpy())
+    momentum, lr = f32(learner.momentum or 0.0), f32(learner.lr)
+    mean = learner.reduction == "mean"
+
+    def plan():
+        cc._plan(nw1, nb1, nw2, nb2, tables["obs"], tables["depth"], tables["reward"], tables["child"], f32(gamma),
+                 q_table.numpy(), h_table, xi.numpy(), greedy.numpy(), np.zeros(S + 1, np.float32))
+        cc._target_values(ntw1, ntb1, ntw2, ntb2, tables["obs"], t_table, np.zeros(w1.shape[1], np.float32),
+                          np.zeros(A, np.float32))
+
+    def measure(step):
+        e_q = (q_table[:, live_rows] - setup.q_star_cells).abs().amax((-1, -2))
+        e_plan = (xi[:, live_rows] - setup.q_star_cells).abs().amax((-1, -2))
+        setup.errors.append((step, e_q.tolist(), e_plan.tolist()))
+
+    def save(step):
+        if not first_update[0]:
+            learner._bufs = bufs
+        checkpoint({"format": CHECKPOINT_FORMAT, "engine": "compiled", "step": step, "finished": step == setup.steps,
+                    "wall_s": setup.wall_before + time.perf_counter() - setup.t0, "setup": setup.state_dict(),
+                    "replay": replay.state_dict(),
+                    "loop": {"idx": idx, "ep_len": ep_len, "running": running, "last_explore": last_explore}})
+
+    per_step = (dyna_ids.numel() * S * A if any_dyna else 0) + 2 * M
+    per_update = M * setup.batch_size
+    every = setup.checkpoint_every if checkpoint is not None else 0
+    bar = setup.bar(progress)
+    if done_steps:
+        bar.update(done_steps - done_steps % 1000)
+        if progress_queue is not None:
+            progress_queue.put(done_steps - done_steps % 1000)
+    plan()
+    status = np.zeros(3, np.int64)
+    cap = M * 1000
+    ends = (np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros(cap, np.float32), np.zeros(cap, np.int64),
+            np.zeros(cap, np.bool_))
+    n_ends = np.zeros(1, np.int64)
+    step = done_steps + 1
+    while step <= setup.steps:
+        last = min(setup.steps, (step - 1) // 1000 * 1000 + 1000)
+        for period in (setup.eval_every, every):
+            if period:
+                last = min(last, (step - 1) // period * period + period)
+        count = cc.draws_per_block(step, last, per_step=per_step, per_update=per_update,
+                                   learning_starts=setup.learning_starts, update_every=setup.update_every)
+        raw = torch.randint(0, 2**24, (count,), generator=gen, dtype=torch.int32).numpy()
+        n_ends[0] = 0
+        pos, forced_step, forced = 0, -1, np.zeros((max(dyna_ids.numel(), 1), max(num or 1, 1)), np.int64)
+        first = step
+        while True:
+            cc._run_steps(first, last, raw, pos, forced_step, forced, status, n_idx, n_ep_len, n_running, n_last,
+                          tables["next_flat"], tables["reward_flat"], tables["term_flat"], tables["kind_flat"],
+                          start, layout.max_steps, greedy.numpy(), q_table.numpy(), h_table, t_table, xi.numpy(),
+                          tables["depth"],
+                          tables["obs"], tables["reward"], tables["child"], f32(gamma), tables["dyna_ids"],
+                          tables["dyna_base"], tables["blocked"], int(num or 0), n_rflat, tables["roffset"],
+                          tables["rcap"], n_rptr, n_rsize, nw1, nb1, nw2, nb2, ntw1, ntb1, ntw2, ntb2,
+                          (bw1, bb1, bw2, bb2), first_update, lr, momentum, mean, setup.learning_starts,
+                          setup.update_every, setup.target_every, setup.batch_size, f32(setup.eps),
+                          layout.reward_on == "arrival", n_visits, *ends, n_ends)
+            if status[0] == cc.DONE:
+                break
+            # A tie among a Dyna-Q draw's top keys: torch breaks it, on the same keys.
+            first, pos = int(status[1]), int(status[2])
+            forced = cc.leaf_draw_by_torch(raw, pos, blocked, dyna_base + idx[dyna_ids], num)
+            forced_step = first
+            setup.tied_draws += 1
+        k = int(n_ends[0])
+        if k:
+            member, end_step, ret, kind, explored = (torch.from_numpy(x[:k].copy()) for x in ends)
+            setup.ends.append((member, end_step, ret, kind.to(kind_flat.dtype), explored))
+        if setup.eval_every and (last % setup.eval_every == 0 or last == setup.steps):
+            measure(last)
+            setup.snapshot(last)
+        if last % 1000 == 0:
+            _tick(last, bar, progress_queue)
+        if not first_update[0]:
+            learner._bufs = bufs
+        if _Stop.asked:
+            if checkpoint is not None:
+                save(last)
+            bar.close()
+            raise StudyInterrupted(last, checkpoint is not None)
+        if every and last % every == 0 and last < setup.steps:
+            save(last)
+        step = last + 1
     if checkpoint is not None and (resume is None or not resume["finished"]):
         save(setup.steps)
     bar.close()

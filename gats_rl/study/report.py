@@ -482,6 +482,7 @@ def report_study(results: list[dict], cfg: dict, out_dir: str | Path, wall: floa
                     w.writerow([res["agent"], seed, int(edges[j + 1]), int(b["count"][j]),
                                 *(f"{b[k][j]:.4g}" for k in ("return", "bucket", "shark", "timeout"))])
     table = write_table(rows, out / "table.md", gamma=gamma, best=best)
-    summary = {"wall_s": wall, "best_return": best, "worst_return": worst, "agents": rows, "config": copy.deepcopy(cfg)}
+    summary = {"wall_s": wall, "engine": sorted({r.get("engine") for r in results if r.get("engine")}) or None,
+               "best_return": best, "worst_return": worst, "agents": rows, "config": copy.deepcopy(cfg)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return {"summary": summary, "table": table, "console_table": console_table(rows)}

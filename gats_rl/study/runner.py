@@ -75,14 +75,14 @@ def split_agents(agents: list[StudyAgent], workers: int, engine: str = "table") 
     workers = max(1, min(workers, len(agents)))
     groups = [[] for _ in range(workers)]
     cost = [0.0] * workers
-    if engine == "table":
+    if engine != "tree":
         order = sorted(agents, key=lambda a: (-a.simulations, not a.dyna, -a.depth))
     else:
         order = sorted(agents, key=lambda a: (-a.simulations, -a.full_depth))
     for agent in order:
         i = min(range(workers), key=lambda j: cost[j])
         groups[i].append(agent)
-        if engine == "table":  # a UCT decision costs about 1/120 of a table step per simulation
+        if engine != "tree":  # a UCT decision costs about 1/120 of a table step per simulation
             cost[i] += (2.0 if agent.dyna else 1.0) + agent.simulations / 120
         else:  # levels dominate a step; every member adds a little; UCT pays per simulation
             cost[i] = max(cost[i], agent.full_depth + 1) + 0.5 + agent.simulations
@@ -216,8 +216,8 @@ def run_study(cfg: dict, out_dir: str | Path, *, progress: bool = True, resume: 
         groups = [list(agents)]  # always ran: its checkpoint and its resume see the same order
     run = RunFolder(out_dir, cfg, resume=resume, mutable=RESUMABLE_CHANGES)
     out = run.path
-    # The table engine checkpoints each group; the tree engine (the reference) does not.
-    paths = [group_checkpoint(out, i) for i in range(len(groups))] if engine == "table" else [None] * len(groups)
+    # The table and compiled engines checkpoint each group; the tree engine (the reference) does not.
+    paths = [group_checkpoint(out, i) for i in range(len(groups))] if engine != "tree" else [None] * len(groups)
     starts = []
     for group, path in zip(groups, paths):
         found = resume and path is not None and path.exists()
