@@ -809,6 +809,7 @@ def _run_compiled(setup: _Setup, progress, progress_queue, resume=None, checkpoi
     ends = (np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros(cap, np.float32), np.zeros(cap, np.int64),
             np.zeros(cap, np.bool_))
     n_ends = np.zeros(1, np.int64)
+    raw_buffer = torch.empty(0, dtype=torch.int32)
     step = done_steps + 1
     while step <= setup.steps:
         last = min(setup.steps, (step - 1) // 1000 * 1000 + 1000)
@@ -817,7 +818,9 @@ def _run_compiled(setup: _Setup, progress, progress_queue, resume=None, checkpoi
                 last = min(last, (step - 1) // period * period + period)
         count = cc.draws_per_block(step, last, per_step=per_step, per_update=per_update,
                                    learning_starts=setup.learning_starts, update_every=setup.update_every)
-        raw = torch.randint(0, 2**24, (count,), generator=gen, dtype=torch.int32).numpy()
+        if raw_buffer.numel() < count:  # (one buffer for every block: a block's draws are ~8 MB)
+            raw_buffer = torch.empty(count, dtype=torch.int32)
+        raw = torch.randint(0, 2**24, (count,), generator=gen, dtype=torch.int32, out=raw_buffer[:count]).numpy()
         n_ends[0] = 0
         pos, forced_step, forced = 0, -1, np.zeros((max(dyna_ids.numel(), 1), max(num or 1, 1)), np.int64)
         first = step

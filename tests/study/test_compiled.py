@@ -131,9 +131,9 @@ def test_tied_dyna_draws_are_broken_by_torch_as_in_the_table_engine(monkeypatch)
         shape = size[0] if len(size) == 1 and not isinstance(size[0], int) else size
         return coarse(randint(0, 2**24, tuple(shape), generator=generator)).float() * 2**-24
 
-    def fake_randint(*args, generator=None, dtype=None):
+    def fake_randint(*args, generator=None, dtype=None, out=None):
         if args[:2] == (0, 2**24):  # (the compiled engine's block)
-            return coarse(randint(*args, generator=generator, dtype=dtype))
+            return out.copy_(coarse(randint(*args, generator=generator, dtype=dtype, out=out)))
         high, size = args
         return coarse(randint(0, 2**24, tuple(size), generator=generator)) % high
 
