@@ -8,6 +8,7 @@ Prints a table and writes ``benchmarks/results/goldfish_study_speed.json``.
 
     git archive <ref> | tar -x -C /tmp/base          # the baseline code
     OMP_NUM_THREADS=1 python benchmarks/goldfish_study_speed.py --baseline /tmp/base [--preset goldfish_study]
+    OMP_NUM_THREADS=1 python benchmarks/goldfish_study_speed.py --engines table compiled   # two engines, this code
 """
 
 from __future__ import annotations
@@ -30,8 +31,9 @@ from gats_rl.config import load_config
 from gats_rl.study.agents import parse_agents
 from gats_rl.study.engines import run_agents
 from gats_rl.study.runner import split_agents
-preset, steps, starts = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-cfg = load_config(preset, overrides=[f"study.steps={steps}", "study.eval_every=0", f"updates.learning_starts={starts}"])
+preset, steps, starts, engine = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+cfg = load_config(preset, overrides=[f"study.steps={steps}", "study.eval_every=0", f"updates.learning_starts={starts}"]
+                  + ([f"study.engine={engine}"] if engine != "-" else []))
 groups = split_agents(parse_agents(cfg["study"]["agents"]), 2, "table")
 out = []
 for g in groups:
@@ -42,26 +44,32 @@ print(json.dumps(out))
 """
 
 
-def run_tree(code_root: Path, preset: str, steps: int, starts: int) -> list[dict]:
+def run_tree(code_root: Path, preset: str, steps: int, starts: int, engine: str = "-") -> list[dict]:
     env = {**os.environ, "PYTHONPATH": str(code_root), "OMP_NUM_THREADS": "1"}
-    res = subprocess.run([sys.executable, "-c", SNIPPET, preset, str(steps), str(starts)], env=env, cwd=code_root,
+    res = subprocess.run([sys.executable, "-c", SNIPPET, preset, str(steps), str(starts), engine], env=env, cwd=code_root,
                          capture_output=True, text=True, check=True)
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 def main():
     ap = make_parser(__doc__)
-    ap.add_argument("--baseline", required=True, help="root of the baseline checkout (e.g. from git archive)")
+    ap.add_argument("--baseline", help="root of the baseline checkout (e.g. from git archive)")
+    ap.add_argument("--engines", nargs=2, metavar=("BASELINE", "CURRENT"),
+                    help="instead of --baseline: this code on two study.engine values (e.g. table compiled)")
     ap.add_argument("--preset", default="goldfish_study")
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--learning-starts", type=int, default=1000)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--out", default=default_out("goldfish_study_speed"))
     args = ap.parse_args()
+    if (args.baseline is None) == (args.engines is None):
+        ap.error("give --baseline DIR or --engines BASELINE CURRENT")
+    base_root, (base_engine, cur_engine) = (Path(args.baseline), ("-", "-")) if args.baseline else (ROOT, args.engines)
     rounds = []
     for r in range(args.rounds):
-        base = run_tree(Path(args.baseline), args.preset, args.steps, args.learning_starts)
-        cur = run_tree(ROOT, args.preset, args.steps, args.learning_starts)
+        # (a first compiled run compiles numba's cache: its own first call, not timed here)
+        base = run_tree(base_root, args.preset, args.steps, args.learning_starts, base_engine)
+        cur = run_tree(ROOT, args.preset, args.steps, args.learning_starts, cur_engine)
         rounds.append({"baseline": base, "current": cur})
         print(f"round {r + 1}: " + ", ".join(f"group {i + 1} {b['s']:.1f} s -> {c['s']:.1f} s"
                                               for i, (b, c) in enumerate(zip(base, cur))), flush=True)
@@ -83,7 +91,8 @@ def main():
     print(f"slowest group, projected to 2.1M steps: baseline {slow_b * 2.1e6 / 60:.1f} min, "
           f"current {slow_c * 2.1e6 / 60:.1f} min (each group alone on a core)")
     write_results(args.out, {"preset": args.preset, "steps": args.steps, "learning_starts": args.learning_starts,
-                             "baseline": str(args.baseline), "rows": rows, "rounds": rounds})
+                             "baseline": str(args.baseline) if args.baseline else None, "engines": args.engines,
+                             "rows": rows, "rounds": rounds})
 
 
 if __name__ == "__main__":

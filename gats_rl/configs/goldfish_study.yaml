@@ -14,7 +14,9 @@ study:
   early_steps: 100000        # the table also reports the episodes of the first 100k steps (the start, by steps)
   smooth: 50                 # (unused by the binned figures; kept for old configs)
   workers: 2                 # processes (1 thread each); agents are split so each step costs about the same
-  engine: table              # table (fast) | tree (the reference on TrueModelEnv; same results, ~20x slower)
+  engine: auto               # auto: compiled where it runs the study (numba, the study's form), else table |
+                             # compiled (numba loops: the table engine's draws and episodes, 4-5x faster) |
+                             # table | tree (the reference on TrueModelEnv; the table engine's results, ~20x slower)
   dtype: float32             # notebook: float32; float64 rules rounding out (beyond the paper)
   form:                      # the study's form | the authors' notebook's (preset goldfish_study_notebook; docs/goldfish.md)
     loss_reduction: mean     # mean over the batch | sum: the notebook's backward of the clamped TD errors

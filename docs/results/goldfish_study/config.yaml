@@ -11,10 +11,37 @@ study:
   seeds: 5
   steps: 2100000
   eval_every: 10000
+  early_steps: 100000
   smooth: 50
   workers: 2
-  engine: table
-  early_steps: 100000
+  engine: compiled
+  dtype: float32
+  form:
+    loss_reduction: mean
+    replay: aligned
+    target_init: copy
+    planner_reward: model
+    planner_terminal_stop: true
+    planner_y_clamp: grid
+    tie_break: first
+  checkpoint_every: 250000
+  init_q_offset: 0.0
+planner:
+  model: exact
+  uct:
+    exploration: puct
+    c: null
+    prior_temperature: 1.0
+    backup: max
+    action_rule: max_value
+    num_simulations: 20
+    max_depth: 10
+  start_frames: 0
+  chunk_size: null
+  max_tree_bytes: 1073741824
+  model_dtype: null
+  type: full
+  transposition_key: null
 env:
   name: goldfish
   goldfish:
@@ -31,6 +58,11 @@ env:
     max_steps: 100
     observation: raw
     reward_on: arrival
+    action_order:
+    - up
+    - down
+    - left
+    - right
 network:
   type: mlp
   num_cells:
@@ -41,17 +73,30 @@ optim:
   momentum: 0.9
 loss:
   gamma: 0.99
+  double_dqn: false
+  loss_function: smooth_l1
 buffer:
   size: all
   batch_size: 64
+  storage: tensor
+  scratch_dir: null
 updates:
   update_every: 4
   learning_starts: 5000
   target_update_steps: 10000
+  target_update: hard
+  max_grad_norm: null
 exploration:
   eps: 0.1
 dyna:
   strategy: leaves
   num: 4
+  enabled: false
+  eps: 0.1
+  p: 0.5
+  buffer_size: 100000
+  generated_fraction: 0.5
 logger:
-  progress: true
+  progress: false
+  backend: csv
+device: null
