@@ -24,6 +24,9 @@ import sys
 from pathlib import Path
 
 AGENTS = "study.agents=[dqn, gats-2, gats-10]"
+#: Every run on the table engine: one engine for every difference (the compiled engine runs
+#: the study's own form only, so `auto` would put the two sides of a difference on two engines).
+ENGINE = "study.engine=table"
 
 #: difference -> (ours, the notebook's): the overrides that set it.
 DIFFERENCES = {
@@ -40,10 +43,10 @@ DIFFERENCES = {
 
 def runs() -> dict[str, tuple[str, list[str]]]:
     """name -> (preset, overrides)."""
-    out = {"ours": ("goldfish_study", [AGENTS]), "notebook": ("goldfish_study_notebook", [AGENTS])}
+    out = {"ours": ("goldfish_study", [AGENTS, ENGINE]), "notebook": ("goldfish_study_notebook", [AGENTS, ENGINE])}
     for key, (ours, theirs) in DIFFERENCES.items():
-        out[f"notebook-but-ours-{key}"] = ("goldfish_study_notebook", [AGENTS, ours])
-        out[f"ours-but-notebook-{key}"] = ("goldfish_study", [AGENTS, theirs])
+        out[f"notebook-but-ours-{key}"] = ("goldfish_study_notebook", [AGENTS, ENGINE, ours])
+        out[f"ours-but-notebook-{key}"] = ("goldfish_study", [AGENTS, ENGINE, theirs])
     return out
 
 

@@ -74,7 +74,7 @@ DONE, TIED_DRAW = 0, 1
 def check_compiled(cfg: dict, agents, form: dict) -> None:
     """Raises ``ValueError`` naming what ``study.engine: compiled`` does not run (the table
     engine does): numba missing, UCT agents, a non-default planner form, tie-break or
-    replay, Dyna-Q without a fixed ``dyna.num``, an MLP other than one hidden layer,
+    replay, Dyna-Q other than the leaves strategy or without a fixed ``dyna.num``, an MLP other than one hidden layer,
     another optimiser, Double DQN, float64."""
     if not HAS_NUMBA:
         raise ValueError("study.engine: compiled needs numba (pip install -e '.[study]'); "
@@ -89,6 +89,10 @@ def check_compiled(cfg: dict, agents, form: dict) -> None:
     if uct:
         raise ValueError(f"study.engine: compiled runs full-tree agents only, got UCT agents {uct}; "
                          f"study.engine: table runs them")
+    strategy = (cfg.get("dyna") or {}).get("strategy", "leaves")
+    if any(a.dyna for a in agents) and strategy != "leaves":
+        raise ValueError(f"study.engine: compiled draws Dyna-Q's transitions from the leaves only, got dyna.strategy "
+                         f"{strategy!r}")
     if any(a.dyna for a in agents) and (cfg.get("dyna") or {}).get("num") is None:
         raise ValueError("study.engine: compiled draws a fixed dyna.num of leaf transitions per step, "
                          "got dyna.num: null (every leaf edge); study.engine: table runs it")

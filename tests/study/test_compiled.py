@@ -174,6 +174,7 @@ def test_a_compiled_checkpoint_resumes_to_the_uninterrupted_run_bit_for_bit():
     (["study.form.tie_break=random"], ["dqn"], "study.form.tie_break: 'first' only"),
     ([], ["uct-8-d3"], "full-tree agents only"),
     (["dyna.num=null"], ["gats-1+dyna"], "dyna.num: null"),
+    (["dyna.strategy=geometric"], ["gats-1+dyna"], "dyna.strategy 'geometric'"),
     (["network.num_cells=[16,16]"], ["dqn"], r"one-hidden-layer MLP, got network.num_cells: \[16, 16\]"),
     (["optim.name=adam"], ["dqn"], "optim.name: sgd only"),
     (["loss.double_dqn=true"], ["dqn"], "double_dqn"),
@@ -184,5 +185,6 @@ def test_what_the_compiled_engine_does_not_run_is_refused_and_auto_takes_the_tab
     parsed = parse_agents(agents)
     with pytest.raises(ValueError, match=match):
         check_study(parsed, cfg, "compiled")
-    assert check_study(parsed, cfg, "auto") == "table"
+    if "geometric" not in str(override):  # (which the table engine refuses too: study.engine: tree runs it)
+        assert check_study(parsed, cfg, "auto") == "table"
     assert check_study(parse_agents(AGENTS), load_config("goldfish_study", SMALL), "auto") == "compiled"

@@ -229,8 +229,10 @@ def test_the_notebook_action_order_renames_the_moves_and_nothing_else():
 
 
 def _run(agents, overrides, steps=6000):
+    # (the table engine for every form: `auto` would run the study's own form compiled, whose
+    # weights differ from the table engine's in the last bits)
     cfg = load_config("goldfish_study", overrides=[f"study.steps={steps}", "study.eval_every=3000",
-                                                   "updates.learning_starts=2000", *overrides])
+                                                   "updates.learning_starts=2000", "study.engine=table", *overrides])
     return engines.run_agents(parse_agents(agents), cfg, [0, 1], progress=False)
 
 

@@ -129,7 +129,10 @@ def test_raw_observations_reach_the_q_network_unchanged(monkeypatch):
             return _original(self, x, params)
 
         monkeypatch.setattr(StackedEnsemble, name, record)
-    cfg = load_config("goldfish_study_quick", ["study.steps=400", "updates.learning_starts=100", "study.eval_every=200"])
+    # (the table engine's network calls; the compiled engine reads the same observation table,
+    # tests/study/test_compiled.py checks that it runs the table engine's study)
+    cfg = load_config("goldfish_study_quick", ["study.steps=400", "updates.learning_starts=100", "study.eval_every=200",
+                                               "study.engine=table"])
     assert cfg["env"]["goldfish"]["observation"] == "raw"
     study.run_agents(parse_agents(["dqn", "gats-2"]), cfg, seeds=[0], progress=False)
     x = torch.cat(seen)
@@ -382,7 +385,7 @@ def test_the_table_engine_writes_its_replay_in_blocks_to_the_same_result_as_step
     import gats_rl.study.engines as study
 
     cfg = load_config(preset, ["study.steps=1500", "updates.learning_starts=200", "study.eval_every=0", "dyna.num=3",
-                               "study.seeds=2", *extra])
+                               "study.seeds=2", "study.engine=table", *extra])
     agents = parse_agents(agents)
     blocks = study.run_agents(agents, cfg, seeds=[0, 1], progress=False)
     calls = []
