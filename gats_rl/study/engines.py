@@ -787,9 +787,12 @@ def _run_compiled(setup: _Setup, progress, progress_queue, resume=None, checkpoi
         e_plan = (xi[:, live_rows] - setup.q_star_cells).abs().amax((-1, -2))
         setup.errors.append((step, e_q.tolist(), e_plan.tolist()))
 
-    def save(step):
-        if not first_update[0]:
+    def keep_bufs():  # (the learner's momentum after its first step, as EnsembleDQN keeps it; none without momentum)
+        if not first_update[0] and momentum != 0:
             learner._bufs = bufs
+
+    def save(step):
+        keep_bufs()
         checkpoint({"format": CHECKPOINT_FORMAT, "engine": "compiled", "step": step, "finished": step == setup.steps,
                     "wall_s": setup.wall_before + time.perf_counter() - setup.t0, "setup": setup.state_dict(),
                     "replay": replay.state_dict(),
@@ -851,8 +854,7 @@ def _run_compiled(setup: _Setup, progress, progress_queue, resume=None, checkpoi
             setup.snapshot(last)
         if last % 1000 == 0:
             _tick(last, bar, progress_queue)
-        if not first_update[0]:
-            learner._bufs = bufs
+        keep_bufs()
         if _Stop.asked:
             if checkpoint is not None:
                 save(last)

@@ -188,3 +188,22 @@ def test_what_the_compiled_engine_does_not_run_is_refused_and_auto_takes_the_tab
     if "geometric" not in str(override):  # (which the table engine refuses too: study.engine: tree runs it)
         assert check_study(parsed, cfg, "auto") == "table"
     assert check_study(parse_agents(AGENTS), load_config("goldfish_study", SMALL), "auto") == "compiled"
+
+
+@pytest.mark.parametrize("momentum", [0.9, 0.0])
+def test_a_compiled_checkpoint_holds_the_learner_state_the_table_engine_s_does(momentum):
+    cfg = load_config("goldfish_study", ["study.steps=1200", "study.eval_every=0", "updates.learning_starts=500",
+                                         f"optim.momentum={momentum}", "logger.progress=false"])
+    agents = parse_agents(["dqn", "gats-1+dyna"])
+    saved = {}
+    for engine in ("table", "compiled"):
+        run_agents(agents, cfg, [0], progress=False, engine=engine, checkpoint=lambda s, e=engine: saved.__setitem__(e, s))
+    table, compiled = (saved[e]["setup"]["learner"] for e in ("table", "compiled"))
+    assert (table["momentum"] is None) == (compiled["momentum"] is None) == (momentum == 0)
+    if momentum:
+        for a, b in zip(table["momentum"], compiled["momentum"], strict=True):
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=0)  # (momentum: sums of gradients)
+    for key in table["target"]:
+        torch.testing.assert_close(table["target"][key], compiled["target"][key], atol=1e-6, rtol=0)
+    assert torch.equal(saved["table"]["replay"]["rows"], saved["compiled"]["replay"]["rows"])
+    assert all(torch.equal(saved["table"]["loop"][k], saved["compiled"]["loop"][k]) for k in saved["table"]["loop"])
