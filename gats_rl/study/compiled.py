@@ -19,13 +19,13 @@ the table engine's objects):
   back-up ``r + gamma * V`` in the same order, the same first-best argmax.
 * **The network's arithmetic is not bit-identical**: the forward, the backward and the
   SGD step are plain loops here and batched matmuls (MKL) there, which sum in another
-  order. The weights then differ in the last bits (measured: about 1e-7 after 20k steps),
+  order. The weights then differ in the last bits (measured: 1e-7 to 5e-5 after 30k steps),
   so a run follows the table engine's exactly until a near-tie in some Xi flips one
   decision; from there the two runs are two draws of the same experiment.
 * Dyna-Q's draw is a top-``num`` of random keys (``torch.topk``; blocked entries -1, and
   a tree with fewer leaf edges than ``num`` keeps only its edges), whose order among
   exactly tied keys is torch's own. When the top ``num + 1`` keys of a draw hold a tie
-  (about one draw in 10^4), the loop stops before that step, torch draws that step's
+  (rare: about 4e-7 to 4e-6 of a draw on Goldfish's depth-1 and -2 trees), the loop stops before that step, torch draws that step's
   leaf edges from the same keys, and the loop goes on.
 
 Supported: the study's own form (``study.form`` at its defaults but ``loss_reduction``
@@ -93,6 +93,11 @@ def check_compiled(cfg: dict, agents, form: dict) -> None:
     if any(a.dyna for a in agents) and strategy != "leaves":
         raise ValueError(f"study.engine: compiled draws Dyna-Q's transitions from the leaves only, got dyna.strategy "
                          f"{strategy!r}")
+    dyna_num = (cfg.get("dyna") or {}).get("num")
+    grid = cfg["env"]["goldfish"]
+    if any(a.dyna for a in agents) and dyna_num is not None and int(dyna_num) > 4 * grid["width"] * grid["height"]:
+        raise ValueError(f"dyna.num must be at most the grid's {4 * grid['width'] * grid['height']} transitions, "
+                         f"got {dyna_num}")
     if any(a.dyna for a in agents) and (cfg.get("dyna") or {}).get("num") is None:
         raise ValueError("study.engine: compiled draws a fixed dyna.num of leaf transitions per step, "
                          "got dyna.num: null (every leaf edge); study.engine: table runs it")
@@ -209,7 +214,7 @@ def _update(W1, b1, W2, b2, bufs, first, obs_table, q_table, h_table, t_table, s
     M, B = s.shape
     H = W1.shape[1]
     bw1, bb1, bw2, bb2 = bufs
-    inv_b = np.float32(B)
+    batch_f32 = np.float32(B)
     for m in range(M):
         g1w[:] = 0.0
         g1b[:] = 0.0
@@ -225,7 +230,7 @@ def _update(W1, b1, W2, b2, bufs, first, obs_table, q_table, h_table, t_table, s
             diff = q_table[m, st, act] - target
             g = min(max(diff, np.float32(-1.0)), np.float32(1.0))
             if mean:
-                g = g / inv_b
+                g = g / batch_f32
             g2b[act] += g
             for j in range(H):  # (ReLU's backward as a mask, not a branch: the loop vectorises)
                 g2w[act, j] += h[j] * g

@@ -6,15 +6,18 @@ Each agent (a depth, Dyna-Q or not) runs all its seeds as one batched ensemble: 
 their fish are one batch, one search plans for all of them, and one SGD step updates
 all members, each on its own batch from its own replay memory.
 
-Two engines compute the same run (``study.engine``; a test checks that they give the
-same episodes and weights):
+Three engines compute the same run (``study.engine``; tests check that they give the
+same episodes and weights; ``auto``, the default, is ``compiled`` wherever it runs the
+study, else ``table``, decided per process group):
 
-* ``table`` (default): the true model stepped once over every cell
+* ``compiled``: the table engine's loop as numba loops over the same tensors
+  (:mod:`gats_rl.study.compiled`): the same random draws and episodes, the weights to
+  float rounding, about 5x faster than ``table``.
+* ``table``: the true model stepped once over every cell
   (:class:`~gats_rl.study.tabular.EnumeratedModel`), the depth-H full tree of every
   cell and member as one table of Xi (:func:`~gats_rl.study.tabular.table_search`),
   recomputed only after an update, the real fish stepped through the same table, and a
-  compact replay memory. About 20x faster per step than ``tree``, which makes the
-  paper-length study (2.1M steps per seed) an hour's run on 2 cores.
+  compact replay memory. About 20x faster per step than ``tree``.
 * ``tree``: the reference. ``TreeSearchPolicy`` on ``TrueModelEnv`` (transpositions
   merged on ``(member, position)``) and ``GoldfishEnv.step`` at every step.
 
@@ -79,14 +82,16 @@ class StudyInterrupted(KeyboardInterrupt):
 
 
 class _Stop:
-    # Set by a SIGINT handler (request_stop), read once per step by the table engine: the
-    # loop stops at a step's end, where its state is whole, writes its checkpoint and raises.
+    # Set by a SIGINT handler (request_stop), read once per step by the table engine and once
+    # per block (at most 1,000 steps) by the compiled one: the loop stops there, where its
+    # state is whole, writes its checkpoint and raises.
     asked = False
 
 
 def request_stop(asked: bool = True) -> None:
-    """Asks the running table engine (in this process) to stop at the end of its step,
-    write its checkpoint and raise :class:`StudyInterrupted` (``False``: withdraw it)."""
+    """Asks the running table or compiled engine (in this process) to stop at the end of its
+    step (compiled: of its block), write its checkpoint and raise :class:`StudyInterrupted`
+    (``False``: withdraw it)."""
     _Stop.asked = asked
 
 
@@ -416,13 +421,16 @@ def run_agents(agents: list[StudyAgent], cfg: dict, seeds, *, progress: bool = T
 
     ``engine`` (default ``cfg["study"]["engine"]``, else ``"table"``): ``"table"`` plans
     by :func:`~gats_rl.study.tabular.table_search` over the true model's transition
-    table, recomputed only when Q changes; ``"tree"`` is the reference, a
+    table, recomputed only when Q changes; ``"compiled"`` runs the same loop compiled
+    (:mod:`gats_rl.study.compiled`); ``"auto"`` the compiled loop where it runs these
+    settings, else the table's; ``"tree"`` is the reference, a
     :class:`TreeSearchPolicy` on ``TrueModelEnv`` and ``GoldfishEnv.step`` at every step.
 
-    ``checkpoint``: a callable the table engine gives its whole state (a dict of plain
+    ``checkpoint``: a callable the table or compiled engine gives its whole state (a dict of plain
     tensors, lists and numbers) every ``study.checkpoint_every`` steps, at the end, and when
     stopped by :func:`request_stop`; ``resume``: such a state, to continue from (the result
-    is the uninterrupted run's, bit for bit). The tree engine writes no checkpoints."""
+    is the uninterrupted run's, bit for bit, on the same engine). The tree engine writes no
+    checkpoints."""
     engine = check_study(agents, cfg, engine)
     if resume is not None and engine == "tree":
         raise ValueError("a study resumes on study.engine: table or compiled only (the tree engine writes no checkpoints)")
@@ -732,6 +740,8 @@ def _run_compiled(setup: _Setup, progress, progress_queue, resume=None, checkpoi
     dyna_ids = setup.dyna_member.nonzero().squeeze(-1)
     replay = IndexedEnsembleReplay(setup.capacities(num if any_dyna else 0), (next_flat, reward_flat, term_flat), A, gen)
     if any_dyna:
+        if num > S * A:  # (torch.topk refuses it in the table engine; the kernel would read past its keys)
+            raise ValueError(f"dyna.num must be at most the {S * A} transitions of the grid, got {num}")
         sampler = LeafEdgeSampler(model, setup.depth[dyna_ids], num)
         blocked, dyna_base = sampler.blocked.contiguous(), sampler.base.contiguous()
     else:
@@ -751,6 +761,10 @@ def _run_compiled(setup: _Setup, progress, progress_queue, resume=None, checkpoi
         idx, ep_len = loop["idx"].clone(), loop["ep_len"].clone()
         running, last_explore = loop["running"].clone(), loop["last_explore"].clone()
         done_steps, setup.wall_before = resume["step"], float(resume["wall_s"])
+        # (the kernels index with these unchecked: a damaged checkpoint is refused here)
+        if not (bool(((idx >= 0) & (idx < S)).all()) and bool(((ep_len >= 0) & (ep_len < layout.max_steps)).all())
+                and bool(((replay.ptr >= 0) & (replay.ptr < replay.capacity)).all())):
+            raise ValueError("a study checkpoint whose cells, episode lengths or replay pointers are out of range")
     (w1, b1), _, (w2, b2) = setup.ensemble.mlp_leaves()
     (tw1, tb1), _, (tw2, tb2) = setup.ensemble.mlp_leaves(learner.target)
     first_update = np.array([learner._bufs is None])
@@ -796,7 +810,8 @@ def _run_compiled(setup: _Setup, progress, progress_queue, resume=None, checkpoi
         checkpoint({"format": CHECKPOINT_FORMAT, "engine": "compiled", "step": step, "finished": step == setup.steps,
                     "wall_s": setup.wall_before + time.perf_counter() - setup.t0, "setup": setup.state_dict(),
                     "replay": replay.state_dict(),
-                    "loop": {"idx": idx, "ep_len": ep_len, "running": running, "last_explore": last_explore}})
+                    "loop": {"idx": idx.clone(), "ep_len": ep_len.clone(), "running": running.clone(),
+                             "last_explore": last_explore.clone()}})  # (the loop's tensors change in place)
 
     per_step = (dyna_ids.numel() * S * A if any_dyna else 0) + 2 * M
     per_update = M * setup.batch_size
@@ -813,9 +828,11 @@ def _run_compiled(setup: _Setup, progress, progress_queue, resume=None, checkpoi
             np.zeros(cap, np.bool_))
     n_ends = np.zeros(1, np.int64)
     raw_buffer = torch.empty(0, dtype=torch.int32)
+    # (a block's draws held at once: at most ~2^24 numbers, 64 MB, whatever the grid)
+    max_block = max(1, 2**24 // (per_step + per_update))
     step = done_steps + 1
     while step <= setup.steps:
-        last = min(setup.steps, (step - 1) // 1000 * 1000 + 1000)
+        last = min(setup.steps, (step - 1) // 1000 * 1000 + 1000, step + max_block - 1)
         for period in (setup.eval_every, every):
             if period:
                 last = min(last, (step - 1) // period * period + period)
@@ -839,6 +856,8 @@ def _run_compiled(setup: _Setup, progress, progress_queue, resume=None, checkpoi
                           setup.update_every, setup.target_every, setup.batch_size, f32(setup.eps),
                           layout.reward_on == "arrival", n_visits, *ends, n_ends)
             if status[0] == cc.DONE:
+                if int(status[2]) != count:  # (the kernel reads its draws unchecked: they must tally)
+                    raise RuntimeError(f"the compiled loop used {int(status[2])} of its block's {count} random numbers")
                 break
             # A tie among a Dyna-Q draw's top keys: torch breaks it, on the same keys.
             first, pos = int(status[1]), int(status[2])

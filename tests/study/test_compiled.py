@@ -167,6 +167,10 @@ def test_a_compiled_checkpoint_resumes_to_the_uninterrupted_run_bit_for_bit():
             assert all(torch.equal(a["params"].get(k), b["params"].get(k)) for k in a["params"].keys(True, True))
     with pytest.raises(ValueError, match="engine 'compiled'.*engine 'table'"):
         run_agents(agents, cfg, [0, 1], progress=False, engine="table", resume=states[0])
+    damaged = copy.deepcopy(states[0])
+    damaged["loop"]["idx"][1] = 100  # (a cell row past the grid's 100: the kernels would index with it unchecked)
+    with pytest.raises(ValueError, match="out of range"):
+        run_agents(agents, cfg, [0, 1], progress=False, engine="compiled", resume=damaged)
 
 
 @pytest.mark.parametrize("override,agents,match", [
@@ -175,6 +179,7 @@ def test_a_compiled_checkpoint_resumes_to_the_uninterrupted_run_bit_for_bit():
     ([], ["uct-8-d3"], "full-tree agents only"),
     (["dyna.num=null"], ["gats-1+dyna"], "dyna.num: null"),
     (["dyna.strategy=geometric"], ["gats-1+dyna"], "dyna.strategy 'geometric'"),
+    (["dyna.num=401"], ["gats-1+dyna"], "dyna.num must be at most the grid's 400 transitions, got 401"),
     (["network.num_cells=[16,16]"], ["dqn"], r"one-hidden-layer MLP, got network.num_cells: \[16, 16\]"),
     (["optim.name=adam"], ["dqn"], "optim.name: sgd only"),
     (["loss.double_dqn=true"], ["dqn"], "double_dqn"),
