@@ -26,6 +26,17 @@ from gats_rl.trainers.gdm import GDMTrainer
 from tests.helpers import TEST_FRAMES, TRAIN_FRAMES, collect, gdm_train_cfg
 
 
+def pytest_configure(config):
+    # The Goldfish study's compiled loop into numba's on-disk cache once, before any test worker
+    # starts (pytest-xdist's controller): on a fresh clone every process that ran it first
+    # compiled it, ~12 s each, the two test workers and the studies' spawned workers alike.
+    if not hasattr(config, "workerinput"):
+        from gats_rl.study.compiled import warm_cache
+
+        with _threads(1):
+            warm_cache()
+
+
 @contextlib.contextmanager
 def _threads(n: int):
     old = torch.get_num_threads()

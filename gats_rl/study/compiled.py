@@ -44,7 +44,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["HAS_NUMBA", "check_compiled", "draws_per_block", "leaf_draw_by_torch"]
+__all__ = ["HAS_NUMBA", "check_compiled", "draws_per_block", "leaf_draw_by_torch", "warm_cache"]
 
 try:
     import numba
@@ -110,6 +110,21 @@ def check_compiled(cfg: dict, agents, form: dict) -> None:
         raise ValueError("study.engine: compiled runs DQN's target only, got loss.double_dqn: true")
     if (cfg["study"].get("dtype") or "float32") != "float32":
         raise ValueError(f"study.engine: compiled runs study.dtype: float32 only, got {cfg['study']['dtype']!r}")
+
+
+def warm_cache() -> None:
+    """Compiles the loop into numba's on-disk cache (about 12 s on this CPU, once per checkout):
+    a 12-step study of a DQN and a Dyna-Q agent. Processes started later (a study's workers,
+    test workers) then load it instead of compiling it each."""
+    if not HAS_NUMBA:
+        return
+    from gats_rl.config import load_config
+    from gats_rl.study.agents import parse_agents
+    from gats_rl.study.engines import run_agents
+
+    cfg = load_config("goldfish_study", ["study.steps=12", "study.eval_every=0", "updates.learning_starts=4",
+                                         "logger.progress=false"])
+    run_agents(parse_agents(["dqn", "gats-1+dyna"]), cfg, [0], progress=False, engine="compiled")
 
 
 def draws_per_block(first: int, last: int, *, per_step: int, per_update: int, learning_starts: int,
