@@ -104,11 +104,19 @@ class IndexedEnsembleReplay:
         self.size = torch.minimum(self.size + counts, self.capacity)
 
     def add_blocks(self, member, flat) -> None:
-        """``flat[i]`` (``[n, c]``) to member ``member[i]`` (distinct members): ``c`` rows each."""
+        """``flat[i]`` (``[n, c]``) to member ``member[i]`` (distinct members): ``c`` rows each,
+        as ``c`` writes in order would leave them."""
         c = flat.shape[1]
         m = member.unsqueeze(-1)
-        slot = self.offset[m] + (self.ptr[m] + torch.arange(c)) % self.capacity[m]
-        self.flat[slot] = flat.to(self.flat.dtype)
+        rank = torch.arange(c)
+        slot = self.offset[m] + (self.ptr[m] + rank) % self.capacity[m]
+        if c > int(self.capacity[member].min()):
+            # More rows than a ring holds: only the last `capacity` land (one index_put_ with
+            # repeated slots leaves which write wins undefined).
+            keep = rank >= c - self.capacity[m]
+            self.flat[slot[keep]] = flat[keep].to(self.flat.dtype)
+        else:
+            self.flat[slot] = flat.to(self.flat.dtype)
         self.ptr[member] = (self.ptr[member] + c) % self.capacity[member]
         self.size[member] = torch.minimum(self.size[member] + c, self.capacity[member])
 

@@ -18,3 +18,19 @@ def test_ensemble_replay_keeps_members_apart():
     for k in range(3):
         assert torch.all((sample["x"][k] // 10) == k)
     assert set(sample["x"][2].tolist()) == {22.0, 23.0, 26.0, 27.0, 28.0}  # the oldest row (20) was overwritten
+
+
+def test_a_block_of_more_rows_than_a_ring_holds_leaves_what_writes_in_order_leave():
+    from gats_rl.study.replay import IndexedEnsembleReplay
+
+    tables = (torch.arange(40), torch.zeros(40), torch.zeros(40, dtype=torch.bool))
+    gen = torch.Generator().manual_seed(0)
+    block = IndexedEnsembleReplay([3, 5, 20], tables, 4, gen)
+    each = IndexedEnsembleReplay([3, 5, 20], tables, 4, gen)
+    for c in (2, 7, 1, 11):  # (past both small rings, more than once)
+        rows = torch.randint(0, 40, (3, c), generator=gen)
+        block.add_blocks(torch.arange(3), rows)
+        for j in range(c):
+            each.add_each(rows[:, j])
+    assert torch.equal(block.flat, each.flat)
+    assert torch.equal(block.ptr, each.ptr) and torch.equal(block.size, each.size)
