@@ -164,6 +164,17 @@ def _member_q(W1, b1, W2, b2, m, x0, x1, h, q):
 
 
 @_jit
+def _row_max(table, v):
+    # v[s] = max_a table[s, a] (torch's amax of finite values), for every row s of table [S, A]
+    for s in range(table.shape[0]):
+        best = table[s, 0]
+        for a in range(1, table.shape[1]):
+            if table[s, a] > best:
+                best = table[s, a]
+        v[s] = best
+
+
+@_jit
 def _plan(W1, b1, W2, b2, obs_table, depth, reward, child, gamma, q_table, h_table, xi, greedy, v):
     # q_table [M, S, A] = every member's Q on every cell (h_table [M, S, H] its hidden layer,
     # which the next update's backward reads); xi [M, S, A] its depth-d tree by the table
@@ -177,24 +188,14 @@ def _plan(W1, b1, W2, b2, obs_table, depth, reward, child, gamma, q_table, h_tab
         if d == 0:
             xi[m] = q_table[m]
         else:
-            for s in range(S):
-                best = q_table[m, s, 0]
-                for a in range(1, A):
-                    if q_table[m, s, a] > best:
-                        best = q_table[m, s, a]
-                v[s] = best
+            _row_max(q_table[m], v)
             v[S] = np.float32(0.0)
             for level in range(1, d + 1):
                 for s in range(S):
                     for a in range(A):
                         xi[m, s, a] = reward[s, a] + gamma * v[child[s * A + a]]
                 if level < d:
-                    for s in range(S):
-                        best = xi[m, s, 0]
-                        for a in range(1, A):
-                            if xi[m, s, a] > best:
-                                best = xi[m, s, a]
-                        v[s] = best
+                    _row_max(xi[m], v)
         for s in range(S):
             choice, best = 0, xi[m, s, 0]
             for a in range(1, A):

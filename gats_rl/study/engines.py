@@ -545,24 +545,60 @@ class _PendingNotebookRows:
         self.steps, self.generated = [], []
 
 
+class _TrueTables:
+    """What the table and compiled engines build from the layout: the Q network's observation
+    of every cell (``obs_table``, in ``dtype``), the enumerated true model, its flat
+    ``[S * A]`` next-state / reward / termination / terminal-kind tables, the start row, the
+    live cells' rows and the Dyna-Q members."""
+
+    def __init__(self, setup: _Setup, dtype):
+        layout, env = setup.layout, setup.env
+        cells = layout.all_cells()
+        self.obs_table = env.observation_from_position(cells).to(dtype).contiguous()  # what Q reads, per state row
+        self.model = model = EnumeratedModel.from_env(
+            TrueModelEnv.from_goldfish(GoldfishEnv(layout, observation=env.observation)),
+            TensorDict({"observation": self.obs_table, "position": cells}, [cells.shape[0]]))
+        self.S, self.A = model.num_states, model.num_actions
+        A = self.A
+        self.next_flat = model.next_index.reshape(-1).clamp(min=0)
+        self.reward_flat, self.term_flat = model.reward.reshape(-1), model.terminated.reshape(-1)
+        self.kind_flat = torch.where(self.term_flat, layout.terminal_kind(cells.repeat_interleave(A, 0),
+                                                                          cells[self.next_flat]), 0)
+        self.start = int(layout.cell_index(torch.tensor(layout.start)))
+        self.live_rows = layout.cell_index(setup.cells)
+        self.dyna_ids = setup.dyna_member.nonzero().squeeze(-1)
+
+    @property
+    def flat_tables(self):
+        return self.next_flat, self.reward_flat, self.term_flat
+
+
+def _loop_state(setup: _Setup, replay, start: int, resume, engine: str):
+    """The loop's state ``(idx, ep_len, running, last_explore, done_steps)``: fresh, or
+    restored from ``resume`` (with the setup's and the replay's state)."""
+    M = setup.M
+    if resume is None:
+        return (torch.full((M,), start, dtype=torch.long), torch.zeros(M, dtype=torch.long), torch.zeros(M),
+                torch.zeros(M, dtype=torch.bool), 0)
+    _check_resume_state(resume, setup, engine)
+    setup.load_state_dict(resume["setup"])
+    replay.load_state_dict(resume["replay"])
+    loop = resume["loop"]
+    setup.wall_before = float(resume["wall_s"])
+    return (loop["idx"].clone(), loop["ep_len"].clone(), loop["running"].clone(), loop["last_explore"].clone(),
+            resume["step"])
+
+
 def _run_table(setup: _Setup, progress, progress_queue, resume=None, checkpoint=None):
     """The fast engine: the true model as a table, the plan of every state and member
     as one table of Xi, the real env stepped through the same table, and a compact
     replay memory; all plain tensors."""
-    M, gamma, gen, layout, env = setup.M, setup.gamma, setup.gen, setup.layout, setup.env
+    M, gamma, gen, layout = setup.M, setup.gamma, setup.gen, setup.layout
     name, num = _leaves_num(setup)
     any_dyna = bool(setup.dyna_member.any())  # (check_study has checked the settings)
-    cells = layout.all_cells()
-    obs_table = env.observation_from_position(cells).to(setup.dtype)  # what the Q network reads, per state row
-    model = EnumeratedModel.from_env(TrueModelEnv.from_goldfish(GoldfishEnv(layout, observation=env.observation)),
-                                     TensorDict({"observation": obs_table, "position": cells}, [cells.shape[0]]))
-    S, A = model.num_states, model.num_actions
-    next_flat, reward_flat, term_flat = model.next_index.reshape(-1).clamp(min=0), model.reward.reshape(-1), \
-        model.terminated.reshape(-1)
-    kind_flat = torch.where(term_flat, layout.terminal_kind(cells.repeat_interleave(A, 0), cells[next_flat]), 0)
-    start = int(layout.cell_index(torch.tensor(layout.start)))
-    live_rows = layout.cell_index(setup.cells)
-    dyna_ids = setup.dyna_member.nonzero().squeeze(-1)
+    t = _TrueTables(setup, setup.dtype)
+    obs_table, model, S, A, start, live_rows, dyna_ids = t.obs_table, t.model, t.S, t.A, t.start, t.live_rows, t.dyna_ids
+    next_flat, reward_flat, term_flat, kind_flat = t.next_flat, t.reward_flat, t.term_flat, t.kind_flat
     dyna_depth = setup.depth[dyna_ids]
     per_step = (S * A if num is None else num) if any_dyna else 0
     form = setup.form
@@ -584,9 +620,6 @@ def _run_table(setup: _Setup, progress, progress_queue, resume=None, checkpoint=
     random_ties = form["tie_break"] == "random"
     full_tree = setup.uct_sims == 0
     member = torch.arange(M)
-    idx = torch.full((M,), start, dtype=torch.long)
-    ep_len = torch.zeros(M, dtype=torch.long)
-    running = torch.zeros(M)
     max_steps = layout.max_steps
     q_table = xi = greedy = None
 
@@ -620,8 +653,8 @@ def _run_table(setup: _Setup, progress, progress_queue, resume=None, checkpoint=
         setup.errors.append((step, e_q.tolist(), e_plan.tolist()))
 
     visits, visit_base, ones = setup.visits, member * S, torch.ones(M, dtype=torch.int64)
-    arrival, last_explore = layout.reward_on == "arrival", torch.zeros(M, dtype=torch.bool)
-    done_steps = 0
+    arrival = layout.reward_on == "arrival"
+    idx, ep_len, running, last_explore, done_steps = _loop_state(setup, replay, start, resume, "table")
 
     def save(step):
         # Pending rows first: flushed early they land where they would have (_PendingRows).
@@ -632,14 +665,6 @@ def _run_table(setup: _Setup, progress, progress_queue, resume=None, checkpoint=
                     "replay": replay.state_dict(),
                     "loop": {"idx": idx, "ep_len": ep_len, "running": running, "last_explore": last_explore}})
 
-    if resume is not None:
-        _check_resume_state(resume, setup)
-        setup.load_state_dict(resume["setup"])
-        replay.load_state_dict(resume["replay"])
-        loop = resume["loop"]
-        idx, ep_len = loop["idx"].clone(), loop["ep_len"].clone()
-        running, last_explore = loop["running"].clone(), loop["last_explore"].clone()
-        done_steps, setup.wall_before = resume["step"], float(resume["wall_s"])
     every = setup.checkpoint_every if checkpoint is not None else 0
     bar = setup.bar(progress)
     if done_steps:
@@ -724,21 +749,13 @@ def _run_compiled(setup: _Setup, progress, progress_queue, resume=None, checkpoi
     at every 1,000th step (the progress bar), every evaluation and every checkpoint."""
     from gats_rl.study import compiled as cc
 
-    M, gamma, gen, layout, env = setup.M, setup.gamma, setup.gen, setup.layout, setup.env
+    M, gamma, gen, layout = setup.M, setup.gamma, setup.gen, setup.layout
     _, num = _leaves_num(setup)
     any_dyna = bool(setup.dyna_member.any())
-    cells = layout.all_cells()
-    obs_table = env.observation_from_position(cells).to(torch.float32).contiguous()
-    model = EnumeratedModel.from_env(TrueModelEnv.from_goldfish(GoldfishEnv(layout, observation=env.observation)),
-                                     TensorDict({"observation": obs_table, "position": cells}, [cells.shape[0]]))
-    S, A = model.num_states, model.num_actions
-    next_flat, reward_flat, term_flat = model.next_index.reshape(-1).clamp(min=0), model.reward.reshape(-1), \
-        model.terminated.reshape(-1)
-    kind_flat = torch.where(term_flat, layout.terminal_kind(cells.repeat_interleave(A, 0), cells[next_flat]), 0)
-    start = int(layout.cell_index(torch.tensor(layout.start)))
-    live_rows = layout.cell_index(setup.cells)
-    dyna_ids = setup.dyna_member.nonzero().squeeze(-1)
-    replay = IndexedEnsembleReplay(setup.capacities(num if any_dyna else 0), (next_flat, reward_flat, term_flat), A, gen)
+    t = _TrueTables(setup, torch.float32)
+    obs_table, model, S, A, start, live_rows, dyna_ids = t.obs_table, t.model, t.S, t.A, t.start, t.live_rows, t.dyna_ids
+    next_flat, reward_flat, term_flat, kind_flat = t.next_flat, t.reward_flat, t.term_flat, t.kind_flat
+    replay = IndexedEnsembleReplay(setup.capacities(num if any_dyna else 0), t.flat_tables, A, gen)
     if any_dyna:
         if num > S * A:  # (torch.topk refuses it in the table engine; the kernel would read past its keys)
             raise ValueError(f"dyna.num must be at most the {S * A} transitions of the grid, got {num}")
@@ -747,20 +764,9 @@ def _run_compiled(setup: _Setup, progress, progress_queue, resume=None, checkpoi
     else:
         blocked, dyna_base = torch.zeros(1, S * A, dtype=torch.bool), torch.zeros(0, dtype=torch.long)
     child = torch.where(model.terminated, S, model.next_index.clamp(min=0)).reshape(-1).contiguous()
-    idx = torch.full((M,), start, dtype=torch.long)
-    ep_len = torch.zeros(M, dtype=torch.long)
-    running = torch.zeros(M)
-    last_explore = torch.zeros(M, dtype=torch.bool)
-    done_steps = 0
     learner = setup.learner
+    idx, ep_len, running, last_explore, done_steps = _loop_state(setup, replay, start, resume, "compiled")
     if resume is not None:
-        _check_resume_state(resume, setup, "compiled")
-        setup.load_state_dict(resume["setup"])
-        replay.load_state_dict(resume["replay"])
-        loop = resume["loop"]
-        idx, ep_len = loop["idx"].clone(), loop["ep_len"].clone()
-        running, last_explore = loop["running"].clone(), loop["last_explore"].clone()
-        done_steps, setup.wall_before = resume["step"], float(resume["wall_s"])
         # (the kernels index with these unchecked: a damaged checkpoint is refused here)
         if not (bool(((idx >= 0) & (idx < S)).all()) and bool(((ep_len >= 0) & (ep_len < layout.max_steps)).all())
                 and bool(((replay.ptr >= 0) & (replay.ptr < replay.capacity)).all())):
