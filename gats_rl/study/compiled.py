@@ -25,7 +25,8 @@ the table engine's objects):
 * Dyna-Q's draw is a top-``num`` of random keys (``torch.topk``; blocked entries -1, and
   a tree with fewer leaf edges than ``num`` keeps only its edges), whose order among
   exactly tied keys is torch's own. When the top ``num + 1`` keys of a draw hold a tie
-  (rare: about 4e-7 to 4e-6 of a draw on Goldfish's depth-1 and -2 trees), the loop stops before that step, torch draws that step's
+  (rare: none in the 80k draws of a 20k-step probe; about 4e-7 to 4e-6 of a draw on Goldfish's
+  depth-1 and -2 trees by an estimate, not measured), the loop stops before that step, torch draws that step's
   leaf edges from the same keys, and the loop goes on.
 
 Supported: the study's own form (``study.form`` at its defaults but ``loss_reduction``
