@@ -64,3 +64,22 @@ def test_a_missing_part_and_a_tensor_over_the_limit_are_refused(tmp_path):
         parts.join(tmp_path / "gdm", tmp_path / "j.pt")
     with pytest.raises(ValueError, match="generator/w1 alone is 1.1 MiB, over --max-mb 0.5"):
         parts.split(tmp_path / "ck.pt", 0.5, tmp_path / "small")
+
+
+def test_git_keeps_the_parts_of_a_result_and_ignores_other_checkpoints():
+    """The parts under docs/results are what a fresh checkout starts from (the source Pong GDM):
+    a ``*.pt`` rule in .gitignore once kept them out of every commit, unnoticed."""
+    import shutil
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    if shutil.which("git") is None or not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+
+    def ignored(path):
+        return subprocess.run(["git", "check-ignore", "-q", path], cwd=root).returncode == 0
+
+    assert not ignored("docs/results/gdm_pong_source/gdm_pong_source.part-1-of-2.pt")
+    assert not ignored("docs/results/gdm_transfer/target_scratch/final.part-2-of-2.pt")
+    assert ignored("docs/results/gdm_pong_source/checkpoint.pt")
+    assert ignored("runs/source/checkpoint.pt")
