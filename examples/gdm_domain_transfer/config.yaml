@@ -12,6 +12,9 @@ autocast: null               # bfloat16: faster steps on GPUs and on CPUs with A
 batch_size: null             # windows per GDM step; null: gdm_preset's (128, paper S5). The CPU runs of docs/gdm.md use 32,
                              # the batch the source model (docs/results/gdm_pong_source) was trained at: 4x fewer FLOPs per step
 report_only: false           # true: train nothing; the figure, table and summary of the evaluations written so far
+runs: null                   # the runs to train in this process (target_transfer, target_scratch, target_transfer_<N>);
+                             # null: all. The others' evaluations written so far still go into the figure and table,
+                             # so that two processes (or two sessions) can share the study
 policy: tracker              # the frames' policy: the Pong tracker (eps 0.1) scores and concedes, so both reward classes occur; `random` for other games
 source:                      # paper: the GDM trained on the default game
   mode: 0

@@ -17,7 +17,8 @@ top, the trainer's one-step L1 and L2 on the training and test frames below them
 figure, then true and predicted next frames for four test states from the transferred and the
 re-initialised run), ``table.md``, ``summary.json``. Re-running resumes every unfinished run and
 skips every finished evaluation; ``report_only=true`` trains nothing and draws the figure and table
-of the evaluations written so far (while the runs go on in another process).
+of the evaluations written so far (while the runs go on in another process); ``runs=[...]`` trains
+only the named runs (two processes, or two sessions, can share the study).
 """
 
 from __future__ import annotations
@@ -56,31 +57,37 @@ def main(argv=None):
     data = {name: reward_counts(ensure_data(cfg, "target", split, n)) for name, split, n in
             [("target_train", "train", None), ("target_test", "test", None),
              *[(f"target_train_{n}", "train", n) for n in sizes]]}
+    runs = {"transferred": ("target_transfer", True, None), "re-initialised": ("target_scratch", False, None),
+            **{f"transferred, {n} frames": (f"target_transfer_{n}", True, n) for n in sizes}}
+    chosen = [v[0] for v in runs.values()] if cfg.get("runs") is None else list(cfg["runs"])
+    if unknown := [r for r in chosen if r not in [v[0] for v in runs.values()]]:
+        raise ValueError(f"runs: unknown run(s) {unknown}; this study's runs are {[v[0] for v in runs.values()]}")
+    train_now = {v[0] for v in runs.values() if v[0] in chosen and not cfg.get("report_only")}
+    needs_source = any(transferred and name in train_now for name, transferred, _ in runs.values())
     if cfg["source"].get("run"):
         source_ckpt = Path(cfg["source"]["run"]) / "checkpoint.pt"
-        if not source_ckpt.exists():
+        if needs_source and not source_ckpt.exists():
             raise ValueError(f"source.run {cfg['source']['run']!r} holds no checkpoint.pt (a `gats-rl gdm train` run)")
     else:
-        data["source_train"] = reward_counts(ensure_data(cfg, "source", "train"))
-        if not cfg.get("report_only"):
-            make_trainer(cfg, "source", "source").train()
         source_ckpt = out / "source" / "checkpoint.pt"
+        if needs_source:  # (a study that trains no transferred run here neither collects nor trains the source)
+            data["source_train"] = reward_counts(ensure_data(cfg, "source", "train"))
+            make_trainer(cfg, "source", "source").train()
     (out / "data.json").write_text(json.dumps(data, indent=2))
     print(f"reward classes (-1 / 0 / +1) of the collected frames: {data}")
-    runs = {"transferred": ("target_transfer", source_ckpt, None), "re-initialised": ("target_scratch", None, None),
-            **{f"transferred, {n} frames": (f"target_transfer_{n}", source_ckpt, n) for n in sizes}}
     evals, grids, losses = {}, {}, {}
-    for label, (name, init, frames) in runs.items():
-        if cfg.get("report_only"):  # (the figure and table of what is done, while the runs go on elsewhere)
+    for label, (name, transferred, frames) in runs.items():
+        if name not in train_now:  # (the figure and table of what is done, while the runs go on elsewhere)
             evals[label] = finished_evals(out / name)
             if not evals[label]:
                 del evals[label]
                 continue
         else:
-            trainer = make_trainer(cfg, "target", name, init_from=init, frames=frames)
+            trainer = make_trainer(cfg, "target", name, init_from=source_ckpt if transferred else None, frames=frames)
             evals[label] = train_with_evals(trainer, cfg, target_test)
         if frames is None:
-            grids[label] = next_frames(out / name, target_test, seed=int(cfg["seed"]))
+            if (out / name / "checkpoint.pt").exists():  # (a run's weights draw its next frames)
+                grids[label] = next_frames(out / name, target_test, seed=int(cfg["seed"]))
             losses[label] = training_curves(out / name)
         last = evals[label][-1]
         print(f"{name}: iteration {last['iteration']}, L2 {last['l2']:.4f} (copy-last {last['copy_last_l2']:.4f})")

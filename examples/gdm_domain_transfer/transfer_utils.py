@@ -14,7 +14,7 @@ from gats_rl.trainers.gdm import GDMTrainer
 from gats_rl.world_model import evaluate_gdm
 
 #: The study's own keys in config.yaml (the GDM's settings come from ``gdm_preset``).
-EXAMPLE_KEYS = ("game", "out_dir", "autocast", "batch_size", "policy", "report_only", "source", "target", "eval",
+EXAMPLE_KEYS = ("game", "out_dir", "autocast", "batch_size", "policy", "report_only", "runs", "source", "target", "eval",
                 "gdm_preset", "gdm_overrides")
 
 #: Per evaluation, the numbers the curves, the figure and the table read (step 1 of the rollout

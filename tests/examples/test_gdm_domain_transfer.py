@@ -121,3 +121,15 @@ def test_training_curves_keep_the_last_value_logged_for_an_iteration(tmp_path):
     assert curves["l2"]["train"] == [(50, 0.5), (100, 0.4), (150, 0.25), (200, 0.2)]
     assert curves["l2"]["test"] == [(100, 0.9)]
     assert curves["l1"] == {"train": [], "test": [], "test_copy_last": []}
+
+
+def test_runs_trains_only_the_named_runs_and_an_unknown_one_is_refused(tmp_path):
+    transfer_main.main([f"out_dir={tmp_path}", *TINY, "runs=[target_scratch]"])
+    # (no transferred run here: the source is neither collected nor trained)
+    assert not (tmp_path / "source").exists() and not (tmp_path / "data" / "source_train").exists()
+    assert not (tmp_path / "target_transfer").exists() and not (tmp_path / "target_transfer_150").exists()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert list(summary["evals"]) == ["re-initialised"]
+    assert [r["iteration"] for r in summary["evals"]["re-initialised"]] == [0, 2, 4]
+    with pytest.raises(ValueError, match=r"runs: unknown run\(s\) \['target_transfer_999'\]; this study's runs are"):
+        transfer_main.main([f"out_dir={tmp_path}", *TINY, "runs=[target_transfer_999]"])
