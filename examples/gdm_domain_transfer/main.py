@@ -75,7 +75,7 @@ def main(argv=None):
             make_trainer(cfg, "source", "source").train()
     (out / "data.json").write_text(json.dumps(data, indent=2))
     print(f"reward classes (-1 / 0 / +1) of the collected frames: {data}")
-    evals, grids, losses = {}, {}, {}
+    evals, grids, losses, drawn_at = {}, {}, {}, {}
     for label, (name, transferred, frames) in runs.items():
         if name not in train_now:  # (the figure and table of what is done, while the runs go on elsewhere)
             evals[label] = finished_evals(out / name)
@@ -86,8 +86,8 @@ def main(argv=None):
             trainer = make_trainer(cfg, "target", name, init_from=source_ckpt if transferred else None, frames=frames)
             evals[label] = train_with_evals(trainer, cfg, target_test)
         if frames is None:
-            if (out / name / "checkpoint.pt").exists():  # (a run's weights draw its next frames)
-                grids[label] = next_frames(out / name, target_test, seed=int(cfg["seed"]))
+            if (drawn := next_frames(out / name, target_test, seed=int(cfg["seed"]))) is not None:
+                grids[label], drawn_at[label] = drawn[:2], drawn[2]
             losses[label] = training_curves(out / name)
         last = evals[label][-1]
         print(f"{name}: iteration {last['iteration']}, L2 {last['l2']:.4f} (copy-last {last['copy_last_l2']:.4f})")
@@ -95,7 +95,8 @@ def main(argv=None):
         raise ValueError(f"report_only: no run under {out} has an evaluation yet")
     plot_study(evals, grids, out / "study.png", losses)
     (out / "table.md").write_text(table(evals))
-    summary = {"data": data, "source": str(source_ckpt), "evals": evals, "training_curves": losses}
+    summary = {"data": data, "source": str(source_ckpt), "evals": evals, "training_curves": losses,
+               "next_frames_iteration": drawn_at}
     (out / "summary.json").write_text(json.dumps(portable_paths(summary, out, ("source",)), indent=2))
     print(f"figure: {out / 'study.png'}; table: {out / 'table.md'}")
 

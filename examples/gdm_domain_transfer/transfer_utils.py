@@ -225,13 +225,28 @@ def plot_study(evals: dict[str, list[dict]], grids: dict[str, tuple[torch.Tensor
 
 
 @torch.no_grad()
-def next_frames(run: Path, test_data: Path, n: int = 4, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-    """``n`` seeded held-out states (on Pong: ones showing the ball): their true next frames and
-    the run's predicted ones (eval mode), uint8 ``[n, 84, 84]``."""
+def next_frames(run: Path, test_data: Path, n: int = 4, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, int] | None:
+    """``n`` seeded held-out states (on Pong: ones showing the ball): their true next frames, the
+    run's predicted ones (eval mode), uint8 ``[n, 84, 84]``, and the iteration of the weights that
+    drew them. Drawn from ``RUN/checkpoint.pt`` and kept in ``RUN/eval/next_frames.npz``, so that a
+    run whose checkpoint is gone (a fresh checkout of the committed evaluations) still shows its
+    frames; ``None`` when the run has neither."""
+    import numpy as np
+
     from gats_rl.world_model import plot_rollouts
 
-    res = plot_rollouts(run, test_data, run / "eval" / "next_frames.png", sequences=n, length=1, seed=seed, truth=True)
-    return res["true_frames"][:, 0], res["frames"][:, 0]
+    kept = run / "eval" / "next_frames.npz"
+    if (run / "checkpoint.pt").exists():
+        res = plot_rollouts(run, test_data, run / "eval" / "next_frames.png", sequences=n, length=1, seed=seed,
+                            truth=True)
+        true, pred = res["true_frames"][:, 0], res["frames"][:, 0]
+        # (npz, read back with allow_pickle=False: nothing read from disk is unpickled)
+        np.savez_compressed(kept, true=true.numpy(), pred=pred.numpy(), iteration=np.int64(res["iteration"]))
+        return true, pred, int(res["iteration"])
+    if kept.exists():
+        with np.load(kept, allow_pickle=False) as z:
+            return torch.from_numpy(z["true"]), torch.from_numpy(z["pred"]), int(z["iteration"])
+    return None
 
 
 def table(evals: dict[str, list[dict]], at=(250, 1000, 3000)) -> str:

@@ -342,7 +342,7 @@ def plot_rollouts(run_dir: str | Path, data_dir: str | Path, out: str | Path, *,
 
     Returns ``{"path", "actions", "action_names", "start_has_ball"`` (``None`` for other
     games), ``"start_frame"`` (the first row's newest start frame, uint8 ``[84, 84]``),
-    ``"rows"``, and with ``truth`` ``"frames"`` and ``"true_frames"`` (uint8
+    ``"rows"``, ``"iteration"`` (the checkpoint's), and with ``truth`` ``"frames"`` and ``"true_frames"`` (uint8
     ``[sequences, length, 84, 84]``)``}``.
     """
     gen, _, _, state = load_world_model(run_dir)
@@ -416,7 +416,8 @@ def plot_rollouts(run_dir: str | Path, data_dir: str | Path, out: str | Path, *,
     fig.savefig(out, dpi=100)
     plt.close(fig)
     res = {"path": str(out), "actions": actions.tolist(), "action_names": [names[i] for i in range(len(names))],
-           "start_has_ball": has_ball, "start_frame": stack[0, -1].clone(), "rows": len(rows)}
+           "start_has_ball": has_ball, "start_frame": stack[0, -1].clone(), "rows": len(rows),
+           "iteration": int(state["counters"]["iteration"])}
     if truth:
         res.update(frames=frames, true_frames=true_frames)
     return res

@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -52,6 +53,7 @@ def test_domain_transfer_example_evaluates_every_run_and_transfers_the_weights(t
     part, _ = load_frame_buffer(tmp_path / "data" / "target_train_150")
     assert torch.equal(full[torch.arange(150)]["pixels"], part[torch.arange(150)]["pixels"])
     assert "| transferred | 4 |" in (tmp_path / "table.md").read_text()
+    assert summary["next_frames_iteration"] == {"transferred": 4, "re-initialised": 4}
     # The paper's panels: each full-data run's logged train and test L1 / L2, every log_interval.
     curves = summary["training_curves"]
     assert set(curves) == {"transferred", "re-initialised"}
@@ -77,6 +79,15 @@ def test_domain_transfer_example_evaluates_every_run_and_transfers_the_weights(t
     assert partial["evals"] == {k: v for k, v in evals.items() if k != "transferred, 150 frames"}
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("eval.json")} == \
         {p: t for p, t in stamps.items() if "target_transfer_150" not in str(p)}
+    # A run whose weights are gone (a fresh checkout of the committed evaluations) keeps the next
+    # frames its final weights drew.
+    kept = dict(np.load(tmp_path / "target_scratch" / "eval" / "next_frames.npz", allow_pickle=False))
+    (tmp_path / "target_scratch" / "checkpoint.pt").unlink()
+    transfer_main.main([f"out_dir={tmp_path}", *TINY, "report_only=true"])
+    assert json.loads((tmp_path / "summary.json").read_text())["next_frames_iteration"] == \
+        {"transferred": 4, "re-initialised": 4}
+    again = np.load(tmp_path / "target_scratch" / "eval" / "next_frames.npz", allow_pickle=False)
+    assert all(np.array_equal(kept[k], again[k]) for k in ("true", "pred", "iteration"))
     shutil.rmtree(tmp_path / "target_scratch" / "eval")
     shutil.rmtree(tmp_path / "target_transfer" / "eval")
     with pytest.raises(ValueError, match="no run under .* has an evaluation yet"):
