@@ -76,8 +76,12 @@ def main(argv=None):
     (out / "data.json").write_text(json.dumps(data, indent=2))
     print(f"reward classes (-1 / 0 / +1) of the collected frames: {data}")
     evals, grids, losses, drawn_at = {}, {}, {}, {}
+    last_eval = f"{int(cfg['target']['iterations']):05d}/eval.json"
     for label, (name, transferred, frames) in runs.items():
-        if name not in train_now:  # (the figure and table of what is done, while the runs go on elsewhere)
+        # A run finished elsewhere whose weights did not come along (its committed evaluations
+        # copied in) is done: a fresh trainer would only overwrite its kept next frames.
+        done_elsewhere = (out / name / "eval" / last_eval).exists() and not (out / name / "checkpoint.pt").exists()
+        if name not in train_now or done_elsewhere:  # (the figure and table of what is done, while the runs go on elsewhere)
             evals[label] = finished_evals(out / name)
             if not evals[label]:
                 del evals[label]

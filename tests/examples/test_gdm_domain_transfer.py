@@ -83,7 +83,10 @@ def test_domain_transfer_example_evaluates_every_run_and_transfers_the_weights(t
     # frames its final weights drew.
     kept = dict(np.load(tmp_path / "target_scratch" / "eval" / "next_frames.npz", allow_pickle=False))
     (tmp_path / "target_scratch" / "checkpoint.pt").unlink()
-    transfer_main.main([f"out_dir={tmp_path}", *TINY, "report_only=true"])
+    # (asked to train it, the study takes a finished run without weights as done: no fresh trainer
+    # overwrites its frames with an untrained model's)
+    transfer_main.main([f"out_dir={tmp_path}", *TINY, "runs=[target_scratch]"])
+    assert not (tmp_path / "target_scratch" / "checkpoint.pt").exists()
     assert json.loads((tmp_path / "summary.json").read_text())["next_frames_iteration"] == \
         {"transferred": 4, "re-initialised": 4}
     again = np.load(tmp_path / "target_scratch" / "eval" / "next_frames.npz", allow_pickle=False)
