@@ -33,6 +33,7 @@ from transfer_utils import (  # noqa: E402
     EXAMPLE_KEYS,
     ensure_data,
     finished_evals,
+    init_record,
     make_trainer,
     next_frames,
     plot_study,
@@ -99,8 +100,12 @@ def main(argv=None):
         raise ValueError(f"report_only: no run under {out} has an evaluation yet")
     plot_study(evals, grids, out / "study.png", losses)
     (out / "table.md").write_text(table(evals))
-    summary = {"data": data, "source": str(source_ckpt), "evals": evals, "training_curves": losses,
-               "next_frames_iteration": drawn_at}
+    # (``source``: the weights this process would transfer; ``init_from``: what each transferred
+    # run's own record says it started from, which is what its results are of)
+    init_from = {label: rec for label, (name, _, _) in runs.items() if label in evals
+                 and (rec := init_record(out / name)) is not None}
+    summary = {"data": data, "source": str(source_ckpt), "init_from": init_from, "evals": evals,
+               "training_curves": losses, "next_frames_iteration": drawn_at}
     (out / "summary.json").write_text(json.dumps(portable_paths(summary, out, ("source",)), indent=2))
     print(f"figure: {out / 'study.png'}; table: {out / 'table.md'}")
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
 import torch
 
-from gats_rl.checkpoint import load_checkpoint
+from gats_rl.checkpoint import atomic_write_text, load_checkpoint, portable_paths
 from gats_rl.config import load_config
 from gats_rl.data.frames import collect_frames, load_frame_buffer
 from gats_rl.trainers.gdm import GDMTrainer
@@ -52,6 +53,10 @@ def reward_counts(data_dir: Path) -> dict:
     return {"-1": int(counts[0]), "0": int(counts[1]), "+1": int(counts[2])}
 
 
+#: A transferred run's record of its starting weights (see :func:`make_trainer`).
+INIT_FILE = "init_from.json"
+
+
 def make_trainer(cfg: dict, phase: str, name: str, *, init_from: Path | None = None,
                  frames: int | None = None) -> GDMTrainer:
     """A GDM trainer on ``phase``'s data (its first ``frames`` with ``frames``); ``init_from``
@@ -70,7 +75,20 @@ def make_trainer(cfg: dict, phase: str, name: str, *, init_from: Path | None = N
     if init_from is not None and not resume:
         state = load_checkpoint(init_from)  # weights_only=True; a damaged file is a clear error
         trainer.init_weights_from(state)
+        # The run's own record of the weights it started from (nothing else in its folder says
+        # which source it was transferred from): their path, relative to the run, and hash.
+        run.mkdir(parents=True, exist_ok=True)
+        record = {"init_from": str(init_from), "sha256": hashlib.sha256(Path(init_from).read_bytes()).hexdigest()}
+        atomic_write_text(run / INIT_FILE, json.dumps(portable_paths(record, run, ("init_from",)), indent=2))
     return trainer
+
+
+def init_record(run: Path) -> dict | None:
+    """What ``make_trainer`` wrote of the weights a run started from (``RUN/init_from.json``:
+    ``init_from``, relative to the run, and ``sha256``); ``None`` for a run started from fresh
+    weights, or finished before runs recorded it."""
+    path = Path(run) / INIT_FILE
+    return json.loads(path.read_text()) if path.exists() else None
 
 
 def evaluation_row(res: dict) -> dict:

@@ -54,6 +54,16 @@ def test_domain_transfer_example_evaluates_every_run_and_transfers_the_weights(t
     assert torch.equal(full[torch.arange(150)]["pixels"], part[torch.arange(150)]["pixels"])
     assert "| transferred | 4 |" in (tmp_path / "table.md").read_text()
     assert summary["next_frames_iteration"] == {"transferred": 4, "re-initialised": 4}
+    # Each transferred run says which weights it started from: the source checkpoint's path
+    # (relative to the run) and its hash; the re-initialised run started from none.
+    import hashlib
+    source_hash = hashlib.sha256((tmp_path / "source" / "checkpoint.pt").read_bytes()).hexdigest()
+    assert summary["init_from"] == {
+        label: {"init_from": "../source/checkpoint.pt", "sha256": source_hash}
+        for label in ("transferred", "transferred, 150 frames")}
+    assert json.loads((tmp_path / "target_transfer" / "init_from.json").read_text())["sha256"] == source_hash
+    assert not (tmp_path / "target_scratch" / "init_from.json").exists()
+    assert summary["source"] == "source/checkpoint.pt"
     # The paper's panels: each full-data run's logged train and test L1 / L2, every log_interval.
     curves = summary["training_curves"]
     assert set(curves) == {"transferred", "re-initialised"}
