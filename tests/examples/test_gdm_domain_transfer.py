@@ -2,6 +2,7 @@
 every chunk, the transferred run starting from the source's weights (its iteration-0
 evaluation is the source model's), the sample-size run on a prefix of the same frames."""
 
+import hashlib
 import json
 import sys
 from pathlib import Path
@@ -56,7 +57,6 @@ def test_domain_transfer_example_evaluates_every_run_and_transfers_the_weights(t
     assert summary["next_frames_iteration"] == {"transferred": 4, "re-initialised": 4}
     # Each transferred run says which weights it started from: the source checkpoint's path
     # (relative to the run) and its hash; the re-initialised run started from none.
-    import hashlib
     source_hash = hashlib.sha256((tmp_path / "source" / "checkpoint.pt").read_bytes()).hexdigest()
     assert summary["init_from"] == {
         label: {"init_from": "../source/checkpoint.pt", "sha256": source_hash}
