@@ -24,6 +24,8 @@ CURVES = {
     "l2": "whole-frame L2, step 1",
     "changed_l2": "changed-pixel L2, step 1",
     "cpu_paddle_height_error": "opponent paddle height error (rows), step 1",
+    # (the ball is what the paper says the pixel losses hide, so it gets its own panel)
+    "ball_within_1px": "ball within 1 px, step 1 (a missing ball a miss)",
     "rp_recall_events": "RP recall of -1 / +1 (mean)",
 }
 
@@ -106,7 +108,7 @@ def evaluation_row(res: dict) -> dict:
         "copy_last_l2": res["copy_last_l2"][0], "l2_step8": res["l2"][-1], "copy_last_l2_step8": res["copy_last_l2"][-1],
         "changed_l2": res["changed"]["l2"][0], "copy_last_changed_l2": res["changed"]["copy_last_l2"][0],
         "ball_drawn": first("ball_drawn"), "ball_error_px": first("ball_error_px"),
-        "ball_within_1px": first("ball_within_1px"),
+        "ball_within_1px": first("ball_within_1px"), "copy_last_ball_within_1px": first("copy_last_ball_within_1px"),
         "cpu_paddle_height_error": first("cpu_paddle_height_error"),
         "copy_last_cpu_paddle_height_error": first("copy_last_cpu_paddle_height_error"),
         "cpu_paddle_height": first("cpu_paddle_height"), "true_cpu_paddle_height": first("true_cpu_paddle_height"),
@@ -204,9 +206,9 @@ def plot_study(evals: dict[str, list[dict]], grids: dict[str, tuple[torch.Tensor
         if j == 0:
             ax.legend(fontsize=6)
     if losses:
-        width = max(len(CURVES), n_states) // len(LOSS_CURVES)
+        cols = max(len(CURVES), n_states)
         for j, metric in enumerate(LOSS_CURVES):
-            ax = fig.add_subplot(gs[1, j * width:(j + 1) * width])
+            ax = fig.add_subplot(gs[1, j * cols // len(LOSS_CURVES):(j + 1) * cols // len(LOSS_CURVES)])
             for name, curves in losses.items():
                 for split, style in (("train", "-"), ("test", "--")):
                     pts = curves[metric][split]
