@@ -47,6 +47,9 @@ def test_domain_transfer_example_evaluates_every_run_and_transfers_the_weights(t
     assert evals["transferred"][0]["l2"] == pytest.approx(src["l2"][0], rel=1e-6)
     # (an untrained residual generator is copy-last exactly; the source model, trained, is not)
     assert evals["re-initialised"][0]["l2"] == evals["re-initialised"][0]["copy_last_l2"] != src["l2"][0]
+    # The ball panel's numbers (and copy-last's beside them) are the evaluation's, at step 1.
+    for key in ("ball_within_1px", "copy_last_ball_within_1px"):
+        assert evals["transferred"][0][key] == pytest.approx(src["pong_objects"][key][0], rel=1e-6), key
     # The reward classes of the collected frames, and the 150-frame set: the first 150 of the 300.
     data = json.loads((tmp_path / "data.json").read_text())
     assert sum(data["target_train"].values()) == 300 and sum(data["target_train_150"].values()) == 150
